@@ -4,8 +4,6 @@ Steps 5, 6 and 7 of docs/controller.md.
 """
 import jax.numpy as jnp
 
-from gcjax._linalg import sym
-
 
 def regressor(spec, lam, xe):
     """ψ = λ ⊗ x_e as [R, n] (rule-major, the layout of ω and of G's blocks)."""
@@ -24,7 +22,9 @@ def consequents(spec, G, Gpsi, omega, psi, u_arc, dt):
     """Step 5: the exact Sherman-Morrison step of Ġ = -GψψᵀG, then ω -= dt·G_new ψ·u_ARC.
 
     ψ is held over the step, so G_new = (G⁻¹ + dt ψψᵀ)⁻¹ stays symmetric positive
-    definite; G_new ψ = Gψ / (1 + dt ψᵀGψ) exactly, which saves a mat-vec.
+    definite; c·(Gψ)_i(Gψ)_j is exactly symmetric in floating point, so G stays
+    exactly symmetric without a (G + Gᵀ)/2 (whose transposed read would keep XLA from
+    updating G in place); G_new ψ = Gψ / (1 + dt ψᵀGψ) exactly, which saves a mat-vec.
     `Gpsi` = G ψ from `g_times`. Masked slots have ψ = 0 and zero cross blocks, so
     their G and ω stay as they are.
     """
@@ -32,12 +32,12 @@ def consequents(spec, G, Gpsi, omega, psi, u_arc, dt):
     if spec.g_mode == "global":
         Gp = Gpsi.reshape(R * n)
         denom = 1.0 + dt * jnp.dot(psi.reshape(R * n), Gp)
-        G_new = sym(G - (dt / denom) * jnp.outer(Gp, Gp))
+        G_new = G - (dt / denom) * (Gp[:, None] * Gp[None, :])
         step = (dt * u_arc / denom) * Gpsi
     else:
         denom = 1.0 + dt * jnp.sum(psi * Gpsi, axis=-1)   # [R]
         scale = dt / denom
-        G_new = sym(G - scale[:, None, None] * (Gpsi[:, :, None] * Gpsi[:, None, :]))
+        G_new = G - scale[:, None, None] * (Gpsi[:, :, None] * Gpsi[:, None, :])
         step = (dt * u_arc / denom)[:, None] * Gpsi
     return G_new, omega - step
 

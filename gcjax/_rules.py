@@ -6,6 +6,7 @@ hold changes neither outputs nor gradients.
 """
 import math
 
+import jax
 import jax.numpy as jnp
 
 from gcjax._linalg import chol_ok, cholesky, logdet_chol
@@ -23,12 +24,12 @@ def safe_rules(spec, state: GState, params):
     return center, prec, omega
 
 
-def repair(spec, state: GState, params):
+def repair(spec, state: GState, params, check_G=True):
     """Step 0: reset non-finite Σ⁻¹ factors, ω and G of the rule base; count each.
 
     Returns (state, L, n_repairs, bad_G): L[R, k, k] are the Cholesky factors of
-    the (repaired) Σ⁻¹, sqrt(k_fs)·I for inactive slots; bad_G says G was reset
-    (then G ψ = g0 ψ, which lets the caller multiply by the unrepaired G).
+    the (repaired) Σ⁻¹, sqrt(k_fs)·I for inactive slots; bad_G says G was reset.
+    `check_G=False` leaves G to `repair_G` (what `update` does: it saves a pass over G).
     """
     k = spec.n_features
     act = state.active
@@ -41,11 +42,27 @@ def repair(spec, state: GState, params):
     L = jnp.where(bad_prec[:, None, None], jnp.sqrt(params.k_fs) * eye[None], L)
     bad_omega = act & ~jnp.all(jnp.isfinite(state.omega), axis=-1)
     omega = jnp.where(bad_omega[:, None], 0.0, state.omega)
-    bad_G = ~jnp.isfinite(jnp.sum(state.G * 0.0))     # one reduction, no bool[G] array
-    G = jnp.where(bad_G, canonical_G(spec, params.g0, dtype), state.G)
+    if check_G:
+        bad_G = ~jnp.isfinite(jnp.sum(state.G * 0.0))     # one reduction, no bool[G] array
+        G = jnp.where(bad_G, canonical_G(spec, params.g0, dtype), state.G)
+    else:
+        bad_G, G = jnp.asarray(False), state.G
     n_rep = (jnp.sum(bad_prec, dtype=jnp.int32) + jnp.sum(bad_omega, dtype=jnp.int32)
              + bad_G.astype(jnp.int32))
     return state._replace(prec=prec, omega=omega, G=G), L, n_rep, bad_G
+
+
+def repair_G(spec, G, Gpsi, psi, params):
+    """Step 0 for G, checked through G ψ: (G, G ψ, bad_G), G reset to canonical if bad.
+
+    A non-finite entry of G makes its row of G ψ non-finite (∞·0 and NaN·x are NaN),
+    and |G ψ| ≤ g0 |ψ| for the SPD G ≤ g0·I cannot overflow, so for a finite ψ this
+    is the test of G itself, without a pass over G of its own. A non-finite ψ (a
+    non-finite observation, which is not repaired) leaves G unchecked for that step.
+    """
+    bad = ~jnp.isfinite(jnp.sum(Gpsi)) & jnp.all(jnp.isfinite(psi))
+    G = jnp.where(bad, canonical_G(spec, params.g0, G.dtype), G)
+    return G, jnp.where(bad, params.g0 * psi, Gpsi), bad
 
 
 def features(spec, e, edot, int_e, y, r, params):
@@ -58,8 +75,10 @@ def features(spec, e, edot, int_e, y, r, params):
 def infer(spec, state: GState, z, params):
     """Step 3: m_i, firing R_i, normalised λ, x_e = [1, z] and u_g = ψᵀω.
 
-    λ = R / ΣR, and 0 everywhere when the sum is 0 (double-where keeps the
-    gradient finite).
+    λ = R / ΣR, and 0 everywhere when the sum is 0. Its value is that quotient;
+    its derivative is taken from `_normalised_firing` (shifted by the smallest m),
+    since the quotient rule's ΣR² underflows (float32: ΣR < 1e-19, m > ~44) and
+    turns the backward pass into inf · 0 = NaN.
     """
     act = state.active
     center, prec, omega = safe_rules(spec, state, params)
@@ -69,10 +88,24 @@ def infer(spec, state: GState, z, params):
     fire = jnp.where(act, jnp.exp(-m), 0.0)
     total = jnp.sum(fire)
     pos = total > 0
-    lam = jnp.where(pos, fire / jnp.where(pos, total, 1.0), 0.0)
+    lam_value = jnp.where(pos, fire / jnp.where(pos, total, 1.0), 0.0)
+    lam_stable = _normalised_firing(m, act)
+    # Value of the quotient (bit for bit: the two agree to a few ulps, so their
+    # difference is exact), derivative of the shifted form.
+    lam = jnp.where(pos, lam_stable + jax.lax.stop_gradient(lam_value - lam_stable), 0.0)
     xe = jnp.concatenate([jnp.ones((1,), z.dtype), z])
     u_g = jnp.sum(lam * (omega @ xe))
     return m, fire, lam, xe, u_g
+
+
+def _normalised_firing(m, act):
+    """exp(-(m - m_min)) / Σ over the active slots (0 elsewhere): λ with a bounded
+    denominator (>= 1), so its derivative stays finite however far z is from every rule."""
+    any_ = jnp.any(act)
+    m_min = jnp.min(jnp.where(act, m, jnp.inf))
+    m_min = jax.lax.stop_gradient(jnp.where(any_, m_min, 0.0))
+    w = jnp.where(act, jnp.exp(-jnp.where(act, m - m_min, 0.0)), 0.0)
+    return w / jnp.where(any_, jnp.sum(w), 1.0)
 
 
 def log_volumes(L):

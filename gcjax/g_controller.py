@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from gcjax._adapt import alpha_step, consequents, error_trend, g_times, regressor
 from gcjax._params import GParams
-from gcjax._rules import features, infer, log_volumes, repair
+from gcjax._rules import features, infer, log_volumes, repair, repair_G
 from gcjax._spec import GSpec
 from gcjax._state import GState, init_state, reset_G_slots
 from gcjax._structure import merge, prune, vigilance
@@ -29,8 +29,7 @@ def g_controller(spec: GSpec) -> Controller:
         sat = jnp.asarray(obs.saturated, bool)
         dt = params.dt
 
-        G_raw = state.G
-        state, L, n_rep, bad_G = repair(spec, state, params)                 # 0
+        state, L, n_rep, _ = repair(spec, state, params, check_G=False)     # 0 (G below)
         int_e = jnp.where(sat, state.int_e, state.int_e + dt * e)            # 1
         z = features(spec, e, edot, int_e, y, r, params)                     # 2
         m, _, lam, xe, u_g = infer(spec, state, z, params)                   # 3
@@ -40,10 +39,10 @@ def g_controller(spec: GSpec) -> Controller:
                          -params.u_arc_max, params.u_arc_max)
         u = u_arc - u_g
         psi = regressor(spec, lam, xe)                                       # 5
-        # G ψ from the unrepaired G (a repaired G is g0·I) keeps the repair elementwise.
-        Gpsi = jnp.where(bad_G, params.g0 * psi, g_times(spec, G_raw, psi))
-        G_l, omega_l = consequents(spec, state.G, Gpsi, state.omega, psi, u_arc, dt)
-        G = jnp.where(sat, state.G, G_l)
+        G_in, Gpsi, bad_G = repair_G(spec, state.G, g_times(spec, state.G, psi), psi, params)
+        n_rep = n_rep + bad_G.astype(jnp.int32)
+        G_l, omega_l = consequents(spec, G_in, Gpsi, state.omega, psi, u_arc, dt)
+        G = jnp.where(sat, G_in, G_l)
         omega = jnp.where(sat, state.omega, omega_l)
         alpha = jnp.where(sat, alpha, alpha_step(alpha, u_arc, params))    # 6
         err_n, err_mean, err_m2, level, rising = error_trend(               # 7

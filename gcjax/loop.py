@@ -5,6 +5,12 @@ recording stride, checkpointing) and returns a pure
 `simulate(plant_params, ctrl_params, scenario) -> Trace` that runs unchanged under
 `vmap` (over any argument) and `jax.grad`.
 
+The loop's carry is exposed so a run can be split in time (long horizons: progress,
+resume and bounded record buffers per segment): `simulate.start` makes the carry,
+`simulate.advance` runs a number of recorded blocks, `simulate.finish` turns the
+final carry and the concatenated records into the `Trace`. `simulate` itself is
+start + advance(all blocks) + finish, so both paths run the same code.
+
 Controller params and state carry a leading channel axis `[n_ch]`: one controller
 per plant channel, all of one kind, run as one vmapped state (the hexacopter's
 five loops; the flapping MAV's single altitude loop has `n_ch = 1`).
@@ -49,7 +55,23 @@ class Trace(NamedTuple):
     sum_u2: Any = None    # [n_ch] Σ u² over every step (control effort at any stride)
 
 
-class _Carry(NamedTuple):
+class Records(NamedTuple):
+    """One recorded sample per block, stacked along time (the per-sample fields of `Trace`)."""
+
+    t: jax.Array
+    r: jax.Array
+    y: jax.Array
+    e: jax.Array
+    edot: jax.Array
+    u: jax.Array
+    n_rules: jax.Array
+    saturated: jax.Array
+
+
+class Carry(NamedTuple):
+    """The state of a run between steps: plant, controllers, wind, PRNG key, accumulators,
+    step count `k`. Every leaf is an array (save it to resume a run later)."""
+
     plant: Any
     ctrl: Any
     wind: Any
@@ -79,6 +101,11 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     checkpoint: rematerialise each recorded block under reverse mode
       (`jax.checkpoint` on the inner scan) so gradient memory grows with the number
       of blocks, not of steps; choose `record_every ≈ sqrt(horizon_steps)`.
+
+    The returned function carries `start(pp, cp, scenario) -> Carry`,
+    `advance(carry, pp, cp, scenario, n_blocks) -> (Carry, Records)` and
+    `finish(carry, records) -> Trace` (records of several advances concatenated along
+    their time axis), plus `n_blocks = horizon_steps // record_every`.
     """
     horizon_steps = integer("horizon_steps", horizon_steps, lo=1)
     record_every = integer("record_every", record_every, lo=1)
@@ -91,7 +118,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     ref_fn = reference_fn or default_reference()
     n_ch = len(plant.channels)
 
-    def one_step(c: _Carry, pp, cp, sc: Scenario):
+    def one_step(c: Carry, pp, cp, sc: Scenario):
         dtype = c.sum_e2.dtype
         t = c.k.astype(dtype) * dt
         r, rdot = jax.vmap(ref_fn, in_axes=(None, 0))(t, sc.ref)
@@ -110,10 +137,10 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         # A diverged run freezes its plant so nothing non-finite spreads (also into gradients).
         new_plant = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), c.plant, new_plant)
         e = r - y
-        carry = _Carry(new_plant, ctrl, wstate, key, sat,
-                       c.sum_e2 + jnp.where(diverged, 0.0, e * e),
-                       jnp.maximum(c.max_abs_u, jnp.abs(u)), diverged, c.k + 1,
-                       c.sum_u2 + jnp.where(diverged, 0.0, u * u))
+        carry = Carry(new_plant, ctrl, wstate, key, sat,
+                      c.sum_e2 + jnp.where(diverged, 0.0, e * e),
+                      jnp.maximum(c.max_abs_u, jnp.abs(u)), diverged, c.k + 1,
+                      c.sum_u2 + jnp.where(diverged, 0.0, u * u))
         rec = (t, r, y, obs.e, obs.edot, u, info["n_rules"], c.saturated)
         return carry, rec
 
@@ -137,23 +164,43 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     if checkpoint:
         block = jax.checkpoint(block)
 
-    def simulate(plant_params, ctrl_params, scenario: Scenario) -> Trace:
+    def start(plant_params, ctrl_params, scenario: Scenario) -> Carry:
+        """The carry at t = 0 (step k = 0)."""
         pstate = plant.init_state(plant_params)
         dtype = jnp.asarray(jax.tree_util.tree_leaves(pstate)[0]).dtype
         cstate = jax.vmap(controller.init)(ctrl_params)
         key, k_wind = jax.random.split(scenario.key)
         wstate = wind_model.init(k_wind, scenario.wind)
         zeros = jnp.zeros((n_ch,), dtype)
-        c0 = _Carry(pstate, cstate, wstate, key, jnp.zeros((n_ch,), bool), zeros, zeros,
-                    jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros)
-        cT, (t, r, y, e, edot, u, nr, sat) = jax.lax.scan(
-            lambda c, _: block(c, plant_params, ctrl_params, scenario), c0, None, length=n_rec)
-        return Trace(t, r, y, e, edot, u, nr, sat, cT.sum_e2, cT.k, cT.max_abs_u, cT.diverged,
-                     cT.ctrl, cT.plant, cT.sum_u2)
+        return Carry(pstate, cstate, wstate, key, jnp.zeros((n_ch,), bool), zeros, zeros,
+                     jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros)
+
+    def advance(carry: Carry, plant_params, ctrl_params, scenario: Scenario,
+                n_blocks: int) -> tuple[Carry, Records]:
+        """Run `n_blocks` (static) recorded blocks of `record_every` steps from `carry`."""
+        n_blocks = integer("n_blocks", n_blocks, lo=1)
+        carry, rec = jax.lax.scan(lambda c, _: block(c, plant_params, ctrl_params, scenario),
+                                  carry, None, length=n_blocks)
+        return carry, Records(*rec)
+
+    def finish(carry: Carry, records: Records) -> Trace:
+        """The Trace of a run from its final carry and all its records (time-concatenated)."""
+        return Trace(*records, carry.sum_e2, carry.k, carry.max_abs_u, carry.diverged,
+                     carry.ctrl, carry.plant, carry.sum_u2)
+
+    def simulate(plant_params, ctrl_params, scenario: Scenario) -> Trace:
+        c0 = start(plant_params, ctrl_params, scenario)
+        cT, rec = advance(c0, plant_params, ctrl_params, scenario, n_rec)
+        return finish(cT, rec)
 
     simulate.horizon_steps = horizon_steps
     simulate.dt = dt
     simulate.n_channels = n_ch
+    simulate.record_every = record_every
+    simulate.n_blocks = n_rec
+    simulate.start = start
+    simulate.advance = advance
+    simulate.finish = finish
     return simulate
 
 

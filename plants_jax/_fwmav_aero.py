@@ -81,6 +81,17 @@ def _coefficients(c1, c2, model):
     return cl * sign, cd
 
 
+def _computed_once(*xs):
+    """The arrays unchanged, as x·I over the last axis (exact for finite x; scalars as they are).
+
+    XLA's CPU fusion copies an elementwise producer into every consumer kernel, so each
+    of the ~10 kernels after sin φ, cos φ, sin η, cos η evaluated them again (21 sines
+    and cosines per wing element instead of 4). A dot's output cannot be duplicated:
+    it is computed once and read.
+    """
+    return tuple(x @ jnp.eye(x.shape[-1], dtype=x.dtype) if x.ndim else x for x in xs)
+
+
 def span_mean_square(a, b, R, r1_hat, r2_hat):
     """(1/S) int_0^R c(r) |a + r b|^2 dr, exact for any chord c(r) with these moments."""
     return _dot(a, a) + 2.0 * R * r1_hat * _dot(a, b) + (R * r2_hat) ** 2 * _dot(b, b)
@@ -99,10 +110,11 @@ def wing_force(theta, amplitude, phase, side, root, v_body, omega, wind_body, p,
     phi = amplitude * shape
     phidot = amplitude * (2.0 * jnp.pi * p.frequency) * dshape
     sp, cp = jnp.sin(phi), jnp.cos(phi)
-    s = (sp * cb, side * cp, -sp * sb)                 # span
-    e_t = (cp * cb, -side * sp, -cp * sb)              # forward stroke tangent ds/dphi
     eta = p.mean_aoa - p.pitch_amplitude * (st * jnp.cos(phase) + ct * jnp.sin(phase))
     ce, se = jnp.cos(eta), jnp.sin(eta)
+    sp, cp, ce, se = _computed_once(sp, cp, ce, se)
+    s = (sp * cb, side * cp, -sp * sb)                 # span
+    e_t = (cp * cb, -side * sp, -cp * sb)              # forward stroke tangent ds/dphi
     chord = (-ce * e_t[0] + se * sb, -ce * e_t[1], -ce * e_t[2] + se * cb)
 
     w_root = _cross(omega, root)

@@ -42,11 +42,15 @@ GRAD_SCHEMA = {
     "tune_steps": 0,               # K optimiser steps (0: gradient and check only)
     "optimizer": "adam",           # adam | sgd | adamw | rmsprop
     "learning_rate": 1e-2,         # in units of each parameter's scale (see docs/studies.md)
+    "line_search": "backtracking",  # backtracking: accept a step only if the cost drops | none
+    "max_backtracks": 4,           # halvings of the optimiser's step tried per tuning step
 }
 SCHEMA = studies.base_schema(("grad", GRAD_SCHEMA))
 SCHEMA["execution"] = {**studies.EXECUTION_SCHEMA, "x64": True}
 COSTS = ("ise", "rmse", "weighted")
 OPTIMIZERS = ("adam", "sgd", "adamw", "rmsprop")
+LINE_SEARCHES = ("backtracking", "none")
+ARMIJO_C = 1e-4      # sufficient decrease: c(θ') <= c(θ) + ARMIJO_C · ∇c·(θ' - θ)
 
 _INF = math.inf
 #: projection box of tunable G / PID fields: (lo, hi, lo_open, hi_open)
@@ -88,7 +92,8 @@ def block_size(steps, block):
 def plan(cfg):
     """(setup, entries [scalar ParamPaths], theta0 [P], scales [P]) of the grad section."""
     gcfg = cfg["grad"]
-    for key, allowed in (("cost", COSTS), ("optimizer", OPTIMIZERS)):
+    for key, allowed in (("cost", COSTS), ("optimizer", OPTIMIZERS),
+                         ("line_search", LINE_SEARCHES)):
         if gcfg[key] not in allowed:
             raise ConfigError(f"config key grad.{key} = {gcfg[key]!r}: must be one of "
                               f"{', '.join(allowed)}")
@@ -100,7 +105,7 @@ def plan(cfg):
     if gcfg["effort_weight"] < 0:
         raise ConfigError(f"config key grad.effort_weight = {gcfg['effort_weight']!r}: "
                           f"must be >= 0")
-    for key in ("seeds", "tune_steps", "block"):
+    for key in ("seeds", "tune_steps", "block", "max_backtracks"):
         v = gcfg[key]
         lo = 1 if key == "seeds" else 0
         if not isinstance(v, int) or v < lo:
@@ -301,19 +306,44 @@ def _point(ents, theta):
     return {e: float(v) for e, v in zip(ents, theta)}
 
 
+def _backtrack(setup, ents, theta0, scales, ev, theta, loss, g_phi, update, n_max, where):
+    """(θ', c(θ')) of the first of φ + s·update, s = 1, 1/2, ... (n_max halvings),
+    projected, whose cost shows a sufficient decrease; (θ, c(θ)) if none does."""
+    phi = (theta - theta0) / scales
+    s = 1.0
+    for _ in range(n_max + 1):
+        cand = project(setup, ents, theta0 + (phi + s * update) * scales, where)
+        slope = float(np.dot(g_phi, (cand - theta) / scales))
+        if slope < 0:
+            c, _ = ev.forward(cand)
+            if c <= loss + ARMIJO_C * slope:
+                return cand, c
+        s = s / 2
+    return theta, loss
+
+
 def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
     """K optimiser steps on φ = (θ - θ0) / scale, projected after each step, the state
-    saved after every step (atomic), so an interrupted tuning resumes where it stopped."""
+    saved after every step (atomic), so an interrupted tuning resumes where it stopped.
+
+    With `line_search = "backtracking"` the optimiser's update is a direction: the step
+    along it is halved until the (forward) cost decreases, so the loss curve never
+    rises. Every step starts from the full update: where the cost jumps (rule
+    decisions), a step that failed says little about the next one, and a scale carried
+    over shrinks until the tuning stalls (docs/studies.md, "Tuning").
+    """
     import optax
     gcfg = study.cfg["grad"]
     K = gcfg["tune_steps"]
+    search = gcfg.get("line_search", "none") == "backtracking"
+    n_max = gcfg.get("max_backtracks", 0)
     opt = getattr(optax, gcfg["optimizer"])(gcfg["learning_rate"])
     phi = jnp.zeros_like(jnp.asarray(theta0))
     state = opt.init(phi)
     leaves, treedef = jax.tree_util.tree_flatten(state)
     path = os.path.join(study.out_dir, "tune_state.npz")
     losses, thetas = [], [theta0.copy()]
-    step = 0
+    step, pending = 0, None
     if os.path.exists(path):
         z = execution.load_npz(path)
         step = int(z["step"])
@@ -331,9 +361,14 @@ def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
         loss, g = ev.value_and_grad(theta)
         g_phi = jnp.asarray(g) * sc
         updates, state = opt.update(g_phi, state, phi)
-        phi_new = optax.apply_updates(phi, updates)
-        theta_new = project(setup, ents, theta0 + np.asarray(phi_new) * scales,
-                            f"grad tuning step {step + 1}")
+        where = f"grad tuning step {step + 1}"
+        if search:
+            theta_new, pending = _backtrack(setup, ents, theta0, scales, ev, theta, loss,
+                                            np.asarray(g_phi), np.asarray(updates), n_max,
+                                            where)
+        else:
+            phi_new = optax.apply_updates(phi, updates)
+            theta_new = project(setup, ents, theta0 + np.asarray(phi_new) * scales, where)
         phi = jnp.asarray((theta_new - theta0) / scales)
         losses.append(loss)
         thetas.append(theta_new)
@@ -350,7 +385,7 @@ def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
         if step_delay:
             time.sleep(step_delay)
     bar.close()
-    final_loss, _ = ev.forward(thetas[-1])
+    final_loss = pending if pending is not None else ev.forward(thetas[-1])[0]
     losses_all = list(losses) + [final_loss]
     return np.asarray(thetas), np.asarray(losses_all), time.perf_counter() - t0
 
@@ -445,10 +480,12 @@ def run_study(study, quiet=False, chunk_delay=0.0):
     if gcfg["tune_steps"] > 0:
         thetas, losses, t_tune = tune(study, setup, ents, theta0, scales, ev, quiet,
                                       step_delay=chunk_delay)
-        # the cost is rough where rule decisions move, so the best iterate, not the last
+        # the cost is rough where rule decisions move: the best iterate (the last one
+        # under the backtracking line search, whose losses never rise)
         best = int(np.argmin(losses))
         tuned = {"steps": int(gcfg["tune_steps"]), "optimizer": gcfg["optimizer"],
-                 "learning_rate": gcfg["learning_rate"], "losses": losses.tolist(),
+                 "learning_rate": gcfg["learning_rate"], "line_search": gcfg["line_search"],
+                 "losses": losses.tolist(),
                  "best_step": best, "best_loss": float(losses[best]),
                  "theta": {e.text: float(v) for e, v in zip(ents, thetas[best])},
                  "theta_last": {e.text: float(v) for e, v in zip(ents, thetas[-1])},
@@ -464,7 +501,8 @@ def run_study(study, quiet=False, chunk_delay=0.0):
                            "loss": np.asarray(tuned["losses"]),
                            **{e.text: thetas[:, j] for j, e in enumerate(ents)}})
         header = [f"tuned by `python -m sweeps grad` ({tuned['steps']} {tuned['optimizer']} "
-                  f"steps, learning rate {tuned['learning_rate']}, cost {gcfg['cost']})",
+                  f"steps, learning rate {tuned['learning_rate']}, line search "
+                  f"{tuned['line_search']}, cost {gcfg['cost']})",
                   f"the best iterate (step {best}): loss {tuned['losses'][0]:.6g} -> "
                   f"{tuned['best_loss']:.6g} (last step {tuned['losses'][-1]:.6g})",
                   "paste into a config (values apply to every channel)"]

@@ -11,7 +11,6 @@ import math
 import os
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -26,7 +25,8 @@ GRID_SCHEMA = {
     "references": ["sq01_a4"],    # reference ids crossed with the points
     "seeds": 1,                   # wind keys (Dryden and sensor noise) crossed with the points
 }
-SCHEMA = studies.base_schema(("grid", GRID_SCHEMA))
+SCHEMA = studies.base_schema(("grid", GRID_SCHEMA),
+                             ("execution", studies.TIMED_EXECUTION_SCHEMA))
 _AXIS_KEYS = ("path", "values", "start", "stop", "num", "scale")
 
 
@@ -101,29 +101,30 @@ def plan(cfg, setup):
     return paths, np.asarray(points, float), values
 
 
-def make_chunk_fn(setup, paths, wind_params):
-    sim = studies.simulator(setup)
+def make_chunk_fn(setup, paths, wind_params) -> execution.TimeSplit:
+    """Each row: its point's values written at their paths, one run, its metrics."""
     counters = setup.kind == "g"
 
-    def one(values, ref, key, shared):
+    def inputs(row, shared):
         pp, cp, noise = shared
-        sc = loop.Scenario(ref, wind_params, key, noise)
-        pp, cp, sc = studies.apply_paths(paths, values, pp, cp, sc)
-        return studies.run_metrics(sim(pp, cp, sc), ref, setup.dt, counters)
+        sc = loop.Scenario(row["ref"], wind_params, row["key"], noise)
+        pp, cp, sc = studies.apply_paths(paths, row["values"], pp, cp, sc)
+        return pp, {"run": cp}, sc
 
-    def chunk(batch, shared):
-        return jax.vmap(one, in_axes=(0, 0, 0, None))(batch["values"], batch["ref"],
-                                                      batch["key"], shared)
-    return chunk
+    def finish(row, shared, traces):
+        return studies.run_metrics(traces["run"], row["ref"], setup.dt, counters)
+
+    return studies.time_split({"run": studies.simulator(setup)}, inputs, finish)
 
 
-def run_study(study: studies.Study, quiet=False, chunk_delay=0.0):
+def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     """Run the grid of an opened study; returns the summary's results section."""
     t0 = time.perf_counter()
     cfg = study.cfg
     g = cfg["grid"]
     setup = studies.build_setup(cfg, kind=g["controller"])
     paths, points, axis_vals = plan(cfg, setup)
+    segments = studies.time_segments(cfg, setup)
     refs = studies.check_references(g["references"], "grid.references")
     seeds = g["seeds"]
     if not isinstance(seeds, int) or seeds < 1:
@@ -146,7 +147,8 @@ def run_study(study: studies.Study, quiet=False, chunk_delay=0.0):
                                      out_dir=study.out_dir,
                                      chunk_size=cfg["execution"]["chunk_size"],
                                      study_id=study.study_id, shared=shared, quiet=quiet,
-                                     desc="grid", chunk_delay=chunk_delay)
+                                     desc="grid", chunk_delay=chunk_delay,
+                                     time_segments=segments, segment_delay=segment_delay)
     t1 = time.perf_counter()
     cols = {"run": np.arange(n)}
     for j, p in enumerate(paths):
@@ -163,8 +165,8 @@ def run_study(study: studies.Study, quiet=False, chunk_delay=0.0):
             plot(study.out_dir, paths, points, axis_vals, refs, S, res, cfg["grid"]["mode"])
         timings = {"setup": t_setup, "compile": info["compile_s"], "chunks": info["run_s"],
                    "write": time.perf_counter() - t1, "wall": time.perf_counter() - t0}
-        studies.write_summary(study, "grid", results, timings, {"chunk_fn": info["traces"]},
-                        chunks=info)
+        studies.write_summary(study, "grid", results, timings, info["traces_by_fn"],
+                              chunks=info)
         results["execution"] = info
     return results
 
@@ -258,7 +260,8 @@ def add_arguments(parser):
 
 def run(args) -> int:
     study = studies.open_study(args, "grid", SCHEMA)
-    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay)
+    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
+                        segment_delay=args.segment_delay)
     if results is not None:
         best = results["best"]
         print(f"grid: {results['n_runs']} runs ({results['n_points']} points) -> "

@@ -40,7 +40,7 @@ MC_SCHEMA = {
 }
 SCHEMA = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE, "g": build.G_SCHEMA,
           "pid": build.PID_SCHEMA, "ts": build.TS_SCHEMA, "montecarlo": MC_SCHEMA,
-          "execution": studies.EXECUTION_SCHEMA, "output": studies.OUTPUT_SCHEMA}
+          "execution": studies.TIMED_EXECUTION_SCHEMA, "output": studies.OUTPUT_SCHEMA}
 CONTROLLERS = ("pid", "ts", "g")
 RANGES = ("gust_amplitude", "gust_azimuth", "gust_elevation", "gust_onset", "gust_ramp_up",
           "gust_hold")
@@ -123,23 +123,21 @@ def train_ts(cfg, pid_setup, out_dir):
                           "train_s": time.perf_counter() - t0}
 
 
-def make_chunk_fn(sims, dt, band_every):
+def make_chunk_fn(sims, dt, band_every) -> execution.TimeSplit:
     """Every controller on each row's (reference, wind, key): metrics and the error band."""
-    def one(ref, wp, key, shared):
+    def inputs(row, shared):
         pp, cps, noise = shared
-        sc = loop.Scenario(ref, wp, key, noise)
+        return pp, cps, loop.Scenario(row["ref"], row["wind"], row["key"], noise)
+
+    def finish(row, shared, traces):
         out = {}
-        for name, sim in sims.items():
-            tr = sim(pp, cps[name], sc)
-            for k, v in studies.run_metrics(tr, ref, dt, name == "g").items():
+        for name, tr in traces.items():
+            for k, v in studies.run_metrics(tr, row["ref"], dt, name == "g").items():
                 out[f"{name}.{k}"] = v
             out[f"{name}.e"] = (tr.r - tr.y)[::band_every]
         return out
 
-    def chunk(batch, shared):
-        return jax.vmap(one, in_axes=(0, 0, 0, None))(batch["ref"], batch["wind"], batch["key"],
-                                                      shared)
-    return chunk
+    return studies.time_split(sims, inputs, finish)
 
 
 def statistics(values, failed):
@@ -155,7 +153,7 @@ def statistics(values, failed):
             "q50": float(q50), "q95": float(q95), "worst": float(v.max())}
 
 
-def run_study(study, quiet=False, chunk_delay=0.0):
+def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     t0 = time.perf_counter()
     cfg = study.cfg
     mc = cfg["montecarlo"]
@@ -177,6 +175,7 @@ def run_study(study, quiet=False, chunk_delay=0.0):
     if "pid" in names or "ts" in names:
         setups["pid"] = studies.build_setup(cfg, "pid")
     base = next(iter(setups.values()))
+    segments = studies.time_segments(cfg, base)
     winds, draws = draw_winds(mc, n_keys, cfg["experiment"]["seed"])
 
     sims, params, ts_info = {}, {}, None
@@ -202,7 +201,8 @@ def run_study(study, quiet=False, chunk_delay=0.0):
                                      out_dir=study.out_dir,
                                      chunk_size=cfg["execution"]["chunk_size"],
                                      study_id=study.study_id, shared=shared, quiet=quiet,
-                                     desc="montecarlo", chunk_delay=chunk_delay)
+                                     desc="montecarlo", chunk_delay=chunk_delay,
+                                     time_segments=segments, segment_delay=segment_delay)
     t1 = time.perf_counter()
     if not execution.is_writer():
         return None
@@ -216,8 +216,8 @@ def run_study(study, quiet=False, chunk_delay=0.0):
                "ts": ts_info, "horizon_steps": base.horizon_steps, "dt": base.dt}
     timings = {"setup": t_setup, "compile": info["compile_s"], "chunks": info["run_s"],
                "write": time.perf_counter() - t1, "wall": time.perf_counter() - t0}
-    studies.write_summary(study, "montecarlo", results, timings, {"chunk_fn": info["traces"]},
-                        chunks=info)
+    studies.write_summary(study, "montecarlo", results, timings, info["traces_by_fn"],
+                          chunks=info)
     results["execution"] = info
     return results
 
@@ -325,7 +325,8 @@ def run(args) -> int:
     if args.seeds is not None:
         args.set = list(args.set) + [f"montecarlo.seeds={args.seeds}"]
     study = studies.open_study(args, "montecarlo", SCHEMA)
-    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay)
+    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
+                        segment_delay=args.segment_delay)
     if results is not None:
         print(f"montecarlo: {results['n_keys']} keys x {len(results['references'])} references "
               f"x {len(results['controllers'])} controllers -> {study.out_dir}")

@@ -31,6 +31,8 @@ from sweeps import build, config, execution
 from sweeps.config import FREE, ConfigError
 
 EXECUTION_SCHEMA = {"chunk_size": 64, "x64": False}
+#: grid and montecarlo also split each run's horizon in time (`time_segments`); 0 = off
+TIMED_EXECUTION_SCHEMA = {**EXECUTION_SCHEMA, "time_chunk": 0.0}
 OUTPUT_SCHEMA = {"dir": "", "plots": True}
 #: the wind every run of a grid / grad study faces (Monte Carlo draws its own)
 WIND_SCHEMA = {"gust": False,          # the [gust] table's discrete 1-cosine gust
@@ -50,6 +52,60 @@ def base_schema(*extra_sections):
     for name, sec in extra_sections:
         schema[name] = sec
     return schema
+
+
+# --------------------------------------------------------------------------- time segments
+
+
+def time_segments(cfg, setup) -> int:
+    """Segments per run from `execution.time_chunk` (s; 0 = the whole horizon at once):
+    it must be a whole number of recorded blocks (record_every x dt) dividing the horizon."""
+    tc = cfg["execution"].get("time_chunk", 0.0)
+    if tc == 0:
+        return 1
+    block_s = setup.record_every * setup.dt
+    n_blocks = setup.horizon_steps // setup.record_every
+    blocks = round(tc / block_s) if tc > 0 else 0
+    if (blocks < 1 or abs(blocks * block_s - tc) > 1e-9 * max(1.0, tc)
+            or n_blocks % blocks):
+        raise ConfigError(f"config key execution.time_chunk = {tc!r}: must be 0 (off) or a "
+                          f"whole number of recorded blocks of {block_s:g} s (record_every x "
+                          f"dt) dividing the horizon of {n_blocks} blocks "
+                          f"({n_blocks * block_s:g} s)")
+    return n_blocks // blocks
+
+
+def time_split(sims, inputs, finish) -> execution.TimeSplit:
+    """A study's chunk function, cut at the loop's carry (`execution.TimeSplit`).
+
+    sims: name -> simulate (one horizon and stride); inputs(row, shared) -> (plant_params,
+    {name: ctrl_params}, scenario) of one row; finish(row, shared, {name: Trace}) -> dict
+    of that row's results from its whole traces. Every stage is vmapped over the rows by
+    itself, so every carry leaf is per row and the horizon in one piece or in segments
+    runs the same arithmetic (docs/scaling.md, "Time segments").
+    """
+    n_blocks = {s.n_blocks for s in sims.values()}
+    if len(n_blocks) != 1:
+        raise ValueError(f"simulators with different numbers of blocks {sorted(n_blocks)}")
+
+    def start_row(row, shared):
+        pp, cps, sc = inputs(row, shared)
+        return {k: s.start(pp, cps[k], sc) for k, s in sims.items()}
+
+    def advance_row(carry, row, shared, n):
+        pp, cps, sc = inputs(row, shared)
+        out = {k: s.advance(carry[k], pp, cps[k], sc, n) for k, s in sims.items()}
+        return {k: o[0] for k, o in out.items()}, {k: o[1] for k, o in out.items()}
+
+    def finish_row(carry, records, row, shared):
+        return finish(row, shared, {k: s.finish(carry[k], records[k]) for k, s in sims.items()})
+
+    def advance(carry, batch, shared, n_blocks):
+        return jax.vmap(lambda c, b, sh: advance_row(c, b, sh, n_blocks),
+                        in_axes=(0, 0, None))(carry, batch, shared)
+
+    return execution.TimeSplit(jax.vmap(start_row, in_axes=(0, None)), advance,
+                               jax.vmap(finish_row, in_axes=(0, 0, 0, None)), n_blocks.pop())
 
 
 # --------------------------------------------------------------------------- parameter paths
@@ -369,6 +425,8 @@ def add_common_arguments(parser):
                         help="rows per chunk (overrides execution.chunk_size)")
     # seconds to sleep after each chunk: lets the tests kill a study between chunks
     parser.add_argument("--chunk-delay", type=float, default=0.0, help=argparse.SUPPRESS)
+    # the same after each time segment (execution.time_chunk)
+    parser.add_argument("--segment-delay", type=float, default=0.0, help=argparse.SUPPRESS)
     execution.add_distributed_arguments(parser)
 
 
@@ -451,7 +509,8 @@ def pyplot():
     return plt
 
 
-__all__ = ["EXECUTION_SCHEMA", "OUTPUT_SCHEMA", "WIND_SCHEMA", "base_schema", "ParamPath",
+__all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_split",
+           "OUTPUT_SCHEMA", "WIND_SCHEMA", "base_schema", "ParamPath",
            "parse_path", "Setup", "build_setup", "simulator", "check_path", "entries",
            "base_value", "apply_paths", "validate_point", "scenario_wind", "check_references",
            "reference_params", "keys", "stack_host", "run_metrics", "params_of",

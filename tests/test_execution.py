@@ -68,7 +68,7 @@ def reference_study(tmp_path_factory):
 
 def test_one_compile_and_every_row_once(reference_study):
     s = _summary(reference_study)
-    assert s["run"]["traces"] == {"chunk_fn": 1}
+    assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     chunks = s["run"]["chunks"]
     assert chunks["n_chunks"] == 5 and chunks["chunks_run"] == 5     # 24 rows, 5 per chunk
     rows = open(os.path.join(reference_study, "results.csv")).read().splitlines()[1:]

@@ -58,3 +58,43 @@ def test_grad_matches_central_differences(problem):
             assert abs(g - fd) <= 1e-4 * max(abs(fd), 1e-3), (which, j, g, fd)
             checked += abs(fd) > 1e-8
     assert checked >= 4   # the check is not vacuous
+
+
+def _far_rules(dtype):
+    """Two active rules, z far from both (m ≈ 57 and 85): ΣR ≈ 2e-25, whose square
+    underflows in float32 (the fwmav on sq01_a4 met this at step 250)."""
+    spec = gcjax.GSpec(capacity=4)
+    p = jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating)
+                               else x, gcjax.make_params(spec, dt=0.02, z_scale=(1.0, 1.0)))
+    s = gcjax.g_controller(spec).init(p)
+    s = s._replace(active=s.active.at[:2].set(True), center=s.center.at[1, 0].set(0.2),
+                   prec=s.prec.at[:2].set(70.0 * jnp.eye(2, dtype=dtype)),
+                   count=s.count.at[:2].set(100.0),
+                   omega=s.omega.at[:2].set(jnp.asarray([[0.1, -0.2, 0.3], [0.2, 0.1, -0.1]],
+                                                        dtype)))
+    return spec, s, p, jnp.asarray([-0.9, 0.05], dtype)
+
+
+def test_float32_firing_gradient_finite_far_from_every_rule():
+    from gcjax import _rules
+    grads = {}
+    for dtype in (jnp.float32, jnp.float64):
+        spec, s, p, z = _far_rules(dtype)
+
+        def u_g(z, center, prec):
+            return _rules.infer(spec, s._replace(center=center, prec=prec), z, p)[4]
+        g = jax.jit(jax.grad(u_g, argnums=(0, 1, 2)))(z, s.center, s.prec)
+        assert all(x.dtype == dtype for x in g)
+        assert all(np.all(np.isfinite(x)) for x in g), (dtype, g)
+        grads[dtype] = g
+    for a, b in zip(grads[jnp.float32], grads[jnp.float64]):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b), rtol=1e-4, atol=1e-6)
+    assert np.abs(grads[jnp.float64][0]).max() > 0.1   # not vacuous
+
+
+def test_firing_value_unchanged_by_the_stable_derivative():
+    from gcjax import _rules
+    spec, s, p, z = _far_rules(jnp.float64)
+    for zz in (z, jnp.asarray([0.1, 0.0]), jnp.asarray([0.15, -0.02])):
+        _, fire, lam, _, _ = _rules.infer(spec, s, zz, p)
+        np.testing.assert_array_equal(lam, fire / jnp.sum(fire))

@@ -71,7 +71,7 @@ def test_grid_equals_the_runs_one_by_one(grid_study):
 
 def test_grid_compiles_once_and_writes_its_outputs(grid_study):
     s = _summary(grid_study)
-    assert s["run"]["traces"] == {"chunk_fn": 1}
+    assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     assert s["run"]["chunks"]["n_chunks"] == 3           # 8 rows in chunks of 3
     points = _rows(os.path.join(grid_study, "points.csv"))
     assert len(points) == 4
@@ -125,7 +125,7 @@ def test_montecarlo_statistics_and_common_winds(tmp_path):
     assert st["mean"] == pytest.approx(rmse.mean(), rel=1e-12)
     assert st["q50"] == pytest.approx(np.median(rmse), rel=1e-12)
     assert st["worst"] == pytest.approx(rmse.max(), rel=1e-12)
-    assert s["run"]["traces"] == {"chunk_fn": 1}
+    assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     assert s["results"]["ts"]["fit_rmse"][0] >= 0
     assert os.path.exists(os.path.join(out, "ts_params.npz"))
     for plot in ("rmse_hist.png", "error_band.png"):
@@ -160,6 +160,8 @@ def _bad(tmp_path, capsys, command, conf, *sets):
     ("grad", "grad_small.toml", ['grad.cost="l1"'], "grad.cost"),
     ("grad", "grad_small.toml", ['grad.params=["g.nu[3]"]'], "out of range"),
     ("grad", "grad_small.toml", ['grad.params=["g.spec.capacity"]'], "dotted path"),
+    ("grad", "grad_small.toml", ['grad.line_search="wolfe"'], "grad.line_search"),
+    ("grad", "grad_small.toml", ["grad.max_backtracks=-1"], "grad.max_backtracks"),
 ])
 def test_bad_config_exits_2_with_one_line(tmp_path, capsys, command, conf, sets, needle):
     rc, err = _bad(tmp_path, capsys, command, conf, *sets)
@@ -234,3 +236,43 @@ def test_tuning_resumes_where_it_stopped(tmp_path):
     np.testing.assert_array_equal(th_a, th_b)
     np.testing.assert_array_equal(loss_a, loss_b)
     assert loss_a[-1] < loss_a[0]
+
+
+class _Rough(_Quadratic):
+    """|θ - target|² plus steps of height 0.3·|θ0|² on a grid in θ: a cost whose
+    gradient (of the quadratic part) ignores the jumps, as where rule decisions move."""
+
+    def __init__(self, target, pitch, height):
+        super().__init__(target)
+        self.pitch, self.height = np.asarray(pitch), height
+
+    def _jumps(self, theta):
+        return self.height * float(np.sum(np.floor(np.asarray(theta) / self.pitch) % 2))
+
+    def value_and_grad(self, theta):
+        c, g = super().value_and_grad(theta)
+        return c + self._jumps(theta), g
+
+    def forward(self, theta):
+        return super().forward(theta)[0] + self._jumps(theta), {}
+
+
+@pytest.mark.parametrize("search", ["backtracking", "none"])
+def test_backtracking_tuning_never_raises_the_cost(tmp_path, search):
+    from sweeps import grad
+    cfg = _cfg(grad.SCHEMA, "grad_pid_small.toml",
+               ["grad.tune_steps=12", 'grad.params=["pid.kp", "pid.kd"]', 'grad.optimizer="adam"',
+                "grad.learning_rate=0.3", f'grad.line_search="{search}"'])
+    setup, ents, theta0, scales = grad.plan(cfg)
+    target = theta0 * 1.5
+    scale = float(np.sum((theta0 - target) ** 2))
+    ev = _Rough(target, pitch=0.07 * theta0, height=0.3 * scale)
+    study = studies.Study(cfg, str(tmp_path / search), False, "x")
+    os.makedirs(study.out_dir)
+    _, losses, _ = grad.tune(study, setup, ents, theta0, scales, ev, True)
+    rises = np.diff(losses) > 0
+    if search == "backtracking":
+        assert not rises.any(), losses
+        assert losses[-1] < 0.5 * losses[0], losses
+    else:                       # the same steps without the search do rise: not vacuous
+        assert rises.any(), losses
