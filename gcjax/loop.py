@@ -5,8 +5,8 @@ recording stride, checkpointing) and returns a pure
 `simulate(plant_params, ctrl_params, scenario) -> Trace` that runs unchanged under
 `vmap` (over any argument) and `jax.grad`.
 
-The loop's carry is exposed so a run can be split in time (long horizons: progress,
-resume and bounded record buffers per segment): `simulate.start` makes the carry,
+The loop's carry is exposed so a run can be split in time (long horizons: progress
+and resume per segment): `simulate.start` makes the carry,
 `simulate.advance` runs a number of recorded blocks, `simulate.finish` turns the
 final carry and the concatenated records into the `Trace`. `simulate` itself is
 start + advance(all blocks) + finish, so both paths run the same code.
