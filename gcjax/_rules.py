@@ -24,12 +24,12 @@ def safe_rules(spec, state: GState, params):
     return center, prec, omega
 
 
-def repair(spec, state: GState, params, check_G=True):
-    """Step 0: reset non-finite Σ⁻¹ factors, ω and G of the rule base; count each.
+def repair(spec, state: GState, params):
+    """Step 0 for the rules: reset non-finite Σ⁻¹ factors and ω; count each.
 
-    Returns (state, L, n_repairs, bad_G): L[R, k, k] are the Cholesky factors of
-    the (repaired) Σ⁻¹, sqrt(k_fs)·I for inactive slots; bad_G says G was reset.
-    `check_G=False` leaves G to `repair_G` (what `update` does: it saves a pass over G).
+    Returns (state, L, n_repairs): L[R, k, k] are the Cholesky factors of the
+    (repaired) Σ⁻¹, sqrt(k_fs)·I for inactive slots. G is checked by `repair_G`,
+    once G ψ is known (it saves a pass over G).
     """
     k = spec.n_features
     act = state.active
@@ -42,14 +42,8 @@ def repair(spec, state: GState, params, check_G=True):
     L = jnp.where(bad_prec[:, None, None], jnp.sqrt(params.k_fs) * eye[None], L)
     bad_omega = act & ~jnp.all(jnp.isfinite(state.omega), axis=-1)
     omega = jnp.where(bad_omega[:, None], 0.0, state.omega)
-    if check_G:
-        bad_G = ~jnp.isfinite(jnp.sum(state.G * 0.0))     # one reduction, no bool[G] array
-        G = jnp.where(bad_G, canonical_G(spec, params.g0, dtype), state.G)
-    else:
-        bad_G, G = jnp.asarray(False), state.G
-    n_rep = (jnp.sum(bad_prec, dtype=jnp.int32) + jnp.sum(bad_omega, dtype=jnp.int32)
-             + bad_G.astype(jnp.int32))
-    return state._replace(prec=prec, omega=omega, G=G), L, n_rep, bad_G
+    n_rep = jnp.sum(bad_prec, dtype=jnp.int32) + jnp.sum(bad_omega, dtype=jnp.int32)
+    return state._replace(prec=prec, omega=omega), L, n_rep
 
 
 def repair_G(spec, G, Gpsi, psi, params):

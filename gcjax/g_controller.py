@@ -29,7 +29,7 @@ def g_controller(spec: GSpec) -> Controller:
         sat = jnp.asarray(obs.saturated, bool)
         dt = params.dt
 
-        state, L, n_rep, _ = repair(spec, state, params, check_G=False)     # 0 (G below)
+        state, L, n_rep = repair(spec, state, params)                       # 0 (G below)
         int_e = jnp.where(sat, state.int_e, state.int_e + dt * e)            # 1
         z = features(spec, e, edot, int_e, y, r, params)                     # 2
         m, _, lam, xe, u_g = infer(spec, state, z, params)                   # 3

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import gcjax
-from gcjax._rules import repair
+from gcjax._adapt import g_times
+from gcjax._rules import repair, repair_G
 from gcjax._state import canonical_G
 
 T = 200
@@ -272,13 +273,21 @@ def _planted(spec, p):
     return s, s._replace(prec=prec, omega=omega, G=G), act
 
 
+def repair_all(spec, state, p):
+    """Step 0 as `update` does it: the rules, then G through G ψ (any finite ψ)."""
+    state, L, n_rep = repair(spec, state, p)
+    psi = jnp.ones(state.omega.shape, state.omega.dtype)
+    G, _, bad_G = repair_G(spec, state.G, g_times(spec, state.G, psi), psi, p)
+    return state._replace(G=G), L, n_rep + bad_G.astype(jnp.int32), bad_G
+
+
 @pytest.mark.parametrize("mode", list(SPECS))
 def test_planted_non_finite_is_repaired_and_counted(mode):
     spec = SPECS[mode]
     p = gcjax.make_params(spec, **BUSY)
     clean, bad, act = _planted(spec, p)
     ref = jax.tree_util.tree_map(jnp.asarray, clean)
-    fixed, L, n_rep, bad_G = jax.jit(functools.partial(repair, spec))(like(bad, ref), p)
+    fixed, L, n_rep, bad_G = jax.jit(functools.partial(repair_all, spec))(like(bad, ref), p)
     assert int(n_rep) == 3 and bool(bad_G)
     np.testing.assert_array_equal(fixed.prec[act[0]], float(p.k_fs) * np.eye(2))
     np.testing.assert_array_equal(fixed.omega[act[1]], 0.0)
@@ -291,7 +300,7 @@ def test_planted_non_finite_is_repaired_and_counted(mode):
     for leaf in jax.tree_util.tree_leaves(run_out):
         assert np.all(np.isfinite(np.asarray(leaf, float)))
     # The planted state itself had not been repaired by anything but step 0.
-    assert int(jax.jit(functools.partial(repair, spec))(ref, p)[2]) == 0
+    assert int(jax.jit(functools.partial(repair_all, spec))(ref, p)[2]) == 0
 
 
 def _param_batch(spec, n):
