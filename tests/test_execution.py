@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from study_files import same_chunks, same_tables, summary
 from sweeps import cli, execution
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -30,32 +31,12 @@ def _cmd(*args):
     return [sys.executable, "-m", "sweeps", *args]
 
 
-def _summary(d):
-    with open(os.path.join(d, "summary.json")) as f:
-        return json.load(f)
-
-
-def _read(path):
-    with open(path, "rb") as f:
-        return f.read()
-
-
 def _same_study(a, b, chunks=True):
     """results.csv, points.csv, the summary's results (and every chunk) identical."""
-    for name in ("results.csv", "points.csv"):
-        assert _read(os.path.join(a, name)) == _read(os.path.join(b, name)), name
-    assert _summary(a)["results"] == _summary(b)["results"]
-    if not chunks:      # another device count cuts other chunks
-        return
-    ca = sorted(f for f in os.listdir(os.path.join(a, "chunks")) if f.endswith(".npz"))
-    cb = sorted(f for f in os.listdir(os.path.join(b, "chunks")) if f.endswith(".npz"))
-    assert ca == cb
-    for f in ca:
-        za = execution.load_npz(os.path.join(a, "chunks", f))
-        zb = execution.load_npz(os.path.join(b, "chunks", f))
-        assert za.keys() == zb.keys()
-        for k in za:
-            np.testing.assert_array_equal(za[k], zb[k], err_msg=f"{f}:{k}")
+    same_tables(a, b, ("results.csv", "points.csv"))
+    assert summary(a)["results"] == summary(b)["results"]
+    if chunks:      # another device count cuts other chunks
+        same_chunks(a, b)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +48,7 @@ def reference_study(tmp_path_factory):
 
 
 def test_one_compile_and_every_row_once(reference_study):
-    s = _summary(reference_study)
+    s = summary(reference_study)
     assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     chunks = s["run"]["chunks"]
     assert chunks["n_chunks"] == 5 and chunks["chunks_run"] == 5     # 24 rows, 5 per chunk
@@ -115,7 +96,7 @@ def test_sharded_study_identical_to_single_device(reference_study, tmp_path):
     r = subprocess.run(_cmd("grid", "--config", PID_GRID, "--out", out, "--quiet"),
                        cwd=ROOT, env=_env(4), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    s = _summary(out)
+    s = summary(out)
     assert len(s["run"]["devices"]) == 4
     # 5 rows per device: chunks of 20, the last one holding 4 rows and 16 of padding
     assert (s["run"]["chunks"]["chunk_rows"], s["run"]["chunks"]["n_chunks"]) == (20, 2)
@@ -140,7 +121,7 @@ def test_two_processes_distributed_identical(reference_study, tmp_path):
                               stderr=subprocess.PIPE, text=True) for i in range(2)]
     errs = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs
-    s = _summary(out)
+    s = summary(out)
     assert s["run"]["process_count"] == 2 and len(s["run"]["devices"]) == 2
     _same_study(reference_study, out, chunks=False)
 
@@ -172,7 +153,7 @@ def test_killed_study_resumes_to_identical_files(reference_study, tmp_path):
     assert not os.path.exists(os.path.join(out, "results.csv"))
     # resume with the config saved in the folder
     assert cli.main(["grid", "--resume", out, "--quiet"]) == 0
-    s = _summary(out)
+    s = summary(out)
     assert s["run"]["resumed"] is True
     ch = s["run"]["chunks"]
     assert ch["chunks_done_before"] == len(done)
@@ -196,7 +177,7 @@ def _grad_study(tmp_path, name, horizon):
     rc = cli.main(["grad", "--config", os.path.join(DATA, "grad_pid_small.toml"), "--out", out,
                    "--quiet", "--set", f"experiment.horizon={horizon}"])
     assert rc == 0
-    return _summary(out)["results"]
+    return summary(out)["results"]
 
 
 def _plain_grad(horizon_steps):

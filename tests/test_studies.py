@@ -2,7 +2,6 @@
 gradients = central finite differences (float64), Monte Carlo statistics, bad configs."""
 import copy
 import csv
-import json
 import os
 import tomllib
 
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 
 from gcjax import loop
+from study_files import summary
 from sweeps import build, cli, config, grid, studies
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -21,11 +21,6 @@ DATA = os.path.join(ROOT, "tests", "data")
 def _rows(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def _summary(d):
-    with open(os.path.join(d, "summary.json")) as f:
-        return json.load(f)
 
 
 def _cfg(schema, name, sets=()):
@@ -70,7 +65,7 @@ def test_grid_equals_the_runs_one_by_one(grid_study):
 
 
 def test_grid_compiles_once_and_writes_its_outputs(grid_study):
-    s = _summary(grid_study)
+    s = summary(grid_study)
     assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     assert s["run"]["chunks"]["n_chunks"] == 3           # 8 rows in chunks of 3
     points = _rows(os.path.join(grid_study, "points.csv"))
@@ -84,7 +79,7 @@ def test_gradient_matches_central_differences(tmp_path):
     out = str(tmp_path / "grad")
     assert cli.main(["grad", "--config", os.path.join(DATA, "grad_small.toml"), "--out", out,
                      "--quiet"]) == 0
-    res = _summary(out)["results"]
+    res = summary(out)["results"]
     grads = res["gradient"]
     assert [r["path"] for r in grads] == [f"g.{f}[{i}]" for f in ("alpha_init", "gamma", "nu")
                                           for i in range(3)]
@@ -93,7 +88,7 @@ def test_gradient_matches_central_differences(tmp_path):
         assert r["status"] == "ok", r
         assert r["rel_err"] <= 1e-4, r
     assert max(abs(r["grad"]) for r in grads) > 1e-2    # a gradient, not zeros
-    assert _summary(out)["run"]["traces"] == {"grad": 1, "forward": 1}
+    assert summary(out)["run"]["traces"] == {"grad": 1, "forward": 1}
     tuned = res["tuned"]
     assert len(tuned["losses"]) == 3 + 1 and tuned["losses"][-1] < tuned["losses"][0]
     with open(os.path.join(out, "tuned.toml"), "rb") as f:
@@ -118,7 +113,7 @@ def test_montecarlo_statistics_and_common_winds(tmp_path):
     onsets = np.asarray([float(r["gust_onset"]) for r in pid_rows])
     assert np.all((amps >= 0) & (amps <= 5)) and np.all((onsets >= 0.5) & (onsets <= 2.0))
     assert len(set(amps)) == 6
-    s = _summary(out)
+    s = summary(out)
     st = s["results"]["stats"]["pid"]["sq01_a1"]["rmse"]
     rmse = np.asarray([float(r["rmse"]) for r in pid_rows])
     assert st["n"] == 6 and st["n_failed"] == 0

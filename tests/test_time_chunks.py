@@ -15,6 +15,7 @@ import pytest
 import gcjax
 from gcjax import loop, references
 from plants_jax import fwmav, small, wind
+from study_files import same_chunks, same_tables, summary
 from sweeps import cli, execution
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -206,30 +207,9 @@ def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------- studies
 
 
-def _read(path):
-    with open(path, "rb") as f:
-        return f.read()
-
-
-def _summary(d):
-    with open(os.path.join(d, "summary.json")) as f:
-        return json.load(f)
-
-
 def _same_files(a, b, tables):
-    for name in tables:
-        assert _read(os.path.join(a, name)) == _read(os.path.join(b, name)), name
-    def chunks(d):      # a kill can leave a .tmp-* file behind; it is never read
-        return sorted(f for f in os.listdir(os.path.join(d, "chunks"))
-                      if f.startswith("chunk_") and f.endswith(".npz"))
-    ca, cb = chunks(a), chunks(b)
-    assert ca == cb and ca
-    for f in ca:
-        za = execution.load_npz(os.path.join(a, "chunks", f))
-        zb = execution.load_npz(os.path.join(b, "chunks", f))
-        assert za.keys() == zb.keys()
-        for k in za:
-            np.testing.assert_array_equal(za[k], zb[k], err_msg=f"{f}:{k}")
+    same_tables(a, b, tables)
+    same_chunks(a, b)
 
 
 @pytest.fixture(scope="module")
@@ -246,7 +226,7 @@ def test_segmented_montecarlo_equals_whole(tmp_path):
     a, b = str(tmp_path / "whole"), str(tmp_path / "seg")
     assert cli.main(["montecarlo", *args, "--out", a]) == 0
     assert cli.main(["montecarlo", *args, "--out", b, "--set", "execution.time_chunk=1.0"]) == 0
-    assert _summary(b)["run"]["chunks"]["n_segments"] == 3
+    assert summary(b)["run"]["chunks"]["n_segments"] == 3
     _same_files(a, b, ("results.csv", "stats.csv"))
 
 
@@ -275,7 +255,7 @@ def test_killed_inside_a_chunk_resumes_to_identical_files(whole_grid, tmp_path):
     assert 1 <= len(seen["done"]) < 5 and partial >= 2, seen
     assert not os.path.exists(os.path.join(out, "results.csv"))
     assert cli.main(["grid", "--resume", out, "--quiet"]) == 0
-    s = _summary(out)
+    s = summary(out)
     assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     ch = s["run"]["chunks"]
     assert (ch["n_segments"], ch["blocks_per_segment"]) == (4, 50)
@@ -283,7 +263,7 @@ def test_killed_inside_a_chunk_resumes_to_identical_files(whole_grid, tmp_path):
     assert ch["segments_done_before"] + ch["segments_run"] == 4 * ch["n_chunks"]
     # killed, resumed and segmented: the files of the same study run whole and uninterrupted
     _same_files(whole_grid, out, ("results.csv", "points.csv"))
-    assert s["results"] == _summary(whole_grid)["results"]
+    assert s["results"] == summary(whole_grid)["results"]
     assert not [f for f in os.listdir(os.path.join(out, "chunks")) if ".seg_" in f]
 
 
