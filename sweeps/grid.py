@@ -143,12 +143,9 @@ def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((n_ch,), dtype))
     t_setup = time.perf_counter() - t0
 
-    res, info = execution.run_chunks(make_chunk_fn(setup, paths, wind_params), batch,
-                                     out_dir=study.out_dir,
-                                     chunk_size=cfg["execution"]["chunk_size"],
-                                     study_id=study.study_id, shared=shared, quiet=quiet,
-                                     desc="grid", chunk_delay=chunk_delay,
-                                     time_segments=segments, segment_delay=segment_delay)
+    res, info = studies.run_chunks(study, make_chunk_fn(setup, paths, wind_params), batch, shared, segments, "grid",
+                                   quiet=quiet, chunk_delay=chunk_delay,
+                                   segment_delay=segment_delay)
     t1 = time.perf_counter()
     cols = {"run": np.arange(n)}
     for j, p in enumerate(paths):

@@ -197,12 +197,9 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
              "wind": jax.tree_util.tree_map(lambda x: x[i_key], winds), "key": keys[i_key]}
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (base.plant_params, params, np.zeros((len(base.channels),), dtype))
-    res, info = execution.run_chunks(make_chunk_fn(sims, base.dt, band_every), batch,
-                                     out_dir=study.out_dir,
-                                     chunk_size=cfg["execution"]["chunk_size"],
-                                     study_id=study.study_id, shared=shared, quiet=quiet,
-                                     desc="montecarlo", chunk_delay=chunk_delay,
-                                     time_segments=segments, segment_delay=segment_delay)
+    res, info = studies.run_chunks(study, make_chunk_fn(sims, base.dt, band_every), batch, shared, segments, "montecarlo",
+                                   quiet=quiet, chunk_delay=chunk_delay,
+                                   segment_delay=segment_delay)
     t1 = time.perf_counter()
     if not execution.is_writer():
         return None

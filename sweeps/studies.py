@@ -75,6 +75,15 @@ def time_segments(cfg, setup) -> int:
     return n_blocks // blocks
 
 
+def run_chunks(study, split: execution.TimeSplit, batch, shared, segments, desc, **kw):
+    """`execution.run_chunks` of a study's batch: its folder, identity and chunk size
+    from `study`, `segments` from `time_segments`; `kw`: quiet and the test delays."""
+    return execution.run_chunks(split, batch, out_dir=study.out_dir,
+                                chunk_size=study.cfg["execution"]["chunk_size"],
+                                study_id=study.study_id, shared=shared, desc=desc,
+                                time_segments=segments, **kw)
+
+
 def time_split(sims, inputs, finish) -> execution.TimeSplit:
     """A study's chunk function, cut at the loop's carry (`execution.TimeSplit`).
 
@@ -510,7 +519,7 @@ def pyplot():
 
 
 __all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_split",
-           "OUTPUT_SCHEMA", "WIND_SCHEMA", "base_schema", "ParamPath",
+           "run_chunks", "OUTPUT_SCHEMA", "WIND_SCHEMA", "base_schema", "ParamPath",
            "parse_path", "Setup", "build_setup", "simulator", "check_path", "entries",
            "base_value", "apply_paths", "validate_point", "scenario_wind", "check_references",
            "reference_params", "keys", "stack_host", "run_metrics", "params_of",
