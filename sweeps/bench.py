@@ -7,7 +7,7 @@ Workloads (the matrix is `matrix(quick)`; docs/performance.md says which and why
   fwmav_averaged, fwmav_resolved, hexacopter
                   the closed loop `loop.build_simulate` on the paper's references and gust
                   (configs/paper_PLANT.toml when present), tiled to the batch size;
-  reference       the list-based NumPy `RefController` (tests/reference_controller.py) on the
+  reference       the list-based NumPy `RefController` (gcjax/numpy_reference.py) on the
                   same scripted signal (update) or in the same closed loop, stepped by a plain
                   Python loop whose environment is ONE jitted single-trajectory step (reference
                   signal, sensor noise, actuator, wind, RK4 plant step): that is exactly what
@@ -20,7 +20,6 @@ XLA's cost analysis of the compiled program, which counts a loop body once: one 
 (plus the one-off init). Peak memory is XLA's buffer assignment for the program.
 """
 import copy
-import importlib.util
 import math
 import os
 import statistics
@@ -39,7 +38,6 @@ from gcjax._types import Obs
 from plants_jax import integrate
 from plants_jax import wind as wind_model
 
-ROOT = Path(__file__).resolve().parents[1]
 GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter", "reference", "grad")
 DT_UPDATE = 0.02            # s, the paper's control step for the scripted-signal workloads
 REF_RUN = "sq01_a4"         # fwmav scenario the NumPy closed loop flies (no gust)
@@ -342,12 +340,9 @@ def bench_grad(w, steps, repeats):
 
 
 def _reference_module():
-    """tests/reference_controller.py, imported by path (tests/ is not a package)."""
-    path = ROOT / "tests" / "reference_controller.py"
-    spec = importlib.util.spec_from_file_location("_gcjax_bench_reference", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The list-based NumPy reference controller (gcjax.numpy_reference)."""
+    from gcjax import numpy_reference
+    return numpy_reference
 
 
 def _ref_kwargs(spec_kw, params):

@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from reference_controller import DEFAULTS, RefController
+from gcjax.numpy_reference import DEFAULTS, RefController
 
 T = 2400
 DT = 1e-3

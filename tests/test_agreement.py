@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reference_controller import RefController, _logdet_prec
+from gcjax.numpy_reference import RefController, _logdet_prec
 from scripted_inputs import T, coverage, scenarios
 
 SCENARIOS = {s.name: s for s in scenarios()}

@@ -3,7 +3,8 @@
 It keeps the rules in a Python list (append on grow, delete on prune/merge) and
 the global G as a matrix that gains and loses blocks with them, so that it shares
 no structure with the padded JAX controller in `gcjax`; the agreement tests
-compare the two step by step. It is also the speed baseline.
+compare the two step by step. It is also the speed baseline of `python -m sweeps bench`. It lives in the
+package (not in tests/) so the bench runs from an installed wheel.
 
 Step numbers in the comments refer to "One step, in order" in docs/controller.md.
 """
@@ -382,22 +383,3 @@ class RefController:
         keys = infos[0].keys() if infos else ()
         return us, {key: np.array([i[key] for i in infos]) for key in keys}
 
-
-if __name__ == "__main__":
-    # Speed baseline: `python tests/reference_controller.py` (steps/s, levels inputs).
-    import time
-
-    from scripted_inputs import scenarios
-
-    scn = next(s for s in scenarios() if s.name == "levels")
-    inp = scn.inputs
-    for cap in (2, 8):
-        for mode in ("global", "local"):
-            ctrl = RefController(**{**scn.spec, "capacity": cap, "g_mode": mode},
-                                 **scn.params)
-            ctrl.run(inp["e"][:300], inp["edot"][:300])       # grow first
-            t0 = time.perf_counter()
-            _, info = ctrl.run(inp["e"], inp["edot"], inp["saturated"])
-            rate = len(inp["e"]) / (time.perf_counter() - t0)
-            print(f"capacity {cap} {mode:6s}: mean rules {info['n_rules'].mean():.2f}, "
-                  f"{rate:,.0f} steps/s")
