@@ -4,6 +4,11 @@ Same `Controller` interface and info keys as the G-controller, so the loop and t
 metrics treat every controller alike. Order within a step (as the G-controller):
 integrate first (`∫e ← ∫e + dt e` unless the actuator was saturated), then filter the
 error derivative, then form and clip `u`.
+
+A non-finite observation (`e` or `edot`, the fields the PID reads) makes the step a
+hold: the state is kept bit for bit except the counter `n_bad_obs`, and the output
+is the last output (`u_last`, 0 before the first step). The next finite sample then
+continues exactly as if the bad samples had not arrived.
 """
 import math
 from typing import NamedTuple
@@ -27,6 +32,8 @@ class PIDParams(NamedTuple):
 class PIDState(NamedTuple):
     integral: jax.Array   # ∫e (conditional)
     d_filt: jax.Array     # filtered ė
+    u_last: jax.Array     # the last output (the safe output of a held step)
+    n_bad_obs: jax.Array  # int32: observations held for a non-finite field
 
 
 def check_limit(field, value):
@@ -59,22 +66,42 @@ def baseline_info(u, n_rules):
             "case": jnp.asarray(-1, jnp.int32), "grew": false, "pruned": false, "merged": false}
 
 
+def bad_obs(*fields):
+    """True where any of the observation fields a controller reads is non-finite."""
+    ok = jnp.asarray(True)
+    for f in fields:
+        ok = ok & jnp.all(jnp.isfinite(f))
+    return ~ok
+
+
+def hold(bad, old, new):
+    """`old` where the step is held (`bad`), else `new`: leaf by leaf, branch-free."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b.astype(a.dtype)), old, new)
+
+
 def pid_controller() -> Controller:
     """The PID as a `Controller(init, update)`."""
 
     def init(params: PIDParams) -> PIDState:
         zero = jnp.zeros_like(params.kp)
-        return PIDState(integral=zero, d_filt=zero)
+        return PIDState(integral=zero, d_filt=zero, u_last=zero,
+                        n_bad_obs=jnp.zeros(jnp.shape(zero), jnp.int32))
 
     def update(state: PIDState, obs: Obs, params: PIDParams):
-        e = obs.e
+        bad = bad_obs(obs.e, obs.edot)
+        # the held step still computes (branch-free) on zeros, so nothing non-finite
+        # enters the arithmetic (nor a gradient through the discarded branch)
+        e = jnp.where(bad, 0.0, obs.e)
+        edot = jnp.where(bad, 0.0, obs.edot)
         integral = jnp.where(obs.saturated, state.integral, state.integral + params.dt * e)
         # Backward-Euler first-order filter; tau_d = 0 passes ė through.
         a = params.dt / (params.tau_d + params.dt)
-        d_filt = state.d_filt + a * (obs.edot - state.d_filt)
+        d_filt = state.d_filt + a * (edot - state.d_filt)
         u = params.kp * e + params.ki * integral + params.kd * d_filt
         u = jnp.clip(u, -params.u_max, params.u_max)
-        new = PIDState(integral.astype(state.integral.dtype), d_filt.astype(state.d_filt.dtype))
+        new = hold(bad, state, PIDState(integral, d_filt, u, state.n_bad_obs))
+        new = new._replace(n_bad_obs=state.n_bad_obs + bad.astype(jnp.int32))
+        u = jnp.where(bad, state.u_last, u)
         return new, u, baseline_info(u, 0)
 
     return Controller(init, update)

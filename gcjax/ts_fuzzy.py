@@ -11,6 +11,9 @@ t-norm, first-order consequents:
 init, deterministic), widths from each cluster's spread, then ridge-regularised least
 squares for the consequents (per rule, firing-weighted, by default; or global). With ∫e as an input the controller integrates
 conditionally (frozen while the actuator is saturated), like the PID.
+
+A non-finite `e` or `edot` makes the step a hold, as in the PID: the state is kept bit
+for bit except `n_bad_obs`, the output is the last output (`u_last`).
 """
 import math
 from functools import partial
@@ -21,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax._types import Controller, Obs
-from gcjax.pid import baseline_info, check_limit
+from gcjax.pid import bad_obs, baseline_info, check_limit, hold
 from plants_jax.validate import choice, fail, finite, integer, nonnegative, positive, shape
 
 FEATURES = ("e", "edot", "int_e")
@@ -37,7 +40,9 @@ class TSParams(NamedTuple):
 
 
 class TSState(NamedTuple):
-    integral: jax.Array  # ∫e (conditional), kept even when not an input
+    integral: jax.Array   # ∫e (conditional), kept even when not an input
+    u_last: jax.Array     # the last output (the safe output of a held step)
+    n_bad_obs: jax.Array  # int32: observations held for a non-finite field
 
 
 def _check_inputs(n_rules, n_inputs):
@@ -119,16 +124,23 @@ def ts_controller(n_rules=5, n_inputs=2, clip=True) -> Controller:
 
     def init(params: TSParams) -> TSState:
         _check(params)
-        return TSState(integral=jnp.zeros_like(params.dt))
+        zero = jnp.zeros_like(params.dt)
+        return TSState(integral=zero, u_last=zero,
+                       n_bad_obs=jnp.zeros(jnp.shape(zero), jnp.int32))
 
     def update(state: TSState, obs: Obs, params: TSParams):
         _check(params)
-        e = obs.e
+        bad = bad_obs(obs.e, obs.edot)
+        e = jnp.where(bad, 0.0, obs.e)          # a held step computes on zeros
+        edot = jnp.where(bad, 0.0, obs.edot)
         integral = jnp.where(obs.saturated, state.integral, state.integral + params.dt * e)
-        z_raw = jnp.stack([e, obs.edot, integral][:k]).astype(params.z_scale.dtype)
+        z_raw = jnp.stack([e, edot, integral][:k]).astype(params.z_scale.dtype)
         u = ts_output(z_raw, params, clip)
         u = jnp.clip(u, -params.u_max, params.u_max)
-        return TSState(integral.astype(state.integral.dtype)), u, baseline_info(u, R)
+        new = hold(bad, state, TSState(integral, u, state.n_bad_obs))
+        new = new._replace(n_bad_obs=state.n_bad_obs + bad.astype(jnp.int32))
+        u = jnp.where(bad, state.u_last, u)
+        return new, u, baseline_info(u, R)
 
     return Controller(init, update)
 
