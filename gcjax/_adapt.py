@@ -42,9 +42,36 @@ def consequents(spec, G, Gpsi, omega, psi, u_arc, dt):
     return G_new, omega - step
 
 
-def alpha_step(alpha, u_arc, params):
-    """Step 6: α <- clip(α + dt·γ·(|u_ARC| - ν·α), α_min, α_max) (Kayacan's leaky law)."""
-    a = alpha + params.dt * params.gamma * (jnp.abs(u_arc) - params.nu * alpha)
+def leak_G(spec, G, params):
+    """Step 5b (g_law="leak"): G <- G + c (g0·I - G), c = g_leak·dt in [0, 1].
+
+    A convex mix of the SPD G and g0·I, so G stays SPD with eigenvalues in (0, g0]
+    and exactly symmetric; a canonical (free) slot's block is g0·I already and its
+    cross blocks zero, so it is left bit for bit. The gain no longer decays like 1/t:
+    it settles where the excitation ψψᵀ balances the pull back to g0·I.
+    """
+    c = params.g_leak * params.dt
+    if spec.g_mode == "global":
+        target = params.g0 * jnp.eye(G.shape[0], dtype=G.dtype)
+    else:
+        target = params.g0 * jnp.eye(spec.n, dtype=G.dtype)[None]
+    return G + c * (target - G)
+
+
+def alpha_step(spec, alpha, u_arc, x_arc, params):
+    """Step 6: α <- clip(α + dt·γ·(drive - ν·α), α_min, α_max).
+
+    alpha_law="paper": drive = |u_ARC| (Kayacan's leaky law; every gain only rises
+    while ν = 0). "gradient": drive_j = s·x_j, x = (e, ė, ∫e), s = u_ARC/α1 the
+    sliding variable s_H (α1 >= α_min_1 > 0): the descent direction of ½ s² for a
+    plant of positive input gain, so a gain falls when its term works against s
+    (the adaptive-PID law on a sliding surface).
+    """
+    if spec.alpha_law == "paper":
+        drive = jnp.abs(u_arc)
+    else:
+        drive = (u_arc / alpha[0]) * x_arc
+    a = alpha + params.dt * params.gamma * (drive - params.nu * alpha)
     return jnp.clip(a, params.alpha_min, params.alpha_max)
 
 

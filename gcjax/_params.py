@@ -36,6 +36,8 @@ class GParams(NamedTuple):
     u_arc_max: jax.Array        # saturation of u_ARC
     z_scale: jax.Array          # (k,) z = clip(z_raw / z_scale, -1, 1)
     dt: jax.Array               # controller step, s
+    x_scale: jax.Array          # (n-1,) consequent inputs x = clip(x_raw / x_scale, -1, 1)
+    g_leak: jax.Array           # g_law="leak": rate (1/s) of G's pull back to g0·I
 
 
 #: Defaults (starting points; tune per plant in configs/). z_scale defaults to ones(k).
@@ -45,6 +47,7 @@ DEFAULTS = dict(
     merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
     gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
     alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=None, dt=1e-3,
+    x_scale=None, g_leak=0.0,
 )
 VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -77,6 +80,8 @@ def make_params(spec: GSpec, **overrides) -> GParams:
     p = {**DEFAULTS, **overrides}
     if p["z_scale"] is None:
         p["z_scale"] = 1.0
+    if p["x_scale"] is None:
+        p["x_scale"] = 1.0
     k = spec.n_features
     v = {}
     for name in DEFAULTS:
@@ -84,6 +89,8 @@ def make_params(spec: GSpec, **overrides) -> GParams:
             v[name] = _vector(name, p[name], 3)
         elif name == "z_scale":
             v[name] = _vector(name, p[name], k)
+        elif name == "x_scale":
+            v[name] = _vector(name, p[name], spec.n - 1)
         else:
             v[name] = _scalar(name, p[name])
 
@@ -104,6 +111,11 @@ def make_params(spec: GSpec, **overrides) -> GParams:
     nonnegative("nu", v["nu"])
     positive("u_arc_max", v["u_arc_max"])
     positive("z_scale", v["z_scale"])
+    positive("x_scale", v["x_scale"])
+    nonnegative("g_leak", v["g_leak"])
+    if not v["g_leak"] * v["dt"] <= 1.0:
+        fail("g_leak", v["g_leak"], f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of "
+             "itself and g0·I)")
     if not v["alpha_min"][0] > 0:
         fail("alpha_min", v["alpha_min"], "a vector whose first entry is > 0 (alpha1 never reaches 0)")
     if np.any(v["alpha_min"] > v["alpha_max"]):

@@ -59,15 +59,20 @@ def repair_G(spec, G, Gpsi, psi, params):
     return G, jnp.where(bad, params.g0 * psi, Gpsi), bad
 
 
-def features(spec, e, edot, int_e, y, r, params):
-    """Step 2: z = clip(z_raw / z_scale, -1, 1) over the static feature list."""
-    signals = (e, edot, int_e, y, r)
+def features(spec, signals, params):
+    """Step 2: (z, x): z = clip(z_raw / z_scale, -1, 1) over the static feature list,
+    and the consequent inputs x (z itself unless `consequent_inputs` names others,
+    then clip(x_raw / x_scale, -1, 1)). `signals` follows CONSEQUENT_INPUTS."""
     raw = jnp.stack([signals[i] for i in spec.feature_index])
-    return jnp.clip(raw / params.z_scale, -1.0, 1.0)
+    z = jnp.clip(raw / params.z_scale, -1.0, 1.0)
+    if spec.consequent_inputs is None:
+        return z, z
+    raw_x = jnp.stack([signals[i] for i in spec.consequent_index])
+    return z, jnp.clip(raw_x / params.x_scale, -1.0, 1.0)
 
 
-def infer(spec, state: GState, z, params):
-    """Step 3: m_i, firing R_i, normalised λ, x_e = [1, z] and u_g = ψᵀω.
+def infer(spec, state: GState, z, x, params):
+    """Step 3: m_i, firing R_i, normalised λ, x_e = [1, x] and u_g = ψᵀω.
 
     λ = R / ΣR, and 0 everywhere when the sum is 0. Its value is that quotient;
     its derivative is taken from `_normalised_firing` (shifted by the smallest m),
@@ -87,7 +92,7 @@ def infer(spec, state: GState, z, params):
     # Value of the quotient (bit for bit: the two agree to a few ulps, so their
     # difference is exact), derivative of the shifted form.
     lam = jnp.where(pos, lam_stable + jax.lax.stop_gradient(lam_value - lam_stable), 0.0)
-    xe = jnp.concatenate([jnp.ones((1,), z.dtype), z])
+    xe = jnp.concatenate([jnp.ones((1,), x.dtype), x])
     u_g = jnp.sum(lam * (omega @ xe))
     return m, fire, lam, xe, u_g
 

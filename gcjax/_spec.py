@@ -9,8 +9,17 @@ from plants_jax.validate import choice, fail, integer
 
 #: Features a rule can see, in the order `update` builds them from an `Obs`.
 FEATURES = ("e", "edot", "int_e", "y", "r")
+#: Signals a consequent can be linear in (`consequent_inputs`): the features plus the
+#: reference's derivatives, which let the rules learn a feedforward.
+CONSEQUENT_INPUTS = FEATURES + ("rdot", "rddot")
 G_MODES = ("global", "local")
 WIDTH_INITS = ("kfs", "distance")
+#: How G evolves: "paper" (Ġ = -GψψᵀG, the gain falls like 1/t) or "leak" (the same,
+#: plus g_leak·(g0·I - G): bounded in (0, g0·I], never asleep).
+G_LAWS = ("paper", "leak")
+#: How α evolves: "paper" (Kayacan's |u_ARC| ramp, only rises while ν = 0) or
+#: "gradient" (sign-carrying: α̇_j = γ_j (s x_j - ν_j α_j), s the sliding variable).
+ALPHA_LAWS = ("paper", "gradient")
 
 
 @dataclass(frozen=True)
@@ -23,6 +32,11 @@ class GSpec:
     prune, merge: enable rule pruning (ERS) and merging.
     width_init: width of a grown rule, "kfs" (Σ⁻¹ = k_fs·I) or "distance"
       (ε-completeness from the distance to the winner).
+    consequent_inputs: what the consequents are linear in, x_e = [1, x]: None (the
+      premise features z, the paper) or names from CONSEQUENT_INPUTS, each scaled by
+      GParams.x_scale and clipped to [-1, 1].
+    g_law, alpha_law: the learning laws of G and α (G_LAWS, ALPHA_LAWS); "paper"
+      is the print's.
     """
 
     capacity: int
@@ -31,6 +45,9 @@ class GSpec:
     prune: bool = False
     merge: bool = False
     width_init: str = "kfs"
+    consequent_inputs: tuple | None = None
+    g_law: str = "paper"
+    alpha_law: str = "paper"
 
     def __post_init__(self):
         integer("capacity", self.capacity, lo=1)
@@ -49,6 +66,18 @@ class GSpec:
         object.__setattr__(self, "capacity", int(self.capacity))
         choice("g_mode", self.g_mode, G_MODES)
         choice("width_init", self.width_init, WIDTH_INITS)
+        choice("g_law", self.g_law, G_LAWS)
+        choice("alpha_law", self.alpha_law, ALPHA_LAWS)
+        ci = self.consequent_inputs
+        if ci is not None:
+            if isinstance(ci, str) or not isinstance(ci, (tuple, list)):
+                fail("consequent_inputs", ci, f"None or a tuple of names from {CONSEQUENT_INPUTS}")
+            ci = tuple(ci)
+            bad = [c for c in ci if c not in CONSEQUENT_INPUTS]
+            if bad or len(set(ci)) != len(ci):
+                fail("consequent_inputs", ci,
+                     f"None or a tuple of distinct names from {CONSEQUENT_INPUTS}")
+            object.__setattr__(self, "consequent_inputs", ci)
         for name in ("prune", "merge"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, getattr(self, name), "True or False")
@@ -62,8 +91,14 @@ class GSpec:
 
     @property
     def n(self) -> int:
-        """n = k + 1 consequent parameters per rule (bias and one per feature)."""
-        return self.n_features + 1
+        """n consequent parameters per rule: the bias and one per consequent input."""
+        return len(self.consequent_index) + 1
+
+    @property
+    def consequent_index(self) -> tuple:
+        """Positions of the consequent inputs in CONSEQUENT_INPUTS."""
+        names = self.features if self.consequent_inputs is None else self.consequent_inputs
+        return tuple(CONSEQUENT_INPUTS.index(c) for c in names)
 
     @property
     def feature_index(self) -> tuple:

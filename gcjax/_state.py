@@ -34,7 +34,9 @@ class GState(NamedTuple):
     n_merged: jax.Array    # int32, merges (one slot freed each)
     n_overflow: jax.Array  # int32, growths refused for want of a free slot
     n_repairs: jax.Array   # int32, non-finite repairs (step 0)
-    step: jax.Array        # int32, update calls so far
+    step: jax.Array        # int32, steps taken (held steps do not count)
+    u_last: jax.Array      # the last output: what a held step returns
+    n_bad_obs: jax.Array   # int32, observations held for a non-finite field
 
 
 def canonical_G(spec: GSpec, g0, dtype):
@@ -61,6 +63,7 @@ def init_state(spec: GSpec, params: GParams) -> GState:
         alpha=jnp.asarray(params.alpha_init, dtype),
         int_e=zero, err_n=zero, err_mean=zero, err_m2=zero, err_prev=zero,
         n_grown=i0, n_pruned=i0, n_merged=i0, n_overflow=i0, n_repairs=i0, step=i0,
+        u_last=zero, n_bad_obs=i0,
     )
 
 

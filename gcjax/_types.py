@@ -8,7 +8,9 @@ class Obs(NamedTuple):
     """One loop channel's observation, in physical units.
 
     `saturated` says whether the actuator was at a limit at the last step; the
-    controllers use it for conditional integration (anti-windup).
+    controllers use it for conditional integration (anti-windup). `rdot` and
+    `rddot` (the reference's first and second derivatives) are optional: None reads
+    as 0, so a controller that does not use them needs no change in its callers.
     """
 
     e: jax.Array
@@ -16,15 +18,20 @@ class Obs(NamedTuple):
     y: jax.Array
     r: jax.Array
     saturated: jax.Array
+    rdot: Any = None
+    rddot: Any = None
 
 
-def make_obs(e, edot, y=0.0, r=0.0, saturated=False) -> Obs:
-    """An `Obs` from plain numbers or arrays (y, r default to 0, not saturated)."""
+def make_obs(e, edot, y=0.0, r=0.0, saturated=False, rdot=0.0, rddot=0.0) -> Obs:
+    """An `Obs` from plain numbers or arrays (y, r, rdot, rddot default to 0, not
+    saturated), every field of the default float dtype (an int `e` is not kept)."""
     import jax.numpy as jnp
 
-    e = jnp.asarray(e)
-    return Obs(e, jnp.asarray(edot, e.dtype), jnp.asarray(y, e.dtype),
-               jnp.asarray(r, e.dtype), jnp.asarray(saturated, bool))
+    dtype = jnp.result_type(float)
+    e = jnp.asarray(e, dtype)
+    return Obs(e, *(jnp.asarray(x, dtype) for x in (edot, y, r)),
+               jnp.asarray(saturated, bool), jnp.asarray(rdot, dtype),
+               jnp.asarray(rddot, dtype))
 
 
 class Controller(NamedTuple):

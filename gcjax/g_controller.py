@@ -4,9 +4,10 @@
 normative order of docs/controller.md ("One step, in order"), branch-free, so it
 jits, vmaps over state and params, and differentiates.
 """
+import jax
 import jax.numpy as jnp
 
-from gcjax._adapt import alpha_step, consequents, error_trend, g_times, regressor
+from gcjax._adapt import alpha_step, consequents, error_trend, g_times, leak_G, regressor
 from gcjax._params import GParams
 from gcjax._rules import features, infer, log_volumes, repair, repair_G
 from gcjax._spec import GSpec
@@ -24,15 +25,23 @@ def g_controller(spec: GSpec) -> Controller:
         return init_state(spec, params)
 
     def update(state: GState, obs: Obs, params: GParams):
+        """One step; a non-finite observation is held (see `_hold`)."""
         dtype = state.center.dtype
-        e, edot, y, r = (jnp.asarray(x, dtype) for x in (obs.e, obs.edot, obs.y, obs.r))
-        sat = jnp.asarray(obs.saturated, bool)
+        read = tuple(jnp.zeros((), dtype) if x is None else jnp.asarray(x, dtype)
+                     for x in (obs.e, obs.edot, obs.y, obs.r, obs.rdot, obs.rddot))
+        ok = jnp.all(jnp.isfinite(jnp.stack(read)))
+        clean = tuple(jnp.where(ok, x, 0.0) for x in read)
+        new, u, info = _step(state, clean, jnp.asarray(obs.saturated, bool), params)
+        return _hold(state, new, u, info, ok)
+
+    def _step(state: GState, signals, sat, params: GParams):
+        e, edot, y, r, rdot, rddot = signals
         dt = params.dt
 
         state, L, n_rep = repair(spec, state, params)                       # 0 (G below)
         int_e = jnp.where(sat, state.int_e, state.int_e + dt * e)            # 1
-        z = features(spec, e, edot, int_e, y, r, params)                     # 2
-        m, _, lam, xe, u_g = infer(spec, state, z, params)                   # 3
+        z, x = features(spec, (e, edot, int_e, y, r, rdot, rddot), params)   # 2
+        m, _, lam, xe, u_g = infer(spec, state, z, x, params)                # 3
         logv = log_volumes(L)
         alpha = state.alpha                                                  # 4
         u_arc = jnp.clip(alpha[0] * e + alpha[1] * edot + alpha[2] * int_e,
@@ -42,9 +51,12 @@ def g_controller(spec: GSpec) -> Controller:
         G_in, Gpsi, bad_G = repair_G(spec, state.G, g_times(spec, state.G, psi), psi, params)
         n_rep = n_rep + bad_G.astype(jnp.int32)
         G_l, omega_l = consequents(spec, G_in, Gpsi, state.omega, psi, u_arc, dt)
+        if spec.g_law == "leak":
+            G_l = leak_G(spec, G_l, params)
         G = jnp.where(sat, G_in, G_l)
         omega = jnp.where(sat, state.omega, omega_l)
-        alpha = jnp.where(sat, alpha, alpha_step(alpha, u_arc, params))    # 6
+        x_arc = jnp.stack([e, edot, int_e])                                  # 6
+        alpha = jnp.where(sat, alpha, alpha_step(spec, alpha, u_arc, x_arc, params))
         err_n, err_mean, err_m2, level, rising = error_trend(               # 7
             state.err_n, state.err_mean, state.err_m2, state.err_prev, u_arc)
         state = state._replace(G=G, omega=omega, alpha=alpha, int_e=int_e, err_n=err_n,
@@ -69,9 +81,24 @@ def g_controller(spec: GSpec) -> Controller:
             n_overflow=state.n_overflow + s8.overflow.astype(i32),
             n_repairs=state.n_repairs + n_rep,
             step=state.step + 1,
+            u_last=u,
         )
         info = dict(u_arc=u_arc, u_g=u_g, n_rules=jnp.sum(state.active, dtype=i32),
                     case=s8.case, grew=s8.grew, pruned=jnp.any(freed), merged=merged)
         return state, u, info
 
     return Controller(init, update)
+
+
+def _hold(old: GState, new: GState, u, info, ok):
+    """A step whose observation had a non-finite field is a hold: no integration,
+    learning or structure change (the old state, bit for bit), the last output again,
+    `n_bad_obs` + 1. The next finite sample continues as if the bad one never came."""
+    keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, b, a), old, new)
+    keep = keep._replace(n_bad_obs=old.n_bad_obs + (~ok).astype(jnp.int32))
+    u = jnp.where(ok, u, old.u_last)
+    held = dict(u_arc=jnp.zeros_like(info["u_arc"]), u_g=-old.u_last, grew=jnp.asarray(False),
+                pruned=jnp.asarray(False), merged=jnp.asarray(False),
+                n_rules=jnp.sum(old.active, dtype=jnp.int32), case=jnp.asarray(-1, jnp.int32))
+    info = {k: jnp.where(ok, v, held[k]) for k, v in info.items()}
+    return keep, u, info

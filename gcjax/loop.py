@@ -85,8 +85,8 @@ class Carry(NamedTuple):
 
 
 def default_reference():
-    from gcjax.references import reference
-    return reference
+    from gcjax.references import reference_derivs
+    return reference_derivs
 
 
 def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: int = 1,
@@ -121,11 +121,14 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     def one_step(c: Carry, pp, cp, sc: Scenario):
         dtype = c.sum_e2.dtype
         t = c.k.astype(dtype) * dt
-        r, rdot = jax.vmap(ref_fn, in_axes=(None, 0))(t, sc.ref)
+        ref = jax.vmap(ref_fn, in_axes=(None, 0))(t, sc.ref)
+        r, rdot = ref[0], ref[1]
+        rddot = ref[2] if len(ref) > 2 else jnp.zeros_like(r)
         y, ydot = plant.outputs(c.plant, pp)
         key, k_noise = jax.random.split(c.key)
         y_meas = y + sc.noise_std * jax.random.normal(k_noise, y.shape, dtype)
-        obs = Obs(e=r - y_meas, edot=rdot - ydot, y=y_meas, r=r, saturated=c.saturated)
+        obs = Obs(e=r - y_meas, edot=rdot - ydot, y=y_meas, r=r, saturated=c.saturated,
+                  rdot=rdot, rddot=rddot)
         ctrl, u, info = jax.vmap(controller.update)(c.ctrl, obs, cp)
         act, sat = plant.actuator(u, pp)
         wstate, w = wind_model.step(c.wind, t, dt, sc.wind)
@@ -210,5 +213,7 @@ def stack(trees):
 
 
 def rmse(trace: Trace) -> jax.Array:
-    """Exact whole-run RMSE per channel from the accumulators (any leading batch axes)."""
-    return jnp.sqrt(trace.sum_e2 / jnp.expand_dims(trace.n_steps, -1))
+    """Exact whole-run RMSE per channel from the accumulators (any leading batch axes);
+    NaN for a diverged run (its error stopped accumulating when the plant froze)."""
+    value = jnp.sqrt(trace.sum_e2 / jnp.expand_dims(trace.n_steps, -1))
+    return jnp.where(jnp.expand_dims(trace.diverged, -1), jnp.nan, value)

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 FEATURES = ("e", "edot", "int_e", "y", "r")
+CONSEQUENT_INPUTS = FEATURES + ("rdot", "rddot")
 
 #: Defaults of this reference only (the tests pass every value explicitly).
 DEFAULTS = dict(
@@ -21,6 +22,7 @@ DEFAULTS = dict(
     merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
     gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
     alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=1.0, dt=1e-3,
+    x_scale=1.0, g_leak=0.0,
 )
 _VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -78,7 +80,8 @@ class RefController:
     """
 
     def __init__(self, capacity, features=("e", "edot"), g_mode="global",
-                 prune=False, merge=False, width_init="kfs", **params):
+                 prune=False, merge=False, width_init="kfs", consequent_inputs=None,
+                 g_law="paper", alpha_law="paper", **params):
         if int(capacity) < 1:
             raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
         features = tuple(features)
@@ -89,6 +92,15 @@ class RefController:
             raise ValueError(f"g_mode={g_mode!r}: must be 'global' or 'local'")
         if width_init not in ("kfs", "distance"):
             raise ValueError(f"width_init={width_init!r}: must be 'kfs' or 'distance'")
+        if consequent_inputs is not None:
+            consequent_inputs = tuple(consequent_inputs)
+            if any(c not in CONSEQUENT_INPUTS for c in consequent_inputs):
+                raise ValueError(f"consequent_inputs={consequent_inputs!r}: names from "
+                                 f"{CONSEQUENT_INPUTS}")
+        if g_law not in ("paper", "leak"):
+            raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
+        if alpha_law not in ("paper", "gradient"):
+            raise ValueError(f"alpha_law={alpha_law!r}: must be 'paper' or 'gradient'")
         unknown = set(params) - set(DEFAULTS)
         if unknown:
             raise ValueError(f"params {sorted(unknown)!r}: unknown, allowed {sorted(DEFAULTS)}")
@@ -98,15 +110,20 @@ class RefController:
         self.prune = bool(prune)
         self.merge = bool(merge)
         self.width_init = width_init
+        self.consequent_inputs = consequent_inputs
+        self.g_law = g_law
+        self.alpha_law = alpha_law
         self.k = len(features)
-        self.n = self.k + 1
+        self.n = 1 + (self.k if consequent_inputs is None else len(consequent_inputs))
         p = {**DEFAULTS, **params}
         for name in _VECTOR3:
             p[name] = np.broadcast_to(np.asarray(p[name], dtype=float), (3,)).copy()
         p["z_scale"] = np.broadcast_to(np.asarray(p["z_scale"], dtype=float),
                                        (self.k,)).copy()
+        p["x_scale"] = np.broadcast_to(np.asarray(p["x_scale"], dtype=float),
+                                       (self.n - 1,)).copy()
         for name, v in p.items():
-            if name not in _VECTOR3 and name != "z_scale":
+            if name not in _VECTOR3 and name not in ("z_scale", "x_scale"):
                 p[name] = float(np.asarray(v))
         self.p = p
         self._feature_index = [FEATURES.index(f) for f in features]
@@ -119,6 +136,8 @@ class RefController:
         self.m2 = 0.0
         self.n_grown = self.n_pruned = self.n_merged = 0
         self.n_overflow = self.n_repairs = 0
+        self.n_bad_obs = 0
+        self.u_last = 0.0
         self.n_prune_kept = 0           # diagnostic: prunes that had to keep the best rule
         self.n_merge_into_partner = 0   # diagnostic: merges kept in the partner's slot
 
@@ -194,6 +213,21 @@ class RefController:
         raw = np.array([e, edot, self.int_e, y, r])[self._feature_index]
         return np.clip(raw / self.p["z_scale"], -1.0, 1.0)
 
+    def _consequent_input(self, z, e, edot, y, r, rdot, rddot):
+        """x of x_e = [1, x]: z itself, or the named signals scaled and clipped."""
+        if self.consequent_inputs is None:
+            return z
+        named = dict(e=e, edot=edot, int_e=self.int_e, y=y, r=r, rdot=rdot, rddot=rddot)
+        raw = np.array([named[c] for c in self.consequent_inputs])
+        return np.clip(raw / self.p["x_scale"], -1.0, 1.0)
+
+    def _leak(self, G):
+        """g_law = "leak": G pulled towards g0·I by the fraction g_leak·dt."""
+        if self.g_law != "leak":
+            return G
+        c = self.p["g_leak"] * self.p["dt"]
+        return (1.0 - c) * G + c * self.p["g0"] * np.eye(G.shape[0])
+
     def _adapt_consequents(self, lam, xe, u_arc):
         dt = self.p["dt"]
         if self.g_mode == "global":
@@ -201,7 +235,7 @@ class RefController:
             Gpsi = self.G @ psi
             G = self.G - dt * np.outer(Gpsi, Gpsi) / (1.0 + dt * (psi @ Gpsi))
             step = dt * (G @ psi) * u_arc
-            self.G = _sym(G)
+            self.G = self._leak(_sym(G))
             for i, rule in enumerate(self.rules):
                 rule.omega = rule.omega - step[i * self.n:(i + 1) * self.n]
         else:
@@ -210,7 +244,7 @@ class RefController:
                 Gpsi = rule.G @ psi
                 G = rule.G - dt * np.outer(Gpsi, Gpsi) / (1.0 + dt * (psi @ Gpsi))
                 rule.omega = rule.omega - dt * (G @ psi) * u_arc
-                rule.G = _sym(G)
+                rule.G = self._leak(_sym(G))
 
     def _error_trend(self, u_arc):
         """Welford over ε = |u_ARC|; True when μ + σ² rose this step."""
@@ -327,16 +361,25 @@ class RefController:
         self.n_merged += 1
         return True
 
-    def step(self, e, edot, y=0.0, r=0.0, saturated=False):
-        """One controller step (docs/controller.md order). Returns (u, info)."""
+    def step(self, e, edot, y=0.0, r=0.0, saturated=False, rdot=0.0, rddot=0.0):
+        """One controller step (docs/controller.md order). Returns (u, info).
+
+        A sample with a non-finite field is held: nothing changes but n_bad_obs,
+        and the last output is returned again.
+        """
         p = self.p
         e, edot, y, r = float(e), float(edot), float(y), float(r)
+        rdot, rddot = float(rdot), float(rddot)
+        if not all(math.isfinite(v) for v in (e, edot, y, r, rdot, rddot)):
+            self.n_bad_obs += 1
+            return self.u_last, dict(u_arc=0.0, u_g=-self.u_last, n_rules=len(self.rules),
+                                     case=-1, grew=False, pruned=False, merged=False)
         sat = bool(saturated)
         logv = self._repair()                                           # 0
         if not sat:                                                     # 1
             self.int_e += p["dt"] * e
         z = self._features(e, edot, y, r)                               # 2
-        xe = np.concatenate(([1.0], z))
+        xe = np.concatenate(([1.0], self._consequent_input(z, e, edot, y, r, rdot, rddot)))
         if self.rules:                                                  # 3
             centers = np.array([rule.center for rule in self.rules])
             precs = np.array([rule.prec for rule in self.rules])
@@ -355,8 +398,12 @@ class RefController:
         if not sat:
             if self.rules:                                              # 5
                 self._adapt_consequents(lam, xe, u_arc)
-            self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"]     # 6
-                                 * (abs(u_arc) - p["nu"] * self.alpha),
+            if self.alpha_law == "paper":                               # 6
+                drive = abs(u_arc)
+            else:   # sliding variable s = u_ARC / α1 times each gain's own signal
+                drive = (u_arc / a1) * np.array([e, edot, self.int_e])
+            self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"]
+                                 * (drive - p["nu"] * self.alpha),
                                  p["alpha_min"], p["alpha_max"])
         rising = self._error_trend(u_arc)                               # 7
         case, grew, win = self._structure(z, m, logv, rising)           # 8
@@ -367,18 +414,18 @@ class RefController:
             merged = self._merge(win)
         info = dict(u_arc=u_arc, u_g=u_g, n_rules=len(self.rules), case=case,
                     grew=grew, pruned=pruned, merged=merged)
+        self.u_last = u
         return u, info
 
-    def run(self, e, edot, saturated=None, y=None, r=None):
+    def run(self, e, edot, saturated=None, y=None, r=None, rdot=None, rddot=None):
         """Step over whole sequences; returns (u[T], dict of info arrays)."""
         T = len(e)
         zeros = np.zeros(T)
         saturated = np.zeros(T, bool) if saturated is None else saturated
-        y = zeros if y is None else y
-        r = zeros if r is None else r
+        y, r, rdot, rddot = (zeros if v is None else v for v in (y, r, rdot, rddot))
         us, infos = np.empty(T), []
         for t in range(T):
-            us[t], info = self.step(e[t], edot[t], y[t], r[t], saturated[t])
+            us[t], info = self.step(e[t], edot[t], y[t], r[t], saturated[t], rdot[t], rddot[t])
             infos.append(info)
         keys = infos[0].keys() if infos else ()
         return us, {key: np.array([i[key] for i in infos]) for key in keys}

@@ -1,4 +1,5 @@
-"""Reference trajectories: one branch-free `reference(t, p) -> (r, rdot)` for every kind.
+"""Reference trajectories: one branch-free `reference(t, p) -> (r, rdot)` for every kind
+(and `reference_derivs(t, p) -> (r, rdot, rddot)`; rddot is 0 except for sines).
 
 A `RefParams` holds every kind's parameters plus an integer `kind` code; all kinds
 are evaluated and one is selected with `jnp.where`, so a stacked batch can mix kinds
@@ -10,7 +11,10 @@ under one `vmap`. Conventions (see docs/experiments.md):
           high first: r = offset + amp [frac(f (t - t0)) < duty]; rdot = 0.
 - saw:    rising ramp from offset to offset + amp each period, then a drop:
           r = offset + amp frac(f (t - t0)); rdot = amp f.
-- sine:   r = offset + amp sin(2 pi f (t - t0)); rdot = 2 pi f amp cos(...).
+- sine:   r = offset + amp sin(phi(t)) + amp2 sin(2 pi freq2 (t - t0))
+          + amp3 sin(2 pi freq3 (t - t0)), phi = 2 pi (f tau + chirp_rate tau^2 / 2),
+          tau = t - t0: a sine, a linear chirp (chirp_rate in Hz/s) or a sum of
+          sines, with exact rdot and rddot.
 - pwl:    piecewise-linear through (knots_t, knots_r) (+ offset), held constant
           outside the knots; rdot = the segment's slope (0 outside).
 """
@@ -45,6 +49,11 @@ class RefParams(NamedTuple):
     a2: jax.Array        # second step size
     knots_t: jax.Array   # [N_KNOTS] strictly increasing times, s
     knots_r: jax.Array   # [N_KNOTS] values at the knots
+    chirp_rate: jax.Array = 0.0  # sine: frequency slope, Hz/s
+    amp2: jax.Array = 0.0        # sine: second component
+    freq2: jax.Array = 1.0
+    amp3: jax.Array = 0.0        # sine: third component
+    freq3: jax.Array = 1.0
 
 
 # The paper's "customised" signal is not given; this one is fixed and kept: a 2.5 s
@@ -56,7 +65,8 @@ CUSTOM_KNOTS_R = (0.0, 2.0, 2.0, 1.0, 1.0, 1.5, 0.0, 0.0)
 _DEFAULTS = dict(kind=KIND_STEP, offset=0.0, amp=0.0, freq=1.0, duty=0.5, t0=0.0,
                  t1=0.0, a1=0.0, t2=0.0, a2=0.0,
                  knots_t=tuple(float(x) for x in np.linspace(0.0, 100.0, N_KNOTS)),
-                 knots_r=(0.0,) * N_KNOTS)
+                 knots_r=(0.0,) * N_KNOTS, chirp_rate=0.0, amp2=0.0, freq2=1.0,
+                 amp3=0.0, freq3=1.0)
 
 
 def _sq(freq, amp, offset=0.0):
@@ -79,6 +89,30 @@ _BIFW = {
     "sine1": dict(kind=KIND_SINE, freq=1.0, amp=1.0),
 }
 
+# Learning studies (sweeps ablation): references to tune on, and a held-out set fixed
+# before any tuning and never tuned on. Disjoint from each other (tested); the
+# held-out kinds include chirps and sums of sines that no training reference has.
+_TRAIN = {
+    "step_0_10": _BIFW["step_0_10"],
+    "sq01_a4": _BIFW["sq01_a4"],
+    "custom": _BIFW["custom"],
+    "tr_sine02_a2": dict(kind=KIND_SINE, freq=0.2, amp=2.0, offset=5.0),
+    "tr_chirp_a1": dict(kind=KIND_SINE, freq=0.05, chirp_rate=0.0025, amp=1.0, offset=2.0),
+}
+_HELDOUT = {
+    "ho_chirp_a2": dict(kind=KIND_SINE, freq=0.02, chirp_rate=0.004, amp=2.0, offset=3.0),
+    "ho_chirp_a1": dict(kind=KIND_SINE, freq=0.1, chirp_rate=0.0015, amp=1.0, offset=6.0),
+    "ho_msine_a": dict(kind=KIND_SINE, freq=0.07, amp=1.5, amp2=0.7, freq2=0.19, amp3=0.3,
+                       freq3=0.31, offset=4.0),
+    "ho_msine_b": dict(kind=KIND_SINE, freq=0.05, amp=3.0, amp2=0.5, freq2=0.23, offset=1.0),
+    "ho_step_3_8": dict(kind=KIND_STEP, t1=0.0, a1=3.0, t2=30.0, a2=5.0),
+    "ho_step_m3_1": dict(kind=KIND_STEP, t1=0.0, a1=-3.0, t2=50.0, a2=4.0),
+    "ho_sq005_a3": _sq(0.05, 3.0, offset=1.0),
+    "ho_sq02_a2": _sq(0.2, 2.0),
+}
+TRAIN_REFERENCES = tuple(_TRAIN)
+HELDOUT_REFERENCES = tuple(_HELDOUT)
+
 # Hexacopter: the paper's figures (altitude; roll and pitch outer loops) are not in
 # the text, so this set is ours: the same kinds, altitude in m, attitude in DEGREES
 # (convert with `scale_reference(p, DEG)` if the plant reports radians).
@@ -99,7 +133,7 @@ for _axis in ("roll", "pitch"):
 BIFW_REFERENCES = tuple(_BIFW)
 HEXA_REFERENCES = {ch: tuple(k for k in _HEXA if k.startswith(f"hexa_{tag}_"))
                    for ch, tag in (("altitude", "alt"), ("roll", "roll"), ("pitch", "pitch"))}
-PRESETS = {**_BIFW, **_HEXA}
+PRESETS = {**_BIFW, **_TRAIN, **_HELDOUT, **_HEXA}
 
 
 def _pad_knots(kt, kr):
@@ -137,9 +171,11 @@ def make_reference(name: str, **overrides) -> RefParams:
     if isinstance(kind, bool) or not isinstance(kind, (int, np.integer)) or kind not in KINDS.values():
         fail("kind", kind, f"one of {', '.join(KINDS)} or its code 0..{len(KINDS) - 1}")
     scalars = {}
-    for key in ("offset", "amp", "freq", "duty", "t0", "t1", "a1", "t2", "a2"):
+    for key in ("offset", "amp", "freq", "duty", "t0", "t1", "a1", "t2", "a2", "chirp_rate",
+                "amp2", "freq2", "amp3", "freq3"):
         scalars[key] = shape(key, fields[key], ())
-    positive("freq", scalars["freq"])
+    for key in ("freq", "freq2", "freq3"):
+        positive(key, scalars[key])
     in_range("duty", scalars["duty"], 0.0, 1.0, lo_open=True, hi_open=True)
     kt, kr = _pad_knots(fields["knots_t"], fields["knots_r"])
     fdt = jnp.asarray(0.0).dtype
@@ -159,7 +195,8 @@ def stack_references(params) -> RefParams:
 def scale_reference(p: RefParams, factor) -> RefParams:
     """Multiply every level (offset, amp, step sizes, knot values) by `factor`; times unchanged."""
     return p._replace(offset=p.offset * factor, amp=p.amp * factor, a1=p.a1 * factor,
-                      a2=p.a2 * factor, knots_r=p.knots_r * factor)
+                      a2=p.a2 * factor, knots_r=p.knots_r * factor, amp2=p.amp2 * factor,
+                      amp3=p.amp3 * factor)
 
 
 def _pwl(t, kt, kr):
@@ -176,6 +213,28 @@ def _pwl(t, kt, kr):
 
 def reference(t, p: RefParams):
     """(r, rdot) at time(s) `t` (any shape) for one `RefParams`; vmap over a stacked batch."""
+    r, rdot, _ = reference_derivs(t, p)
+    return r, rdot
+
+
+def _sines(tau, p):
+    """(r, rdot, rddot) of the sine kind without its offset: a (chirped) sine plus two
+    fixed-frequency components."""
+    two_pi = 2.0 * jnp.pi
+    phi = two_pi * (p.freq * tau + 0.5 * p.chirp_rate * tau * tau)
+    w = two_pi * (p.freq + p.chirp_rate * tau)
+    s, c = jnp.sin(phi), jnp.cos(phi)
+    r, d, dd = p.amp * s, w * p.amp * c, p.amp * (two_pi * p.chirp_rate * c - w * w * s)
+    for a, f in ((p.amp2, p.freq2), (p.amp3, p.freq3)):
+        wk = two_pi * f
+        sk, ck = jnp.sin(wk * tau), jnp.cos(wk * tau)
+        r, d, dd = r + a * sk, d + wk * a * ck, dd - wk * wk * a * sk
+    return r, d, dd
+
+
+def reference_derivs(t, p: RefParams):
+    """(r, rdot, rddot) at time(s) `t`; rddot is the sine kind's (0 for the others,
+    whose jumps have no finite second derivative)."""
     dtype = jnp.result_type(t, p.amp)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.asarray(0.0).dtype
@@ -188,9 +247,8 @@ def reference(t, p: RefParams):
     frac = phase - jnp.floor(phase)
     r_square = p.offset + p.amp * (frac < p.duty)
     r_saw = p.offset + p.amp * frac
-    w = 2.0 * jnp.pi * p.freq
-    r_sine = p.offset + p.amp * jnp.sin(2.0 * jnp.pi * phase)
-    d_sine = w * p.amp * jnp.cos(2.0 * jnp.pi * phase)
+    r_sine, d_sine, dd_sine = _sines(t - p.t0, p)
+    r_sine = p.offset + r_sine
     r_pwl, d_pwl = _pwl(t, p.knots_t, p.knots_r)
     r_pwl = p.offset + r_pwl
 
@@ -202,7 +260,8 @@ def reference(t, p: RefParams):
     rdot = jnp.where((k == KIND_STEP) | (k == KIND_SQUARE), zero,
            jnp.where(k == KIND_SAW, zero + p.amp * p.freq,
            jnp.where(k == KIND_SINE, d_sine, d_pwl)))
-    return r.astype(dtype), rdot.astype(dtype)
+    rddot = jnp.where(k == KIND_SINE, dd_sine, zero)
+    return r.astype(dtype), rdot.astype(dtype), rddot.astype(dtype)
 
 
 def excursion_level(p: RefParams):
