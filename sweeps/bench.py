@@ -346,8 +346,11 @@ def _reference_module():
 
 
 def _ref_kwargs(spec_kw, params):
-    """RefController keywords from a GSpec-like dict and one channel's GParams."""
-    vals = {k: np.asarray(v, dtype=float) for k, v in params._asdict().items()}
+    """RefController keywords from a GSpec-like dict and one channel's GParams (the fields
+    the reference has: `numpy_reference.DEFAULTS`)."""
+    from gcjax.numpy_reference import DEFAULTS
+
+    vals = {k: np.asarray(v, dtype=float) for k, v in params._asdict().items() if k in DEFAULTS}
     return {**spec_kw, **{k: (v if v.ndim else float(v)) for k, v in vals.items()}}
 
 
@@ -390,7 +393,7 @@ def make_env(setup, scenario):
     def observe(c, sat):
         dtype = jnp.asarray(c.plant.t).dtype
         t = c.k.astype(dtype) * dt
-        r, rdot = jax.vmap(ref_fn, in_axes=(None, 0))(t, scenario.ref)
+        r, rdot = jax.vmap(ref_fn, in_axes=(None, 0))(t, scenario.ref)[:2]
         y, ydot = plant.outputs(c.plant, pp)
         key, kn = jax.random.split(c.key)
         y_meas = y + scenario.noise_std * jax.random.normal(kn, y.shape, dtype)

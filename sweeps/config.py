@@ -6,6 +6,8 @@ any keys (they are checked later by the component that receives them, e.g. a pla
 """
 import copy
 import tomllib
+from importlib import resources
+from pathlib import Path
 
 from plants_jax.validate import InputError
 
@@ -80,6 +82,11 @@ def parse_set(item):
     except tomllib.TOMLDecodeError:
         value = raw.strip()
     return key.split("."), value
+
+
+def packaged(name):
+    """Path of a config shipped with the package: configs/NAME (the package `sweeps.configs`)."""
+    return Path(str(resources.files("sweeps.configs").joinpath(name)))
 
 
 def load(schema, path=None, sets=(), text=None):

@@ -12,7 +12,7 @@ import numpy as np
 
 from gcjax import loop, metrics
 from sweeps import build, report
-from sweeps.config import FREE, ConfigError, load
+from sweeps.config import FREE, ConfigError, load, packaged
 
 CONTROLLERS = ("pid", "ts_fuzzy", "g_controller")
 METRICS = ("rmse", "rise_time", "settling_time")
@@ -51,7 +51,7 @@ def add_arguments(p):
 
 
 def default_config(plant):
-    return Path(__file__).resolve().parents[1] / "configs" / f"paper_{plant}.toml"
+    return packaged(f"paper_{plant}.toml")
 
 
 def parse_run(name, channels):
