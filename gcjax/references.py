@@ -91,23 +91,25 @@ _BIFW = {
 
 # Learning studies (sweeps ablation): references to tune on, and a held-out set fixed
 # before any tuning and never tuned on. Disjoint from each other (tested); the
-# held-out kinds include chirps and sums of sines that no training reference has.
+# held-out kinds include chirps and sums of sines that no training reference has. The
+# smooth ones start at 0 like the vehicle, so their RMSE measures tracking rather than
+# a saturated initial climb.
 _TRAIN = {
     "step_0_10": _BIFW["step_0_10"],
     "sq01_a4": _BIFW["sq01_a4"],
     "custom": _BIFW["custom"],
-    "tr_sine02_a2": dict(kind=KIND_SINE, freq=0.2, amp=2.0, offset=5.0),
-    "tr_chirp_a1": dict(kind=KIND_SINE, freq=0.05, chirp_rate=0.0025, amp=1.0, offset=2.0),
+    "tr_sine02_a2": dict(kind=KIND_SINE, freq=0.2, amp=2.0),
+    "tr_chirp_a1": dict(kind=KIND_SINE, freq=0.05, chirp_rate=0.0025, amp=1.0),
 }
 _HELDOUT = {
-    "ho_chirp_a2": dict(kind=KIND_SINE, freq=0.02, chirp_rate=0.004, amp=2.0, offset=3.0),
-    "ho_chirp_a1": dict(kind=KIND_SINE, freq=0.1, chirp_rate=0.0015, amp=1.0, offset=6.0),
+    "ho_chirp_a2": dict(kind=KIND_SINE, freq=0.02, chirp_rate=0.004, amp=2.0),
+    "ho_chirp_a1": dict(kind=KIND_SINE, freq=0.1, chirp_rate=0.0015, amp=1.0),
     "ho_msine_a": dict(kind=KIND_SINE, freq=0.07, amp=1.5, amp2=0.7, freq2=0.19, amp3=0.3,
-                       freq3=0.31, offset=4.0),
-    "ho_msine_b": dict(kind=KIND_SINE, freq=0.05, amp=3.0, amp2=0.5, freq2=0.23, offset=1.0),
+                       freq3=0.31),
+    "ho_msine_b": dict(kind=KIND_SINE, freq=0.05, amp=3.0, amp2=0.5, freq2=0.23),
     "ho_step_3_8": dict(kind=KIND_STEP, t1=0.0, a1=3.0, t2=30.0, a2=5.0),
     "ho_step_m3_1": dict(kind=KIND_STEP, t1=0.0, a1=-3.0, t2=50.0, a2=4.0),
-    "ho_sq005_a3": _sq(0.05, 3.0, offset=1.0),
+    "ho_sq005_a3": _sq(0.05, 3.0),
     "ho_sq02_a2": _sq(0.2, 2.0),
 }
 TRAIN_REFERENCES = tuple(_TRAIN)
