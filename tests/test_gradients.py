@@ -82,7 +82,7 @@ def test_float32_firing_gradient_finite_far_from_every_rule():
         spec, s, p, z = _far_rules(dtype)
 
         def u_g(z, center, prec):
-            return _rules.infer(spec, s._replace(center=center, prec=prec), z, p)[4]
+            return _rules.infer(spec, s._replace(center=center, prec=prec), z, z, p)[4]
         g = jax.jit(jax.grad(u_g, argnums=(0, 1, 2)))(z, s.center, s.prec)
         assert all(x.dtype == dtype for x in g)
         assert all(np.all(np.isfinite(x)) for x in g), (dtype, g)
@@ -96,5 +96,5 @@ def test_firing_value_unchanged_by_the_stable_derivative():
     from gcjax import _rules
     spec, s, p, z = _far_rules(jnp.float64)
     for zz in (z, jnp.asarray([0.1, 0.0]), jnp.asarray([0.15, -0.02])):
-        _, fire, lam, _, _ = _rules.infer(spec, s, zz, p)
+        _, fire, lam, _, _ = _rules.infer(spec, s, zz, zz, p)
         np.testing.assert_array_equal(lam, fire / jnp.sum(fire))
