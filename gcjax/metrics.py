@@ -5,11 +5,39 @@ fractions of the way from `y_init` to `y_final`, crossing times are interpolated
 linearly between samples, settling is measured from `t[0]`, and undefined values
 are NaN. `summarize` fixes `y_init`, `y_final` and the settling target from the
 reference (docs/experiments.md gives the rule and why).
+
+Failed runs never read as good ones: a run whose plant diverged (the loop froze it)
+has NaN for every error and time metric, and `diverged_at` says when it froze; a run
+whose RMSE exceeds `BLOWUP_FACTOR` times the reference's scale is `blown_up`.
 """
 import jax
 import jax.numpy as jnp
 
 from gcjax import references
+
+
+#: a channel is "blown up" when its RMSE exceeds this multiple of its reference's scale,
+#: max(max r - min r, max |r|) over the run (channels whose reference is 0 throughout are
+#: never blown up by this rule); every diverged run counts as blown up
+BLOWUP_FACTOR = 10.0
+#: the metrics that are NaN for a diverged run
+DIVERGED_NAN = ("rmse", "rise_time", "settling_time", "t10", "t90", "max_abs_u")
+
+
+def frozen_since(t, y):
+    """Time of the first recorded sample from which `y` [T, n_ch] stays at its final
+    value: where the loop froze a diverged plant, to within one recording stride."""
+    same = jnp.all(y == y[-1:], axis=-1)
+    changed = ~same
+    last = jnp.where(jnp.any(changed), y.shape[0] - 1 - jnp.argmax(changed[::-1]), -1)
+    return t[jnp.minimum(last + 1, y.shape[0] - 1)]
+
+
+def blown_up(rmse_value, r, axis=0):
+    """RMSE above `BLOWUP_FACTOR` x the reference's scale (NaN RMSE: False)."""
+    scale = jnp.maximum(jnp.max(r, axis=axis) - jnp.min(r, axis=axis),
+                        jnp.max(jnp.abs(r), axis=axis))
+    return (scale > 0) & (rmse_value > BLOWUP_FACTOR * scale)
 
 
 def rmse(r, y, mask=None):
@@ -137,7 +165,9 @@ def summarize_trace(trace, ref_params, **kw):
     ref_params with a leading [n_ch]); returns a dict of [n_ch] arrays.
 
     Where the trace carries exact whole-run accumulators (sum_e2, n_steps, max_abs_u,
-    diverged), they replace the values computed from the recorded samples.
+    diverged), they replace the values computed from the recorded samples. A diverged
+    run's error and time metrics (`DIVERGED_NAN`) are NaN, `diverged_at` is the time its
+    plant froze (NaN if it did not diverge); `blown_up` flags a failed channel.
     """
     per_ch = jax.vmap(lambda y, r, u, nr, p: summarize(trace.t, y, r, u, nr, p, **kw),
                       in_axes=(1, 1, 1, 1, 0))
@@ -146,6 +176,15 @@ def summarize_trace(trace, ref_params, **kw):
         out["rmse"] = jnp.sqrt(trace.sum_e2 / trace.n_steps)
     if getattr(trace, "max_abs_u", None) is not None:
         out["max_abs_u"] = trace.max_abs_u
+    out["blown_up"] = blown_up(out["rmse"], trace.r, axis=0)
     if getattr(trace, "diverged", None) is not None:
-        out["nonfinite"] = out["nonfinite"] | trace.diverged
+        div = jnp.asarray(trace.diverged)
+        out["nonfinite"] = out["nonfinite"] | div
+        for k in DIVERGED_NAN:
+            out[k] = jnp.where(div, jnp.asarray(jnp.nan, out[k].dtype), out[k])
+        t_div = frozen_since(trace.t, trace.y)
+        n_ch = out["rmse"].shape[-1]
+        out["diverged_at"] = jnp.broadcast_to(
+            jnp.where(div, t_div, jnp.asarray(jnp.nan, t_div.dtype)), (n_ch,))
+        out["blown_up"] = out["blown_up"] | div
     return out

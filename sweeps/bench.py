@@ -13,7 +13,11 @@ Workloads (the matrix is `matrix(quick)`; docs/performance.md says which and why
                   signal, sensor noise, actuator, wind, RK4 plant step): that is exactly what
                   the baseline includes, dispatch and host transfers too;
   grad            jax.grad of the batch-mean closed-loop RMSE w.r.t. `alpha_init` through
-                  `build_simulate(checkpoint=True)`, as a multiple of the same forward run.
+                  `build_simulate(checkpoint=True)`, as a multiple of the same forward run;
+  numba           the Numba port of the reference (sweeps/numba_peer.py, the `bench` extra),
+                  float64: one trajectory (as the reference row) and the `update` batch
+                  (same signal, scales and steps as the JAX row) with `prange` at 1 and 2
+                  threads; skipped where numba is not installed.
 
 Throughput is trajectory-steps per second (batch x steps / median wall time). FLOPs are
 XLA's cost analysis of the compiled program, which counts a loop body once: one step
@@ -38,7 +42,10 @@ from gcjax._types import Obs
 from plants_jax import integrate
 from plants_jax import wind as wind_model
 
-GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter", "reference", "grad")
+GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter", "reference", "grad",
+          "numba")
+NUMBA_THREADS = (1, 2)
+NUMBA_SERIAL_COPIES = 64    # the single-trajectory row runs this many copies back to back
 DT_UPDATE = 0.02            # s, the paper's control step for the scripted-signal workloads
 REF_RUN = "sq01_a4"         # fwmav scenario the NumPy closed loop flies (no gust)
 
@@ -62,7 +69,7 @@ def matrix(quick=False, batches=None):
         rows += [W("fwmav_averaged", b) for b in bs] + [W("hexacopter", bs[0])]
         rows += [W("fwmav_resolved", bs[0])]
         rows += [W("reference", 0, 16, "global"), W("reference", 0, 16, "local")]
-        rows += [W("grad", 4)]
+        rows += [W("grad", 4), W("numba", bs[-1], 16, "global")]
         return rows
     bs = batches or (1, 16, 256, 1024, 4096)
     big = 1024 if 1024 in bs else bs[-1]
@@ -77,6 +84,7 @@ def matrix(quick=False, batches=None):
     rows += [W("hexacopter", b) for b in small]
     rows += [W("reference", 0, c, m) for c in (8, 16, 32) for m in ("global", "local")]
     rows += [W("grad", 16)]
+    rows += [W("numba", big, c, m) for c in (8, 16, 32) for m in ("global", "local")]
     return rows
 
 
@@ -377,6 +385,80 @@ def bench_reference_update(w, steps, repeats, warmup):
                 rules_after_warmup=len(ctrl.rules), warmup_steps=warmup)
 
 
+def _numba_peer():
+    """sweeps.numba_peer with numba, or None where numba is not installed."""
+    from sweeps import numba_peer
+    return numba_peer if numba_peer.numba is not None else None
+
+
+def bench_numba(w, steps, repeats, warmup, ref_steps, say=print):
+    """The Numba peer: (single-trajectory row, [prange rows at NUMBA_THREADS]).
+
+    Single trajectory: the reference's workload (warm-up, then `ref_steps` timed steps
+    from the warmed state), NUMBA_SERIAL_COPIES copies run back to back in one call.
+    Batch: the JAX `update` row's workload (from init, `steps` steps, B = w.batch)."""
+    nbp = _numba_peer()
+    spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
+    params = gcjax.make_params(spec, **{**g_params_overrides("fwmav"), "dt": DT_UPDATE})
+    kw = _ref_kwargs(dict(capacity=w.capacity, features=spec.features, g_mode=w.g_mode), params)
+    import numba
+
+    # compile (or load from numba's cache) every kernel, timed
+    w0, c0 = time.perf_counter(), time.process_time()
+    tiny = nbp.NumbaController(**kw, batch=2)
+    tiny.run(*scripted_signal(2), parallel=False)
+    tiny.run(*scripted_signal(2), parallel=True)
+    compile_s, compile_cpu_s = time.perf_counter() - w0, time.process_time() - c0
+
+    e, edot, sat = scripted_signal(warmup + ref_steps)
+    one = nbp.NumbaController(**kw, batch=1)
+    one.run(e[:warmup], edot[:warmup], sat[:warmup])
+    rules_warm = one.n_rules()
+
+    def timed(make, fn):
+        runs, cpu, out = [], [], None
+        for _ in range(max(1, repeats)):
+            c = make()                                  # fresh state, untimed
+            t0, p0 = time.perf_counter(), time.process_time()
+            fn(c)
+            runs.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - p0)
+            out = c
+        return statistics.median(runs), runs, statistics.median(cpu), out
+
+    def copies():
+        c = nbp.NumbaController(**kw, batch=NUMBA_SERIAL_COPIES)
+        for name in ("C", "P", "N", "W", "G", "GL", "A", "S", "K"):
+            getattr(c, name)[:] = getattr(one, name)[0]
+        return c
+
+    numba.set_num_threads(1)
+    run_s, runs, cpu_s, c = timed(copies, lambda c: c.run(e[warmup:], edot[warmup:],
+                                                          sat[warmup:]))
+    k = NUMBA_SERIAL_COPIES
+    serial = dict(run_s=run_s / k, runs_s=[x / k for x in runs], run_cpu_s=cpu_s / k,
+                  rules_final_mean=float(c.K[:, 0].mean()), rules_after_warmup=rules_warm,
+                  warmup_steps=warmup, threads=1, copies=k, compile_s=compile_s,
+                  compile_cpu_s=compile_cpu_s, numba_version=numba.__version__)
+
+    e, edot, sat = scripted_signal(steps)
+    scale = 1.0 + 0.1 * np.arange(w.batch) / max(w.batch, 1)
+    batch_rows = []
+    for threads in NUMBA_THREADS:
+        if threads > numba.config.NUMBA_NUM_THREADS:
+            say(f"numba: {threads} threads not available (NUMBA_NUM_THREADS="
+                f"{numba.config.NUMBA_NUM_THREADS}), row left out")
+            continue
+        numba.set_num_threads(threads)
+        run_s, runs, cpu_s, c = timed(
+            lambda: nbp.NumbaController(**kw, batch=w.batch),
+            lambda c: c.run(e, edot, sat, scale, parallel=True))
+        batch_rows.append(dict(run_s=run_s, runs_s=runs, run_cpu_s=cpu_s, threads=threads,
+                               rules_final_mean=float(c.K[:, 0].mean())))
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    return serial, batch_rows
+
+
 class _Env(NamedTuple):
     plant: object
     wind: object
@@ -470,7 +552,7 @@ def bench_reference_loop(group, w, steps, repeats, warmup):
 
 # ------------------------------------------------------------------ the run
 def _row(w, steps, m, peak):
-    dtype = str(jnp.asarray(0.0).dtype)
+    dtype = "float64" if w.group in ("reference", "numba") else str(jnp.asarray(0.0).dtype)
     batch = max(w.batch, 1)
     tps = batch * steps / m["run_s"]
     row = dict(group=w.group, batch=w.batch, capacity=w.capacity, g_mode=w.g_mode,
@@ -498,7 +580,21 @@ def run_matrix(workloads, quick, repeats, steps_override=None, say=print):
     for w in workloads:
         t0 = time.perf_counter()
         load0 = _load()
-        if w.group == "reference":
+        if w.group == "numba":
+            if _numba_peer() is None:
+                say("numba: not installed (pip install -e '.[bench]'), Numba rows left out")
+                continue
+            steps = steps_override or w.steps or default_steps("update", w.batch, quick)
+            ref_steps = steps_override or (300 if quick else 1000)
+            serial, batch_rows = bench_numba(w, steps, repeats, 100 if quick else 500,
+                                             ref_steps, say)
+            rows.append({**_row(w._replace(batch=0), ref_steps, serial, peak),
+                         "workload": "update", "threads": 1, "parallel": False})
+            for m in batch_rows:
+                rows[-1]["load_1m_before"] = load0
+                say(_line(rows[-1]))
+                rows.append({**_row(w, steps, m, peak), "workload": "update", "parallel": True})
+        elif w.group == "reference":
             steps = steps_override or (300 if quick else 1000)
             m = bench_reference_update(w, steps, repeats, warmup=100 if quick else 500)
             rows.append({**_row(w, steps, m, peak), "workload": "update"})
@@ -521,20 +617,30 @@ def run_matrix(workloads, quick, repeats, steps_override=None, say=print):
 
 
 def _ratios(rows):
-    """ours / reference in trajectory-steps per second, at matching workload, capacity, mode."""
+    """ours / reference in trajectory-steps per second, at matching workload, capacity, mode;
+    ours / the Numba peer at the same batch, capacity and mode (wall and per CPU-s)."""
     ref = {(r["workload"], r["capacity"], r["g_mode"]): r["traj_steps_per_s"]
            for r in rows if r["group"] == "reference"}
     for r in rows:
         if r["group"] == "reference":
             continue
-        key = (r["group"] if r["group"] != "grad" else None, r["capacity"], r["g_mode"])
+        group = r.get("workload") if r["group"] == "numba" else r["group"]
+        key = (group if r["group"] != "grad" else None, r["capacity"], r["g_mode"])
         if key in ref:
             r["vs_reference"] = r["traj_steps_per_s"] / ref[key]
+    peer = {(r["batch"], r["capacity"], r["g_mode"], r["threads"]): r
+            for r in rows if r["group"] == "numba" and r.get("parallel")}
+    for r in rows:
+        for t in NUMBA_THREADS:
+            p = peer.get((r["batch"], r["capacity"], r["g_mode"], t))
+            if r["group"] == "update" and p is not None:
+                r[f"vs_numba_{t}t"] = r["traj_steps_per_s"] / p["traj_steps_per_s"]
+                r[f"vs_numba_{t}t_cpu"] = r["cpu_traj_steps_per_s"] / p["cpu_traj_steps_per_s"]
     one = {(r["group"], r["capacity"], r["g_mode"]): r["traj_steps_per_s"]
-           for r in rows if r["batch"] == 1 and r["group"] != "reference"}
+           for r in rows if r["batch"] == 1 and r["group"] not in ("reference", "numba")}
     for r in rows:
         key = (r["group"], r["capacity"], r["g_mode"])
-        if key in one and r["group"] != "reference":
+        if key in one and r["group"] not in ("reference", "numba"):
             r["vs_batch1"] = r["traj_steps_per_s"] / one[key]
 
 
@@ -542,30 +648,43 @@ def _fmt(x, spec):
     return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
 
 
+def _name(r):
+    if r["group"] == "reference":
+        return f"NumPy ref: {r['workload']}"
+    if r["group"] == "numba":
+        how = f"prange {r['threads']} thr" if r.get("parallel") else "1 trajectory"
+        return f"Numba: {r['workload']}, {how}"
+    if r["group"] == "grad":
+        return f"grad (x{r['grad_over_forward']:.2f} forward)"
+    return r["group"]
+
+
 def _line(r):
-    name = r["group"] if r["group"] != "reference" else f"reference/{r['workload']}"
-    return (f"{name:16s} B={r['batch']:<5d} R={r['capacity']:<3d} {r['g_mode']:6s} "
+    name = _name(r)
+    return (f"{name:26s} B={r['batch']:<5d} R={r['capacity']:<3d} {r['g_mode']:6s} "
             f"T={r['steps']:<5d} {_fmt(r['traj_steps_per_s'], ',.0f'):>12s} steps/s  "
             f"compile {_fmt(r.get('compile_s'), '.2f')} s  load {r['load_1m']}")
 
 
 HEADER = ("| workload | B | R | G | T | traj-steps/s | per CPU-s | µs/traj-step | vs NumPy ref "
-          "| vs B=1 | compile s (cpu s) | peak MiB | GFLOP/s | % peak | load |")
+          "| vs Numba 2 thr (per CPU-s) | vs Numba 1 thr (per CPU-s) | vs B=1 "
+          "| compile s (cpu s) | peak MiB | GFLOP/s | % peak | load |")
 
 
 def markdown(rows):
     out = [HEADER, "|" + "---|" * (HEADER.count("|") - 1)]
     for r in rows:
-        name = r["group"] if r["group"] != "reference" else f"NumPy ref: {r['workload']}"
-        if r["group"] == "grad":
-            name = f"grad (x{r['grad_over_forward']:.2f} forward)"
+        name = _name(r)
+        vs_nb = [f"{_fmt(r.get(f'vs_numba_{t}t'), '.2f')} ({_fmt(r.get(f'vs_numba_{t}t_cpu'), '.2f')})"
+                 if f"vs_numba_{t}t" in r else "-" for t in (2, 1)]
         comp = (f"{r['compile_s']:.2f} ({r['compile_cpu_s']:.2f})" if "compile_s" in r else "-")
         mib = _fmt(r["peak_bytes"] / 2 ** 20, ".1f") if r.get("peak_bytes") else "-"
         out.append(
             f"| {name} | {r['batch'] or 1} | {r['capacity']} | {r['g_mode']} | {r['steps']} | "
             f"{_fmt(r['traj_steps_per_s'], ',.0f')} | {_fmt(r['cpu_traj_steps_per_s'], ',.0f')} | "
             f"{_fmt(r['us_per_traj_step'], '.2f')} | "
-            f"{_fmt(r.get('vs_reference'), '.1f')} | {_fmt(r.get('vs_batch1'), '.2f')} | {comp} | "
+            f"{_fmt(r.get('vs_reference'), '.1f')} | {vs_nb[0]} | {vs_nb[1]} | "
+            f"{_fmt(r.get('vs_batch1'), '.2f')} | {comp} | "
             f"{mib} | {_fmt(r.get('achieved_flops', math.nan) / 1e9, '.2f')} | "
             f"{_fmt(100 * r.get('fraction_of_peak', math.nan), '.2f')} | {r['load_1m']} |")
     return "\n".join(out)

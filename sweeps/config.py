@@ -3,8 +3,14 @@
 A schema is a nested dict of default values. A table whose schema is `FREE` accepts
 any keys (they are checked later by the component that receives them, e.g. a plant's
 `make_params`). `--set dotted.key=value` overrides are parsed as TOML values.
+
+Types follow the defaults: a boolean default takes booleans, an integer default
+integers (1.5 is refused, not truncated), a float default finite numbers (nan and inf
+refused), a string strings, a list lists whose items have the kind of the default's
+items.
 """
 import copy
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -18,22 +24,43 @@ class ConfigError(InputError):
     """A bad config: the message is one line naming the key."""
 
 
+def _kind(default):
+    """The kind of a default value: bool, int, float, str, list, other."""
+    for kind in (bool, int, float, str, list):
+        if isinstance(default, kind):
+            return kind
+    return object
+
+
 def _check_value(path, default, value):
-    if isinstance(default, bool):
+    kind = _kind(default)
+    if kind is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"config key {path} = {value!r}: must be a boolean")
         return value
-    if isinstance(default, (int, float)):
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key {path} = {value!r}: must be an integer")
+        return value
+    if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"config key {path} = {value!r}: must be a number")
-        return float(value) if isinstance(default, float) else value
-    if isinstance(default, str):
+        if not math.isfinite(value):
+            raise ConfigError(f"config key {path} = {value!r}: must be a finite number")
+        return float(value)
+    if kind is str:
         if not isinstance(value, str):
             raise ConfigError(f"config key {path} = {value!r}: must be a string")
         return value
-    if isinstance(default, list):
+    if kind is list:
         if not isinstance(value, list):
             raise ConfigError(f"config key {path} = {value!r}: must be a list")
+        kinds = {_kind(d) for d in default}
+        if len(kinds) == 1:
+            item = default[0]
+            if kinds == {int}:      # a list of integer defaults: numbers are meant
+                item = 0.0
+            return [_check_value(f"{path}[{i}]", item, v) for i, v in enumerate(value)]
         return value
     return value
 
@@ -75,13 +102,16 @@ def parse_set(item):
         raise ConfigError(f"--set {item!r}: must look like dotted.key=value")
     key, raw = item.split("=", 1)
     key = key.strip()
-    if not key or any(not p for p in key.split(".")):
+    if not key or any(not p.strip() for p in key.split(".")):
         raise ConfigError(f"--set {item!r}: must look like dotted.key=value")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
-    return key.split("."), value
+    if isinstance(value, dict):
+        raise ConfigError(f"--set {key}: a whole table is not replaced by --set; set its "
+                          f"keys one by one ({key}.KEY=VALUE)")
+    return [p.strip() for p in key.split(".")], value
 
 
 def packaged(name):
@@ -93,22 +123,46 @@ def load(schema, path=None, sets=(), text=None):
     """Defaults <- TOML file (or `text`) <- `--set` overrides, all checked against `schema`."""
     user = {}
     if path is not None:
-        try:
-            with open(path, "rb") as f:
-                user = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {path}: not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {path}: not valid TOML ({exc})") from None
+        user = read_toml(path)
     elif text is not None:
         user = tomllib.loads(text)
     return merge(schema, apply_sets(user, sets))
 
 
+def read_toml(path):
+    """The tables of a TOML file; a missing, unreadable or invalid file is one line."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"--config {path}: not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"--config {path}: is a folder, not a TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"--config {path}: cannot be read ({exc.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"--config {path}: not valid TOML ({msg})") from None
+
+
+def _table_at(user, keys):
+    node = user
+    for k in keys:
+        if not isinstance(node, dict) or k not in node:
+            return False
+        node = node[k]
+    return isinstance(node, dict)
+
+
 def apply_sets(user, sets):
-    """The user's tables with each `dotted.key=value` of `sets` written in (unchecked)."""
+    """The user's tables with each `dotted.key=value` of `sets` written in (unchecked);
+    a `--set` that would replace a whole table is refused."""
     for item in sets:
         keys, value = parse_set(item)
+        if _table_at(user, keys):
+            key = ".".join(keys)
+            raise ConfigError(f"--set {key}: {key} is a table; a whole table is not replaced "
+                              f"by --set; set its keys one by one ({key}.KEY=VALUE)")
         patch = value
         for k in reversed(keys):
             patch = {k: patch}

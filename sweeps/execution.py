@@ -19,7 +19,9 @@ The rows of a chunk are placed on a `jax.sharding.Mesh` of every visible device
 builds the same inputs from the same config, the global arrays are assembled from
 them, and process 0 writes the files (docs/scaling.md).
 """
+import atexit
 import hashlib
+import io
 import json
 import math
 import os
@@ -60,12 +62,19 @@ def atomic_write(path, write: Callable[[Any], None], mode="wb"):
     `os.replace` it into place: readers see the old file or the whole new one."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".tmp-{os.getpid()}-{os.path.basename(path)}")
-    with open(tmp, mode) as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = os.path.join(folder, f"{TEMP_PREFIX}{os.getpid()}-{os.path.basename(path)}")
+    try:
+        with open(tmp, mode) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise
     _fsync_dir(folder)
 
 
@@ -77,8 +86,52 @@ def atomic_write_json(path, obj):
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
-def atomic_savez(path, arrays: dict):
-    atomic_write(path, lambda f: np.savez(f, **arrays))
+def atomic_savez(path, arrays: dict) -> str:
+    """Save `arrays` as an .npz atomically; returns the file's SHA-256 (for the index)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    atomic_write(path, lambda f: f.write(data))
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+TEMP_PREFIX = ".tmp-"
+
+
+def remove_temp_files(out_dir) -> list:
+    """Remove the temporary files an interrupted write left in `out_dir` and its chunk
+    folder (only the folder's lock holder calls this, so none is being written)."""
+    removed = []
+    for folder in (out_dir, os.path.join(out_dir, CHUNK_DIR)):
+        try:
+            names = os.listdir(folder)
+        except OSError:
+            continue
+        for name in names:
+            if name.startswith(TEMP_PREFIX):
+                try:
+                    os.remove(os.path.join(folder, name))
+                    removed.append(name)
+                except OSError:
+                    pass
+    if removed:
+        note(f"removed {len(removed)} leftover temporary file(s) of an interrupted write "
+             f"in {out_dir} ({', '.join(sorted(removed)[:3])})")
+    return removed
+
+
+def note(line):
+    """One line on stderr about the folder (a damaged file recomputed, a stale lock)."""
+    if is_writer():
+        print(f"note: {line}", file=sys.stderr)
 
 
 def _json_default(x):
@@ -92,6 +145,20 @@ def _json_default(x):
 def read_json(path):
     with open(path) as f:
         return json.load(f)
+
+
+def read_json_checked(path, what):
+    """A JSON object from a study folder; a damaged file is one line naming it."""
+    try:
+        with open(path) as f:
+            obj = json.load(f)
+    except (ValueError, UnicodeDecodeError):
+        raise ConfigError(f"{what} {path}: damaged (not valid JSON)") from None
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: cannot be read ({exc.strerror})") from None
+    if not isinstance(obj, dict):
+        raise ConfigError(f"{what} {path}: damaged (not a JSON object)")
+    return obj
 
 
 def load_npz(path):
@@ -298,8 +365,12 @@ def n_rows_of(tree) -> int:
     return sizes.pop()
 
 
+def _chunk_name(i):
+    return f"chunk_{i:05d}.npz"
+
+
 def _chunk_path(out_dir, i):
-    return os.path.join(out_dir, CHUNK_DIR, f"chunk_{i:05d}.npz")
+    return os.path.join(out_dir, CHUNK_DIR, _chunk_name(i))
 
 
 _HINTS = {"chunk_rows": "chunk_rows = chunk_size x devices",
@@ -307,11 +378,21 @@ _HINTS = {"chunk_rows": "chunk_rows = chunk_size x devices",
 
 
 def _read_index(out_dir, expect):
-    """The index of a previous run of this study (checked against `expect`), or None."""
+    """The index of a previous run of this study (checked against `expect`), or None.
+
+    A damaged index (not JSON) is reported and ignored: every chunk is recomputed.
+    """
     path = os.path.join(out_dir, CHUNK_DIR, INDEX)
     if not os.path.exists(path):
         return None
-    index = read_json(path)
+    try:
+        index = read_json_checked(path, "index")
+        if not isinstance(index.get("done", []), list):
+            raise ConfigError("done is not a list")
+    except ConfigError:
+        note(f"{os.path.join(CHUNK_DIR, INDEX)} in {out_dir}: damaged (not a valid index); "
+             f"recomputing every chunk")
+        return None
     for key, value in expect.items():
         # an index written before time segments existed ran whole horizons
         found = index.get(key, 1 if key == "n_segments" else None)
@@ -322,17 +403,195 @@ def _read_index(out_dir, expect):
     return index
 
 
-def _load_index(out_dir, expect):
-    index = _read_index(out_dir, expect)
-    if index is None:
-        return []
-    return [i for i in index["done"] if os.path.exists(_chunk_path(out_dir, i))]
+def _damage(path, digest):
+    """Why a kept file cannot be used (missing, checksum mismatch, unreadable), or None."""
+    if not os.path.exists(path):
+        return "missing"
+    if digest is not None:
+        try:
+            ok = sha256_file(path) == digest
+        except OSError:
+            ok = False
+        return None if ok else "damaged (checksum mismatch)"
+    try:               # an index without checksums: the file must at least load
+        load_npz(path)
+    except Exception:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError, ...
+        return "damaged (unreadable)"
+    return None
 
 
-def _write_index(out_dir, expect, done, segments=None):
+def _kept(out_dir, index, name, path):
+    """Whether an indexed file is intact; a bad one is named in one line (recomputed)."""
+    why = _damage(path, ((index or {}).get("sha256") or {}).get(name))
+    if why is not None:
+        note(f"{os.path.join(CHUNK_DIR, name)} in {out_dir}: {why}; recomputing it")
+    return why is None
+
+
+def _done_chunks(out_dir, index):
+    """The indexed chunks whose files are intact."""
+    done = set()
+    for i in (index or {}).get("done", []):
+        if isinstance(i, int) and _kept(out_dir, index, _chunk_name(i), _chunk_path(out_dir, i)):
+            done.add(i)
+    return done
+
+
+def _write_index(out_dir, expect, done, segments=None, sums=None):
     extra = {"segments": {str(k): v for k, v in sorted(segments.items())}} if segments else {}
     atomic_write_json(os.path.join(out_dir, CHUNK_DIR, INDEX),
-                      {**expect, "done": sorted(done), **extra})
+                      {**expect, "done": sorted(done), **extra,
+                       "sha256": dict(sorted((sums or {}).items()))})
+
+
+class _Progress:
+    """What a study has kept so far, for the one line printed on Ctrl-C."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self):
+        self.out_dir, self.done, self.total, self.unit = None, None, None, "chunks"
+
+    def note(self, out_dir=None, done=None, total=None, unit=None):
+        if out_dir is not None:
+            self.out_dir = out_dir
+        if total is not None:
+            self.done, self.total = done, total
+        if unit is not None:
+            self.unit = unit
+
+    def interrupted_line(self):
+        if self.out_dir is None:
+            return "interrupted; nothing kept"
+        if self.total is None:
+            return f"interrupted; nothing computed kept yet; resume with --resume {self.out_dir}"
+        return (f"interrupted; {self.done} of {self.total} {self.unit} kept; resume with "
+                f"--resume {self.out_dir}")
+
+
+progress = _Progress()
+
+
+# --------------------------------------------------------------------------- folders
+
+
+def check_out_dir(out_dir, flag="--out"):
+    """The output folder can be made and written: not a file, not under a file, writable."""
+    path = os.path.abspath(out_dir)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ConfigError(f"{flag} {out_dir}: is a file, not a folder")
+    parent = path
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ConfigError(f"{flag} {out_dir}: lies under {parent}, which is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {out_dir}: {parent} is not writable")
+    chunks = os.path.join(path, CHUNK_DIR)
+    if os.path.exists(chunks) and not os.path.isdir(chunks):
+        raise ConfigError(f"{flag} {out_dir}: {chunks} is a file, not a folder")
+
+
+LOCK = ".lock"
+_held_locks = []
+
+
+def _start_time(pid):
+    """The process's start time (Linux /proc; None elsewhere): a reused pid differs."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _owner(path):
+    """The lock's owner {pid, host, start}, or None if the file is unreadable."""
+    try:
+        with open(path) as f:
+            owner = json.load(f)
+        return owner if isinstance(owner, dict) and isinstance(owner.get("pid"), int) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(owner):
+    if owner.get("host") != platform.node():
+        return True                   # another host's process cannot be checked from here
+    pid = owner["pid"]
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    start = _start_time(pid)
+    return owner.get("start") is None or start is None or start == owner.get("start")
+
+
+def _live_owner(path):
+    """The owner of a live lock at `path`, or None (no lock, or a stale one)."""
+    if not os.path.exists(path):
+        return None
+    owner = _owner(path)
+    if owner is None:                 # being written this instant, or garbage
+        try:
+            young = time.time() - os.path.getmtime(path) < 5.0
+        except OSError:
+            return None
+        return {"pid": "?", "host": "?"} if young else None
+    return owner if _alive(owner) else None
+
+
+def check_unlocked(out_dir, flag="--out"):
+    """Refuse a folder whose lock is held by a live process (another writer)."""
+    owner = _live_owner(os.path.join(out_dir, LOCK))
+    if owner is not None:
+        raise ConfigError(f"{flag} {out_dir}: in use by process {owner['pid']} on "
+                          f"{owner['host']} (lock {os.path.join(out_dir, LOCK)}); wait for it "
+                          f"to finish")
+
+
+def acquire_lock(out_dir, flag="--out"):
+    """Take `out_dir/.lock` for this process (O_EXCL); a stale lock of a process that is no
+    longer running is replaced (one note line); a live one refuses with one line."""
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, LOCK)
+    me = {"pid": os.getpid(), "host": platform.node(), "start": _start_time(os.getpid())}
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            check_unlocked(out_dir, flag)
+            owner = _owner(path) or {}
+            note(f"{path}: stale lock of process {owner.get('pid', '?')} (no longer running) "
+                 f"replaced")
+            try:
+                os.remove(path)
+            except FileNotFoundError:
+                pass
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        _held_locks.append(path)
+        return path
+    raise ConfigError(f"{flag} {out_dir}: could not take the lock {path}")
+
+
+def release_locks():
+    """Remove the locks this process holds (at the end of a command, and at exit)."""
+    while _held_locks:
+        path = _held_locks.pop()
+        owner = _owner(path)
+        if owner is not None and owner.get("pid") == os.getpid():
+            try:
+                os.remove(path)
+            except OSError:
+                pass
+
+
+atexit.register(release_locks)
 
 
 class TimeSplit(NamedTuple):
@@ -408,8 +667,13 @@ def run_chunks(fn, batch, *, out_dir, chunk_size, study_id, shared=None, quiet=F
     n, n_dev, per_device, chunk_rows, n_chunks = _layout(batch, chunk_size)
     expect = {"study_id": study_id, "n_rows": n, "chunk_rows": chunk_rows, "n_chunks": n_chunks,
               "n_segments": 1}
-    done = set(_load_index(out_dir, expect))
+    index = _read_index(out_dir, expect)
+    done = _done_chunks(out_dir, index)
+    sums = {_chunk_name(i): ((index or {}).get("sha256") or {}).get(_chunk_name(i))
+            for i in done}
+    sums = {k: v for k, v in sums.items() if v}
     todo = [i for i in range(n_chunks) if i not in done]
+    progress.note(out_dir, len(done), n_chunks, "chunks")
 
     mesh = batch_mesh()
     row_sh = NamedSharding(mesh, PartitionSpec("batch"))
@@ -437,10 +701,11 @@ def run_chunks(fn, batch, *, out_dir, chunk_size, study_id, shared=None, quiet=F
             out = to_host(compiled(part, shared_dev))
             out = {k: v[: hi - lo] for k, v in out.items()}
             if is_writer():
-                atomic_savez(_chunk_path(out_dir, i), out)
+                sums[_chunk_name(i)] = atomic_savez(_chunk_path(out_dir, i), out)
                 done.add(i)
-                _write_index(out_dir, expect, done)
+                _write_index(out_dir, expect, done, sums=sums)
             info["chunks_run"] += 1
+            progress.note(out_dir, len(done), n_chunks, "chunks")
             rate = info["chunks_run"] * chunk_rows / max(time.perf_counter() - t_run, 1e-9)
             bar.set_postfix(runs_per_s=f"{rate:.3g}")
             bar.update(1)
@@ -469,14 +734,14 @@ def _gather(out_dir, n_chunks, info, t_start):
 
 
 def _segment_path(out_dir, i, j):
-    return os.path.join(out_dir, CHUNK_DIR, f"chunk_{i:05d}.seg_{j:04d}.npz")
+    return os.path.join(out_dir, CHUNK_DIR, _segment_name(i, j))
 
 
-def _save_segment(path, carry, records):
+def _save_segment(path, carry, records) -> str:
     """The carry after a segment and that segment's records, as flat numbered leaves."""
     arrays = {f"c{k:04d}": x for k, x in enumerate(jax.tree_util.tree_leaves(carry))}
     arrays.update({f"r{k:04d}": x for k, x in enumerate(jax.tree_util.tree_leaves(records))})
-    atomic_savez(path, arrays)
+    return atomic_savez(path, arrays)
 
 
 def _load_segment(path, carry_def, records_def):
@@ -487,11 +752,18 @@ def _load_segment(path, carry_def, records_def):
             jax.tree_util.tree_unflatten(records_def, records))
 
 
+def _segment_name(i, j):
+    return f"chunk_{i:05d}.seg_{j:04d}.npz"
+
+
 def _segments_on_disk(out_dir, index, i):
-    """How many leading segments of chunk i are indexed and have their file."""
-    k = int(((index or {}).get("segments") or {}).get(str(i), 0))
+    """How many leading segments of chunk i are indexed and have an intact file."""
+    try:
+        k = int(((index or {}).get("segments") or {}).get(str(i), 0))
+    except (TypeError, ValueError):
+        k = 0
     for j in range(k):
-        if not os.path.exists(_segment_path(out_dir, i, j)):
+        if not _kept(out_dir, index, _segment_name(i, j), _segment_path(out_dir, i, j)):
             return j
     return k
 
@@ -514,15 +786,21 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
     expect = {"study_id": study_id, "n_rows": n, "chunk_rows": chunk_rows, "n_chunks": n_chunks,
               "n_segments": segments}
     index = _read_index(out_dir, expect)
-    done = {i for i in (index or {}).get("done", []) if os.path.exists(_chunk_path(out_dir, i))}
-    progress = {i: _segments_on_disk(out_dir, index, i) for i in range(n_chunks) if i not in done}
-    progress = {i: k for i, k in progress.items() if k}
+    done = _done_chunks(out_dir, index)
+    seg_done = {i: _segments_on_disk(out_dir, index, i) for i in range(n_chunks) if i not in done}
+    seg_done = {i: k for i, k in seg_done.items() if k}
+    old = (index or {}).get("sha256") or {}
+    sums = {_chunk_name(i): old.get(_chunk_name(i)) for i in done}
+    sums.update({_segment_name(i, j): old.get(_segment_name(i, j))
+                 for i, k in seg_done.items() for j in range(k)})
+    sums = {name: v for name, v in sums.items() if v}
     todo = [i for i in range(n_chunks) if i not in done]
+    progress.note(out_dir, len(done), n_chunks, "chunks")
 
     mesh = batch_mesh()
     row_sh = NamedSharding(mesh, PartitionSpec("batch"))
     rep_sh = NamedSharding(mesh, PartitionSpec())
-    seg_before = len(done) * segments + sum(progress.values())
+    seg_before = len(done) * segments + sum(seg_done.values())
     info = {"n_rows": n, "rows_per_device": per_device, "chunk_rows": chunk_rows,
             "n_chunks": n_chunks, "n_segments": segments, "blocks_per_segment": seg_blocks,
             "chunks_done_before": len(done), "chunks_run": 0,
@@ -565,7 +843,7 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
         for i in todo:
             lo, hi = i * chunk_rows, min((i + 1) * chunk_rows, n)
             part = put(pad_rows(rows(batch, lo, hi), chunk_rows))
-            k = progress.get(i, 0)
+            k = seg_done.get(i, 0)
             records = [_load_segment(_segment_path(out_dir, i, j), carry_def, rec_def)[1]
                        for j in range(k)]
             if k:
@@ -578,9 +856,10 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
                 host_carry, rec = to_host((carry, rec))
                 records.append(rec)
                 if is_writer() and segments > 1:   # one segment: the chunk file follows
-                    _save_segment(_segment_path(out_dir, i, j), host_carry, rec)
-                    progress[i] = j + 1
-                    _write_index(out_dir, expect, done, progress)
+                    sums[_segment_name(i, j)] = _save_segment(_segment_path(out_dir, i, j),
+                                                              host_carry, rec)
+                    seg_done[i] = j + 1
+                    _write_index(out_dir, expect, done, seg_done, sums)
                 info["segments_run"] += 1
                 elapsed = max(time.perf_counter() - t_run, 1e-9)
                 rate = info["segments_run"] * chunk_rows / segments / elapsed
@@ -592,16 +871,19 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
                                              shared_dev))
             out = {key: v[: hi - lo] for key, v in out.items()}
             if is_writer():
-                atomic_savez(_chunk_path(out_dir, i), out)
+                sums[_chunk_name(i)] = atomic_savez(_chunk_path(out_dir, i), out)
                 done.add(i)
-                progress.pop(i, None)
-                _write_index(out_dir, expect, done, progress)
+                seg_done.pop(i, None)
+                for j in range(segments):
+                    sums.pop(_segment_name(i, j), None)
+                _write_index(out_dir, expect, done, seg_done, sums)
                 for j in range(segments):   # the chunk file now holds what they fed
                     try:
                         os.remove(_segment_path(out_dir, i, j))
                     except FileNotFoundError:
                         pass
             info["chunks_run"] += 1
+            progress.note(out_dir, len(done), n_chunks, "chunks")
             if chunk_delay:
                 time.sleep(chunk_delay)
         bar.close()
@@ -617,7 +899,8 @@ def stop_on_exists(out_dir, resume):
     """Refuse to overwrite a folder that already holds a study unless resuming it."""
     if resume:
         if not os.path.isdir(out_dir):
-            raise ConfigError(f"--resume {out_dir}: no such folder")
+            why = "no such folder" if not os.path.exists(out_dir) else "not a folder"
+            raise ConfigError(f"--resume {out_dir}: {why}")
         return
     markers = (os.path.join(CHUNK_DIR, INDEX), "summary.json", "tune_state.npz", "ts_params.npz")
     if any(os.path.exists(os.path.join(out_dir, m)) for m in markers):
@@ -626,6 +909,8 @@ def stop_on_exists(out_dir, resume):
 
 
 __all__ = ["atomic_write", "atomic_write_text", "atomic_write_json", "atomic_savez", "read_json",
+           "read_json_checked", "sha256_file", "remove_temp_files", "note", "progress",
+           "check_out_dir", "check_unlocked", "acquire_lock", "release_locks",
            "load_npz", "fingerprint", "add_distributed_arguments", "initialize_distributed",
            "is_writer", "batch_mesh", "to_global", "to_host", "run_info", "TraceCounter",
            "compile_once", "memory_bytes", "abstract", "rows", "pad_rows", "n_rows_of",

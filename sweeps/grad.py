@@ -69,24 +69,20 @@ BOUNDS = {
 
 
 def block_size(steps, block):
-    """(steps, block): `block` steps per checkpointed block, `steps` a multiple of it.
+    """(steps, block): `block` steps per checkpointed block, a divisor of `steps`.
 
-    block 0 picks the divisor d of `steps` in [sqrt(steps)/2, 2 sqrt(steps)] that
-    minimises d + steps/d (the stored carries plus one block's steps); without one,
-    round(sqrt(steps)) and `steps` rounded down to a multiple of it.
+    block 0 picks the divisor d of `steps` that minimises d + steps/d (the stored
+    carries plus one block's steps): sqrt(steps) where it divides.
     """
     if block:
-        m = int(block)
-        if m < 1 or m > steps:
-            raise ConfigError(f"config key grad.block = {block}: must be in 0..{steps}")
-        return steps // m * m, m
-    root = math.sqrt(steps)
-    divisors = [d for d in range(max(1, int(root / 2)), int(2 * root) + 1) if steps % d == 0]
-    if divisors:
-        m = min(divisors, key=lambda d: (d + steps // d, d))
-    else:
-        m = max(1, int(round(root)))
-    return steps // m * m, m
+        m = block
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1 or m > steps or steps % m:
+            raise ConfigError(f"config key grad.block = {block!r}: must be 0 (pick one) or a "
+                              f"divisor of the horizon's {steps} steps")
+        return steps, m
+    divisors = [d for d in range(1, steps + 1) if steps % d == 0]
+    m = min(divisors, key=lambda d: (d + steps // d, d))
+    return steps, m
 
 
 def plan(cfg):
@@ -110,6 +106,8 @@ def plan(cfg):
         lo = 1 if key == "seeds" else 0
         if not isinstance(v, int) or v < lo:
             raise ConfigError(f"config key grad.{key} = {v!r}: must be an integer >= {lo}")
+    if gcfg["controller"] not in ("g", "pid"):
+        raise ConfigError(f"config key grad.controller = {gcfg['controller']!r}: must be g or pid")
     paths = gcfg["params"]
     if not isinstance(paths, list) or not paths:
         raise ConfigError("config key grad.params: must be a non-empty list of dotted paths")
@@ -345,12 +343,21 @@ def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
     losses, thetas = [], [theta0.copy()]
     step, pending = 0, None
     if os.path.exists(path):
-        z = execution.load_npz(path)
-        step = int(z["step"])
-        phi = jnp.asarray(z["phi"])
-        state = jax.tree_util.tree_unflatten(
-            treedef, [jnp.asarray(z[f"leaf{i}"]) for i in range(len(leaves))])
-        losses, thetas = list(z["losses"]), [t for t in z["thetas"]]
+        try:
+            z = execution.load_npz(path)
+            step = int(z["step"])
+            phi = jnp.asarray(z["phi"])
+            state = jax.tree_util.tree_unflatten(
+                treedef, [jnp.asarray(z[f"leaf{i}"]) for i in range(len(leaves))])
+            losses, thetas = list(z["losses"]), [t for t in z["thetas"]]
+            if phi.shape != np.shape(theta0) or not 0 <= step <= K or len(thetas) != step + 1:
+                raise ValueError("tuning state of another shape")
+        except Exception:  # noqa: BLE001 - BadZipFile, a missing leaf, a wrong shape
+            execution.note(f"{path}: damaged (unreadable); the tuning starts again")
+            phi, state, losses, thetas, step = (jnp.zeros_like(jnp.asarray(theta0)),
+                                                opt.init(jnp.zeros_like(jnp.asarray(theta0))),
+                                                [], [theta0.copy()], 0)
+    execution.progress.note(study.out_dir, step, K, "tuning steps")
     from tqdm import tqdm
     bar = tqdm(total=K, initial=step, desc="tune", unit="step", disable=quiet or not
                execution.is_writer())
@@ -380,6 +387,7 @@ def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
                                           "thetas": np.asarray(thetas),
                                           **{f"leaf{i}": np.asarray(x)
                                              for i, x in enumerate(leaves)}})
+        execution.progress.note(study.out_dir, step, K, "tuning steps")
         bar.set_postfix(loss=f"{losses[-1]:.5g}")
         bar.update(1)
         if step_delay:
@@ -431,14 +439,22 @@ def _best_time(fn, repeats=3):
     return out, best
 
 
+def prepare(cfg):
+    """The study's entries, base point, runs and wind, checked on the host (no compile)."""
+    setup, ents, theta0, scales = plan(cfg)
+    studies.validate_point(setup, _point(ents, theta0), "grad.params (base values)")
+    refs, runs = _runs(cfg, setup, cfg["grad"])
+    return {"setup": setup, "ents": ents, "theta0": theta0, "scales": scales, "refs": refs,
+            "runs": runs, "wind_params": studies.scenario_wind(cfg)}
+
+
 def run_study(study, quiet=False, chunk_delay=0.0):
     t0 = time.perf_counter()
     cfg = study.cfg
     gcfg = cfg["grad"]
-    setup, ents, theta0, scales = plan(cfg)
-    studies.validate_point(setup, _point(ents, theta0), "grad.params (base values)")
-    refs, runs = _runs(cfg, setup, gcfg)
-    wind_params = studies.scenario_wind(cfg)
+    pl = study.plan if study.plan is not None else prepare(cfg)
+    setup, ents, theta0, scales = pl["setup"], pl["ents"], pl["theta0"], pl["scales"]
+    refs, runs, wind_params = pl["refs"], pl["runs"], pl["wind_params"]
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((len(setup.channels),), dtype))
     sim = studies.simulator(setup, checkpoint=gcfg["checkpoint"])
@@ -561,7 +577,7 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
-    study = studies.open_study(args, "grad", SCHEMA)
+    study = studies.open_study(args, "grad", SCHEMA, prepare)
     results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay)
     if results is not None:
         print(f"grad: cost {results['cost']} = {results['value']:.8g} over "

@@ -46,9 +46,10 @@ def axis_values(axis, where):
             raise ConfigError(f"config key {where}: give values or start/stop/num, not both")
         vals = axis["values"]
         if not isinstance(vals, list) or not vals or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                for v in vals):
             raise ConfigError(f"config key {where}.values = {vals!r}: must be a non-empty "
-                              f"list of numbers")
+                              f"list of finite numbers")
         return [float(v) for v in vals]
     for k in ("start", "stop", "num"):
         if k not in axis:
@@ -117,11 +118,12 @@ def make_chunk_fn(setup, paths, wind_params) -> execution.TimeSplit:
     return studies.time_split({"run": studies.simulator(setup)}, inputs, finish)
 
 
-def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
-    """Run the grid of an opened study; returns the summary's results section."""
-    t0 = time.perf_counter()
-    cfg = study.cfg
+def prepare(cfg):
+    """Everything the grid needs from its config, checked on the host (no compile, no
+    file): setup, paths and points, segments, references, keys, wind."""
     g = cfg["grid"]
+    if g["controller"] not in ("g", "pid"):
+        raise ConfigError(f"config key grid.controller = {g['controller']!r}: must be g or pid")
     setup = studies.build_setup(cfg, kind=g["controller"])
     paths, points, axis_vals = plan(cfg, setup)
     segments = studies.time_segments(cfg, setup)
@@ -131,6 +133,19 @@ def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=
         raise ConfigError(f"config key grid.seeds = {seeds!r}: must be an integer >= 1")
     ref_params = [studies.reference_params(setup, r, f"grid.references ({r})") for r in refs]
     wind_params = studies.scenario_wind(cfg)
+    return {"setup": setup, "paths": paths, "points": points, "axis_vals": axis_vals,
+            "segments": segments, "refs": refs, "seeds": seeds, "ref_params": ref_params,
+            "wind_params": wind_params}
+
+
+def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
+    """Run the grid of an opened study; returns the summary's results section."""
+    t0 = time.perf_counter()
+    cfg = study.cfg
+    pl = study.plan if study.plan is not None else prepare(cfg)
+    setup, paths, points, axis_vals = pl["setup"], pl["paths"], pl["points"], pl["axis_vals"]
+    segments, refs, seeds = pl["segments"], pl["refs"], pl["seeds"]
+    ref_params, wind_params = pl["ref_params"], pl["wind_params"]
     keys = studies.keys(cfg["experiment"]["seed"], seeds)
     P, R, S = len(points), len(refs), seeds
     n = P * R * S
@@ -176,18 +191,24 @@ def _per_point(res, key, P, R, S):
     return v.reshape(P, R, S)
 
 
+def _mean_ok(v, axis):
+    """Mean over the runs that did not fail (NaN entries); NaN where every run failed."""
+    n = np.sum(np.isfinite(v), axis=axis)
+    return np.where(n > 0, np.nansum(v, axis=axis) / np.maximum(n, 1), np.nan)
+
+
 def summarize(study, paths, points, axis_vals, refs, S, res, mode):
     P, R = len(points), len(refs)
     rmse = _per_point(res, "rmse", P, R, S)
     rules = _per_point(res, "final_rules", P, R, S)
-    failed = (np.asarray(res["diverged"]).reshape(P, R, S)
-              | np.asarray(res["nonfinite"]).reshape(P, R, S, -1).any(-1))
-    mean_rmse = np.where(failed, np.nan, rmse).mean(axis=(1, 2))
+    failed = studies.failed_runs(res).reshape(P, R, S)
+    ok_rmse = np.where(failed, np.nan, rmse)
+    mean_rmse = _mean_ok(ok_rmse, (1, 2))
     cols = {p.text: points[:, j] for j, p in enumerate(paths)}
     cols.update(rmse_mean=mean_rmse, final_rules_mean=rules.mean(axis=(1, 2)),
                 n_failed=failed.sum(axis=(1, 2)))
     for i, r in enumerate(refs):
-        cols[f"rmse.{r}"] = rmse[:, i].mean(axis=1)
+        cols[f"rmse.{r}"] = _mean_ok(ok_rmse[:, i], (1,))
     studies.write_csv(os.path.join(study.out_dir, "points.csv"), cols)
     finite = np.isfinite(mean_rmse)
     best = int(np.nanargmin(np.where(finite, mean_rmse, np.nan))) if finite.any() else None
@@ -256,7 +277,7 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
-    study = studies.open_study(args, "grid", SCHEMA)
+    study = studies.open_study(args, "grid", SCHEMA, prepare)
     results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
                         segment_delay=args.segment_delay)
     if results is not None:

@@ -95,9 +95,14 @@ def train_ts(cfg, pid_setup, out_dir):
     ctrl = ts_fuzzy.ts_controller(n_rules=tcfg["n_rules"], n_inputs=n_in)
     path = _ts_params_path(out_dir)
     if os.path.exists(path):
-        z = execution.load_npz(path)
-        params = ts_fuzzy.TSParams(**{f: jnp.asarray(z[f]) for f in ts_fuzzy.TSParams._fields})
-        return ctrl, params, {"loaded": path, "fit_rmse": z["fit_rmse"].tolist()}
+        try:
+            z = execution.load_npz(path)
+            params = ts_fuzzy.TSParams(**{f: jnp.asarray(z[f])
+                                          for f in ts_fuzzy.TSParams._fields})
+            ctrl.init(jax.tree_util.tree_map(lambda x: x[0], params))   # shapes fit
+            return ctrl, params, {"loaded": path, "fit_rmse": z["fit_rmse"].tolist()}
+        except Exception:  # noqa: BLE001 - BadZipFile, a missing field, a wrong shape
+            execution.note(f"{path}: damaged (unreadable); training the TS baseline again")
     t0 = time.perf_counter()
     refs = studies.check_references(tcfg["train_references"], "ts.train_references")
     sim = studies.simulator(pid_setup, record_every=1)
@@ -153,9 +158,10 @@ def statistics(values, failed):
             "q50": float(q50), "q95": float(q95), "worst": float(v.max())}
 
 
-def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
-    t0 = time.perf_counter()
-    cfg = study.cfg
+def prepare(cfg):
+    """Everything the study needs from its config, checked on the host before anything is
+    trained or compiled: controllers, keys, references (the TS training ones too), the
+    setups, segments, the drawn winds and the TS table."""
     mc = cfg["montecarlo"]
     names = mc["controllers"]
     if (not isinstance(names, list) or not names or any(c not in CONTROLLERS for c in names)
@@ -167,16 +173,37 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
         raise ConfigError(f"config key montecarlo.seeds = {n_keys!r}: must be an integer >= 1")
     band_every = mc["band_every"]
     if not isinstance(band_every, int) or band_every < 1:
-        raise ConfigError(f"config key montecarlo.band_every = {band_every!r}: must be >= 1")
+        raise ConfigError(f"config key montecarlo.band_every = {band_every!r}: must be an "
+                          f"integer >= 1")
+    if mc["altitude"] <= 0 or mc["airspeed"] < 0:
+        bad = "altitude" if mc["altitude"] <= 0 else "airspeed"
+        raise ConfigError(f"config key montecarlo.{bad} = {mc[bad]!r}: must be "
+                          f"{'> 0' if bad == 'altitude' else '>= 0 (0 = W20)'}")
     refs = studies.check_references(mc["references"], "montecarlo.references")
     setups = {}
     if "g" in names:
         setups["g"] = studies.build_setup(cfg, "g")
     if "pid" in names or "ts" in names:
         setups["pid"] = studies.build_setup(cfg, "pid")
+    if "ts" in names:
+        build.check_ts(cfg["ts"], need_train=True)
+        studies.check_references(cfg["ts"]["train_references"], "ts.train_references")
     base = next(iter(setups.values()))
     segments = studies.time_segments(cfg, base)
     winds, draws = draw_winds(mc, n_keys, cfg["experiment"]["seed"])
+    ref_params = [studies.reference_params(base, r, f"montecarlo.references ({r})") for r in refs]
+    return {"names": names, "n_keys": n_keys, "band_every": band_every, "refs": refs,
+            "setups": setups, "base": base, "segments": segments, "winds": winds,
+            "draws": draws, "ref_params": ref_params}
+
+
+def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
+    t0 = time.perf_counter()
+    cfg = study.cfg
+    pl = study.plan if study.plan is not None else prepare(cfg)
+    names, n_keys, band_every, refs = pl["names"], pl["n_keys"], pl["band_every"], pl["refs"]
+    setups, base, segments = pl["setups"], pl["base"], pl["segments"]
+    winds, draws, ref_params = pl["winds"], pl["draws"], pl["ref_params"]
 
     sims, params, ts_info = {}, {}, None
     for name in names:
@@ -191,7 +218,6 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
 
     R, N = len(refs), n_keys
     i_ref, i_key = np.unravel_index(np.arange(R * N), (R, N))
-    ref_params = [studies.reference_params(base, r, f"montecarlo.references ({r})") for r in refs]
     keys = studies.keys(cfg["experiment"]["seed"], N)
     batch = {"ref": studies.stack_host([ref_params[i] for i in i_ref]),
              "wind": jax.tree_util.tree_map(lambda x: x[i_key], winds), "key": keys[i_key]}
@@ -220,8 +246,8 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
 
 
 def _failed(res, name):
-    nonf = np.asarray(res[f"{name}.nonfinite"])
-    return np.asarray(res[f"{name}.diverged"]) | nonf.reshape(nonf.shape[0], -1).any(-1)
+    """Diverged, non-finite or blown up (docs/studies.md): excluded from the statistics."""
+    return studies.failed_runs(res, f"{name}.")
 
 
 def write_results(out_dir, names, refs, draws, i_ref, i_key, res, channels):
@@ -259,6 +285,9 @@ def write_stats(out_dir, names, refs, i_ref, res, channels):
                 v = np.asarray(res[key], float)
                 v = v.reshape(v.shape[0], -1).mean(axis=1)
                 s = statistics(v[sel], failed[sel])
+                s["n_diverged"] = int(np.asarray(res[f"{name}.diverged"])[sel].sum())
+                b = np.asarray(res[f"{name}.blown_up"])
+                s["n_blown_up"] = int(b.reshape(b.shape[0], -1).any(-1)[sel].sum())
                 out.setdefault(name, {}).setdefault(ref, {})[m] = s
                 rows.append({"controller": name, "reference": ref, "metric": m, **s})
     cols = {k: np.asarray([r[k] for r in rows], object) for k in rows[0]}
@@ -321,7 +350,7 @@ def add_arguments(parser):
 def run(args) -> int:
     if args.seeds is not None:
         args.set = list(args.set) + [f"montecarlo.seeds={args.seeds}"]
-    study = studies.open_study(args, "montecarlo", SCHEMA)
+    study = studies.open_study(args, "montecarlo", SCHEMA, prepare)
     results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
                         segment_delay=args.segment_delay)
     if results is not None:

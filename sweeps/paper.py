@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from gcjax import loop, metrics
-from sweeps import build, report
+from sweeps import build, execution, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
 CONTROLLERS = ("pid", "ts_fuzzy", "g_controller")
@@ -104,8 +104,15 @@ def run(args):
         raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
                           f"must match --plant {args.plant}")
     out = Path(args.out or f"out/paper-{args.plant}")
+    execution.check_out_dir(str(out))
+    execution.check_unlocked(str(out))
+    prepared = prepare(cfg, quick=args.quick)       # every check before anything runs
+    execution.acquire_lock(str(out))
+    execution.remove_temp_files(str(out))
+    execution.progress.note(str(out))
     summary = run_paper(cfg, out, quick=args.quick, plots=not args.no_plots,
-                        say=(lambda *a: None) if args.quiet else print, config_file=path)
+                        say=(lambda *a: None) if args.quiet else print, config_file=path,
+                        prepared=prepared)
     if not args.quiet:
         print((out / "table.md").read_text())
         print(f"wrote {out}/ (table.csv, table.md, summary.json"
@@ -113,19 +120,54 @@ def run(args):
     return 0
 
 
-def run_paper(cfg, out, quick=False, plots=True, say=print, config_file=""):
-    """Run every run x condition for the three controllers; write the outputs; return the summary."""
-    t_start = time.perf_counter()
+def prepare(cfg, quick=False):
+    """Every check of the paper job's config and its host-side inputs (no compile)."""
     exp = cfg["experiment"]
+    build.check_ts(cfg["ts"])
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    steps = build.horizon_steps(exp, dt, exp["quick_horizon"] if quick else None)
-    run_names = list(cfg["paper"]["runs"])
+    hkey = "experiment.quick_horizon" if quick else "experiment.horizon"
+    steps = build.horizon_steps(exp, dt, exp["quick_horizon"] if quick else None, key=hkey)
+    pc = cfg["paper"]
+    run_names = list(pc["runs"])
+    if not run_names:
+        raise ConfigError("config key paper.runs = []: must name at least one run")
+    if len(set(run_names)) != len(run_names):
+        raise ConfigError(f"config key paper.runs = {run_names!r}: names a run twice")
     run_refs = [parse_run(n, plant.channels) for n in run_names]
-    conditions = [bool(g) for g in cfg["paper"]["gust"]]
+    for i, refs in enumerate(run_refs):
+        for ref in refs.values():
+            build.check_reference_id(ref, f"paper.runs[{i}]")
+    conditions = list(pc["gust"])
+    if not conditions or len(set(conditions)) != len(conditions):
+        raise ConfigError(f"config key paper.gust = {conditions!r}: must be [false], [true] "
+                          f"or [false, true]")
+    for key in ("tracking_plots", "rule_plots"):
+        for i, name in enumerate(pc[key]):
+            if name and name not in run_names:
+                raise ConfigError(f"config key paper.{key}[{i}] = {name!r}: must be one of "
+                                  f"paper.runs ({', '.join(run_names)}) or \"\"")
+    if pc["gust_plot"] and pc["gust_plot"] not in run_names:
+        raise ConfigError(f"config key paper.gust_plot = {pc['gust_plot']!r}: must be one of "
+                          f"paper.runs ({', '.join(run_names)}) or \"\"")
     runs = [(refs, g) for g in conditions for refs in run_refs]
     sc = build.scenarios(plant, runs, cfg["gust"], exp["seed"])
     g_ctrl, g_params = build.build_g(cfg["g"], plant, dt)
     pid_ctrl, pid_params = build.build_pid(cfg["pid"], plant, dt)
+    return dict(plant=plant, pp=pp, dt=dt, steps=steps, run_names=run_names, run_refs=run_refs,
+                conditions=conditions, runs=runs, sc=sc, g_ctrl=g_ctrl, g_params=g_params,
+                pid_ctrl=pid_ctrl, pid_params=pid_params)
+
+
+def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):
+    """Run every run x condition for the three controllers; write the outputs; return the summary."""
+    t_start = time.perf_counter()
+    exp = cfg["experiment"]
+    p = prepared if prepared is not None else prepare(cfg, quick)
+    plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["steps"]
+    run_names, run_refs, conditions, runs = (p["run_names"], p["run_refs"], p["conditions"],
+                                             p["runs"])
+    sc, g_ctrl, g_params = p["sc"], p["g_ctrl"], p["g_params"]
+    pid_ctrl, pid_params = p["pid_ctrl"], p["pid_params"]
 
     def sim_for(ctrl):
         return loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=dt, n_sub=exp["n_sub"],
@@ -209,7 +251,9 @@ def _counters(results, run_names, conditions):
             out[f"{name}{' gust' if g else ''}"] = {
                 k: np.asarray(getattr(st, k))[i].tolist() for k in names}
     div = {ctrl: int(np.asarray(results[ctrl][0].diverged).sum()) for ctrl in CONTROLLERS}
-    return {"g_controller": out, "diverged_runs": div}
+    blown = {ctrl: int(np.asarray(results[ctrl][1]["blown_up"]).any(-1).sum())
+             for ctrl in CONTROLLERS}
+    return {"g_controller": out, "diverged_runs": div, "blown_up_runs": blown}
 
 
 __all__ = ["add_arguments", "run", "run_paper", "run_batch", "parse_run", "SCHEMA"]

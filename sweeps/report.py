@@ -3,10 +3,8 @@ import csv
 import io
 import json
 import math
-import os
 import platform
 import subprocess
-import tempfile
 from importlib import resources
 from pathlib import Path
 
@@ -23,16 +21,10 @@ def write_json_atomic(path, obj):
 
 
 def write_text_atomic(path, text):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """`execution.atomic_write_text`: a `.tmp-*` file beside `path`, then a rename (a
+    leftover of a killed write is removed when the folder is next used)."""
+    from sweeps import execution
+    execution.atomic_write_text(str(path), text)
 
 
 def _json_default(o):

@@ -18,7 +18,7 @@ import csv
 import io
 import os
 import re
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -339,9 +339,12 @@ def scenario_wind(cfg):
 
 
 def check_references(refs, where):
+    """A non-empty list of known reference ids."""
     if not isinstance(refs, list) or not refs or not all(isinstance(r, str) for r in refs):
         raise ConfigError(f"config key {where} = {refs!r}: must be a non-empty list of "
                           f"reference ids")
+    for i, r in enumerate(refs):
+        build.check_reference_id(r, f"{where}[{i}]")
     return refs
 
 
@@ -368,20 +371,33 @@ def stack_host(trees):
 
 G_COUNTERS = ("n_grown", "n_pruned", "n_merged", "n_overflow", "n_repairs")
 METRICS = ("rmse", "ise", "effort", "rise_time", "settling_time", "t90", "max_abs_u",
-           "final_rules", "max_rules", "mean_rules", "nonfinite")
+           "final_rules", "max_rules", "mean_rules", "nonfinite", "blown_up", "diverged_at")
 
 
 def run_metrics(trace, ref_params, dt, with_counters):
-    """Per-run scalars: dict of [n_ch] arrays (metrics, and the G counters) and `diverged`."""
+    """Per-run scalars: dict of [n_ch] arrays (metrics, and the G counters) and `diverged`.
+
+    A diverged run's error metrics (RMSE, ∫e², ∫u², times, max |u|) are NaN, its
+    `diverged_at` the time its plant froze; `blown_up` is `metrics.BLOWUP_FACTOR`'s flag.
+    """
     s = metrics.summarize_trace(trace, ref_params)
     out = {k: s[k] for k in METRICS if k in s}
-    out["ise"] = trace.sum_e2 * dt
-    out["effort"] = trace.sum_u2 * dt
+    nan = jnp.asarray(jnp.nan, trace.sum_e2.dtype)
+    out["ise"] = jnp.where(trace.diverged, nan, trace.sum_e2 * dt)
+    out["effort"] = jnp.where(trace.diverged, nan, trace.sum_u2 * dt)
     if with_counters:
         for c in G_COUNTERS:
             out[c] = getattr(trace.ctrl_state, c)
     out["diverged"] = trace.diverged
     return out
+
+
+def failed_runs(res, prefix=""):
+    """[N] bool: the run diverged, went non-finite or blew up on any channel."""
+    def any_ch(key):
+        v = np.asarray(res[f"{prefix}{key}"])
+        return v.reshape(v.shape[0], -1).any(-1)
+    return np.asarray(res[f"{prefix}diverged"]) | any_ch("nonfinite") | any_ch("blown_up")
 
 
 def channel_columns(name, arr, channels):
@@ -449,52 +465,68 @@ class Study(NamedTuple):
     out_dir: str
     resume: bool
     study_id: str
+    plan: Any = None          # what the command's `prepare(cfg)` built from the config
 
 
-def open_study(args, command, schema) -> Study:
-    """Load and check the config, prepare the output folder, set x64, join the cluster.
+def open_study(args, command, schema, prepare=None) -> Study:
+    """Load and check the config, check the output folder, set x64, join the cluster, run
+    `prepare(cfg)` (the command's whole validation and host-side setup), and only then
+    lock the folder and write config.json and study.json.
 
-    Everything here happens before JAX runs anything (x64 and distributed init need that).
+    So bad input of any kind exits with one line before a file is written or anything is
+    compiled. x64 and the distributed init precede `prepare`: JAX must not have run yet.
     """
     resume = args.resume is not None
     if args.config is None and not resume:
         raise ConfigError(f"{command}: --config FILE is required (or --resume DIR)")
+    if resume:
+        execution.stop_on_exists(args.resume, True)
     saved = os.path.join(args.resume, "config.json") if resume else None
     if args.config is not None:
-        user = config.load(FREE, args.config)          # the file's tables, unchecked
+        user = config.read_toml(args.config)          # the file's tables, unchecked
     elif saved and os.path.exists(saved):
-        user = execution.read_json(saved)
+        user = execution.read_json_checked(saved, f"--resume {args.resume}:")
     else:
         raise ConfigError(f"--resume {args.resume}: no config.json there (pass --config)")
     cfg = load_config(schema, user, args.set)
     if args.chunk_size is not None:
-        cfg["execution"]["chunk_size"] = int(args.chunk_size)
+        cfg["execution"]["chunk_size"] = args.chunk_size
     if args.no_plots:
         cfg["output"]["plots"] = False
     if cfg["execution"]["chunk_size"] < 1:
         raise ConfigError(f"config key execution.chunk_size = {cfg['execution']['chunk_size']}: "
-                          f"must be >= 1")
+                          f"must be an integer >= 1")
     stem = os.path.splitext(os.path.basename(args.config))[0] if args.config else command
     out_dir = (args.resume or args.out or cfg["output"]["dir"]
                or os.path.join("runs", f"{command}_{stem}"))
+    flag = "--resume" if resume else "--out"
+    execution.check_out_dir(out_dir, flag)
+    if not getattr(args, "distributed", False):     # a cluster checks on process 0, below
+        execution.check_unlocked(out_dir, flag)
     # plots and the folder are not part of what is computed; the rest is the study's identity
     ident = {k: v for k, v in cfg.items() if k != "output"}
     study_id = execution.fingerprint({"command": command, "config": ident})
     if resume:
         old = os.path.join(args.resume, "study.json")
-        if os.path.exists(old) and execution.read_json(old).get("study_id") != study_id:
+        if (os.path.exists(old) and execution.read_json_checked(
+                old, f"--resume {args.resume}:").get("study_id") != study_id):
             raise ConfigError(f"--resume {args.resume}: the study there was run with a "
                               f"different config (use a new --out)")
     execution.stop_on_exists(out_dir, resume)
     if cfg["execution"]["x64"]:
         jax.config.update("jax_enable_x64", True)
     execution.initialize_distributed(args)
+    if execution.is_writer():          # the other processes of a cluster never lock
+        execution.check_unlocked(out_dir, flag)
+    plan = prepare(cfg) if prepare is not None else None
     if execution.is_writer():
-        os.makedirs(out_dir, exist_ok=True)
+        execution.acquire_lock(out_dir, flag)
+        execution.remove_temp_files(out_dir)
         execution.atomic_write_json(os.path.join(out_dir, "config.json"), cfg)
         execution.atomic_write_json(os.path.join(out_dir, "study.json"),
                                     {"command": command, "study_id": study_id})
-    return Study(cfg, out_dir, resume, study_id)
+    execution.progress.note(out_dir)
+    return Study(cfg, out_dir, resume, study_id, plan)
 
 
 def write_summary(study: Study, command, results, timings, traces, chunks=None):
@@ -522,6 +554,6 @@ __all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_
            "run_chunks", "OUTPUT_SCHEMA", "WIND_SCHEMA", "base_schema", "ParamPath",
            "parse_path", "Setup", "build_setup", "simulator", "check_path", "entries",
            "base_value", "apply_paths", "validate_point", "scenario_wind", "check_references",
-           "reference_params", "keys", "stack_host", "run_metrics", "params_of",
+           "reference_params", "keys", "stack_host", "run_metrics", "failed_runs", "params_of",
            "channel_columns", "write_csv", "add_common_arguments", "Study", "load_config",
            "open_study", "write_summary", "plots_enabled", "pyplot", "G_COUNTERS", "METRICS"]

@@ -35,13 +35,35 @@ def _grid(center, span_log10, points):
     return np.array(list(itertools.product(*axes)))
 
 
+def check_tune(tcfg):
+    """The tune table: references, horizon, grid points, rounds, span and shrink."""
+    refs = tcfg["references"]
+    if not refs:
+        raise ConfigError("config key tune.references = []: must name at least one reference")
+    for k in ("points", "rounds"):
+        if tcfg[k] < 1:
+            raise ConfigError(f"config key tune.{k} = {tcfg[k]!r}: must be an integer >= 1")
+    span = tcfg["span"]
+    if len(span) != 2 or not 0 < span[0] < span[1]:
+        raise ConfigError(f"config key tune.span = {span!r}: must be [lo, hi] with "
+                          f"0 < lo < hi")
+    if not tcfg["shrink"] >= 1:
+        raise ConfigError(f"config key tune.shrink = {tcfg['shrink']!r}: must be >= 1 (the "
+                          f"log-span is divided by it each round)")
+
+
 def tune(cfg, say=print):
     """Tuned {channel: (kp, ki, kd)} and the cost at the optimum."""
     exp, tcfg = cfg["experiment"], cfg["tune"]
+    check_tune(tcfg)
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"])
+    steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"],
+                                key="tune.horizon")
     ctrl, base = build.build_pid(cfg["pid"], plant, dt)
     runs = [(paper.parse_run(r, plant.channels), False) for r in tcfg["references"]]
+    for i, (refs, _) in enumerate(runs):
+        for ref in refs.values():
+            build.check_reference_id(ref, f"tune.references[{i}]")
     sc = build.scenarios(plant, runs, cfg["gust"], exp["seed"])
     sim = loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=dt)
 
@@ -53,11 +75,6 @@ def tune(cfg, say=print):
 
     batched = jax.jit(jax.vmap(cost))
     lo, hi = tcfg["span"]
-    if int(tcfg["points"]) < 1 or int(tcfg["rounds"]) < 1:
-        raise ConfigError(f"config key tune.points/tune.rounds = {tcfg['points']}/"
-                          f"{tcfg['rounds']}: must be >= 1")
-    if not 0 < lo < hi:
-        raise ConfigError(f"config key tune.span = {[lo, hi]}: must satisfy 0 < lo < hi")
     center = np.full((3,), np.sqrt(lo * hi))
     span = 0.5 * np.log10(hi / lo)
     n_ch = len(plant.channels)

@@ -10,7 +10,7 @@ from sweeps.cli import main
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     path = tmp_path_factory.mktemp("bench") / "bench.json"
-    rc = main(["bench", "--quick", "--only", "update,reference", "--batches", "1,2",
+    rc = main(["bench", "--quick", "--only", "update,reference,numba", "--batches", "1,2",
                "--steps", "12", "--repeats", "1", "--quiet", "--json", str(path)])
     assert rc == 0
     return json.loads(path.read_text())
@@ -38,6 +38,27 @@ def test_jax_rows_carry_compile_memory_flops_and_ratios(result):
         glob[2]["traj_steps_per_s"] / glob[1]["traj_steps_per_s"])
     assert result["machine_peak"]["peak_flops_f32"] > 0
     assert "| workload |" in result["table_md"] and result["versions"]["jax"]
+
+
+def test_numba_peer_rows_and_ratios(result):
+    """With numba: one-trajectory and prange rows beside ours, ratios of the same run."""
+    pytest.importorskip("numba")
+    nb = [r for r in result["rows"] if r["group"] == "numba"]
+    serial = [r for r in nb if not r["parallel"]]
+    par = {r["threads"]: r for r in nb if r["parallel"]}
+    assert len(serial) == 1 and serial[0]["batch"] == 0 and serial[0]["dtype"] == "float64"
+    assert set(par) == {1, 2} and all(r["batch"] == 2 for r in par.values())
+    for r in nb:
+        assert r["traj_steps_per_s"] > 0 and r["cpu_traj_steps_per_s"] > 0 and r["load_1m"] >= 0
+        assert r["vs_reference"] > 0
+    ours = next(r for r in result["rows"] if r["group"] == "update" and r["batch"] == 2
+                and r["g_mode"] == "global")
+    for t in (1, 2):
+        assert ours[f"vs_numba_{t}t"] == pytest.approx(
+            ours["traj_steps_per_s"] / par[t]["traj_steps_per_s"])
+        assert ours[f"vs_numba_{t}t_cpu"] == pytest.approx(
+            ours["cpu_traj_steps_per_s"] / par[t]["cpu_traj_steps_per_s"])
+    assert "Numba: update, prange 2 thr" in result["table_md"]
 
 
 def test_machine_peak_is_cores_lanes_fma_clock():

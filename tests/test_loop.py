@@ -38,19 +38,26 @@ def test_vmapped_batch_equals_one_by_one(setup):
         for a, b in zip(jax.tree_util.tree_leaves(one),
                         jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[i], batched))):
             np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float),
-                                       rtol=1e-6, atol=1e-6)
+                                       rtol=1e-12, atol=1e-12)
 
 
 def test_vmapped_over_params_equals_one_by_one(setup):
     plant, pp, ctrl, gp, sc = setup
     sim = loop.build_simulate(plant, ctrl, horizon_steps=200, dt=plant.dt)
     s0 = jax.tree_util.tree_map(lambda x: x[1], sc)
+    # rho_b and the first sliding gain: rho_b alone leaves this 200-step run unchanged
     rho = jnp.asarray([0.005, 0.02, 0.08])
-    gps = jax.vmap(lambda r: gp._replace(rho_b=jnp.broadcast_to(r, gp.rho_b.shape)))(rho)
+    a0 = jnp.asarray([0.1, 0.3, 0.6])
+    gps = jax.vmap(lambda r, a: gp._replace(rho_b=jnp.broadcast_to(r, gp.rho_b.shape),
+                                            alpha_init=gp.alpha_init.at[..., 0].set(a)))(rho, a0)
     batched = jax.jit(jax.vmap(sim, in_axes=(None, 0, None)))(pp, gps, s0)
     for i in range(3):
         one = jax.jit(sim)(pp, jax.tree_util.tree_map(lambda x: x[i], gps), s0)
-        np.testing.assert_allclose(np.asarray(one.u), np.asarray(batched.u[i]), rtol=1e-6, atol=1e-6)
+        for a, b in zip(jax.tree_util.tree_leaves(one),
+                        jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[i], batched))):
+            np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float),
+                                       rtol=1e-12, atol=1e-12)
+    assert len({float(batched.sum_e2[i, 0]) for i in range(3)}) == 3   # the batch differs
 
 
 def test_record_stride_keeps_exact_accumulators(setup):
@@ -112,10 +119,19 @@ def test_diverged_run_is_flagged_and_frozen():
     cp = loop.stack([pid.make_pid_params(kp=-50.0, dt=plant.dt)])   # unstable on purpose
     sc = loop.Scenario(loop.stack([references.make_reference("const10")]), wind.none(),
                        jax.random.PRNGKey(0), jnp.zeros((1,)))
-    tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), horizon_steps=3000,
+    # 800 steps test what 3,000 did: z falls past the bound at step 623 (measured)
+    tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), horizon_steps=800,
                                      dt=plant.dt, diverge_bound=100.0))(pp, cp, sc)
     assert bool(tr.diverged)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(tr.plant_state))
+    leaves = jax.tree_util.tree_leaves(tr.plant_state)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    # frozen at the last state inside the bound: the output stops moving after it moved
+    assert all(np.all(np.abs(np.asarray(x)) <= 100.0) for x in leaves)
+    y = np.asarray(tr.y[:, 0])
+    frozen = np.flatnonzero(np.diff(y) != 0)[-1] + 1
+    assert 500 < frozen < 750 and abs(y[frozen] - y[0]) > 1.0, (frozen, y[frozen])
+    e = np.asarray(tr.r[:, 0] - tr.y[:, 0])
+    assert float(tr.sum_e2[0]) < float(np.sum(e * e))         # stopped accumulating
 
 
 def test_bad_build_arguments():

@@ -179,16 +179,172 @@ class FakeTrace(NamedTuple):
 
 
 def test_summarize_trace_per_channel():
+    """Channel 0: a ramp to const10's level (exact under linear interpolation); channel 1
+    tracks sine1 exactly. Every value against the closed form or the reference below."""
     t = jnp.linspace(0.0, 10.0, 201)
     stacked = R.stack_references(["const10", "sine1"])
     r = VREF(t, stacked)[0].T         # [T, 2]
-    y = r - 0.1
+    ramp = 10.0 * jnp.clip(t / 2.0, 0.0, 1.0)
+    y = jnp.stack([ramp, r[:, 1]], axis=1)
     tr = FakeTrace(t, r, y, 0 * y, jnp.zeros(r.shape, jnp.int32), jnp.asarray([4.0, 9.0]),
                    jnp.asarray(100), jnp.asarray([1.0, 2.0]), jnp.asarray(False))
     out = jax.jit(M.summarize_trace)(tr, stacked)
     np.testing.assert_allclose(out["rmse"], [0.2, 0.3])
     np.testing.assert_allclose(out["max_abs_u"], [1.0, 2.0])
-    assert out["rise_time"].shape == (2,) and not bool(jnp.any(out["nonfinite"]))
+    # ramp 0 -> 10 in 2 s: 10 % at 0.2 s, 90 % at 1.8 s, within 2 % (0.2 m) from 1.96 s
+    np.testing.assert_allclose([out["t10"][0], out["t90"][0]], [0.2, 1.8], rtol=1e-12)
+    np.testing.assert_allclose(out["rise_time"][0], 1.6, rtol=1e-12)
+    np.testing.assert_allclose(out["settling_time"][0], 1.96, rtol=1e-12)
+    # sine1: y_init = 0, y_final = the excursion 1, settled (|r - y| = 0) from t[0]
+    tn, yn = np.asarray(t), np.asarray(y[:, 1])
+    lo, hi = ref_crossing(tn, yn, 0.1, 1), ref_crossing(tn, yn, 0.9, 1)
+    np.testing.assert_allclose(out["rise_time"][1], hi - lo, rtol=1e-12)
+    assert float(out["settling_time"][1]) == 0.0
+    assert not bool(jnp.any(out["nonfinite"]))
+    tr_div = tr._replace(diverged=jnp.asarray(True))
+    assert bool(jnp.all(jax.jit(M.summarize_trace)(tr_div, stacked)["nonfinite"]))
+
+
+# --- stepinfo semantics on hand-built signals --------------------------------------------
+#
+# The reference below says the semantics in plain loops (the docstring of metrics.py):
+# a level is reached at the first sample at or past it (in the direction of Δ), the
+# crossing interpolated linearly with the previous sample; settled after the last
+# sample outside the band, the entry interpolated with the next one; times from t[0].
+
+def ref_crossing(t, y, level, direction):
+    for i in range(len(y)):
+        if direction * (y[i] - level) >= 0:
+            if i == 0:
+                return float(t[0])
+            return float(t[i - 1] + (level - y[i - 1]) / (y[i] - y[i - 1]) * (t[i] - t[i - 1]))
+    return math.nan
+
+
+def ref_settling(t, err, band):
+    outside = [k for k in range(len(err)) if not err[k] <= band]
+    if not band > 0 or (outside and outside[-1] == len(err) - 1):
+        return math.nan
+    if not outside:
+        return 0.0
+    k = outside[-1]
+    return float(t[k] + (err[k] - band) / (err[k] - err[k + 1]) * (t[k + 1] - t[k]) - t[0])
+
+
+def ref_step_info(t, y, y_init, y_final, settle_ref=None, frac=0.02):
+    delta = y_final - y_init
+    if delta == 0:
+        return dict.fromkeys(("rise_time", "settling_time", "t10", "t90"), math.nan)
+    d = math.copysign(1.0, delta)
+    t10 = ref_crossing(t, y, y_init + 0.1 * delta, d)
+    t90 = ref_crossing(t, y, y_init + 0.9 * delta, d)
+    target = y_final if settle_ref is None else np.asarray(settle_ref)
+    return {"rise_time": t90 - t10 if not math.isnan(t90) else math.nan,
+            "settling_time": ref_settling(t, np.abs(np.asarray(y) - target), frac * abs(delta)),
+            "t10": t10 - t[0], "t90": t90 - t[0]}
+
+
+def _check(si, expected):
+    for key, v in expected.items():
+        got = float(si[key])
+        if math.isnan(v):
+            assert math.isnan(got), (key, got)
+        else:
+            assert got == pytest.approx(v, rel=1e-12, abs=1e-12), (key, got, v)
+
+
+HAND = {
+    # rising, overshoot to 1.2, last outside the 2 % band at t = 5 (|e| = 0.05), 0.01 at 6
+    "overshoot": ([0, 1, 2, 3, 4, 5, 6, 7, 8], [0, 0.2, 0.6, 1.0, 1.2, 1.05, 0.99, 1.0, 1.0],
+                  0.0, 1.0, dict(t10=0.5, t90=2.75, rise_time=2.25, settling_time=5.75)),
+    # falling 3 -> 1 from t0 = 10: levels 2.8 and 1.2, band 0.04, times from t[0]
+    "falling": ([10, 11, 12, 13, 14, 15, 16], [3, 3, 2.6, 1.8, 1.0, 0.9, 1.0], 3.0, 1.0,
+                dict(t10=1.5, t90=3.75, rise_time=2.25, settling_time=5.6)),
+    # uneven sampling: the interpolation is in t, not in the sample index
+    "uneven": ([0, 0.5, 2.0, 2.5, 6.0], [0, 0, 1.0, 2.0, 2.0], 0.0, 2.0,
+               dict(t10=0.8, t90=2.4, rise_time=1.6, settling_time=2.48)),
+    # reaches 90 % on a sample exactly; y(0) above the 10 % level: t10 = 0
+    "on_sample": ([0, 1, 2, 3], [0.5, 0.7, 0.9, 1.0], 0.0, 1.0,
+                  dict(t10=0.0, t90=2.0, rise_time=2.0, settling_time=2.8)),
+    # leaves the band again after entering it: only the last entry counts
+    "re_exit": ([0, 1, 2, 3, 4, 5], [0, 1.0, 1.0, 1.1, 1.0, 1.0], 0.0, 1.0,
+                dict(t10=0.1, t90=0.9, rise_time=0.8, settling_time=3.8)),
+    # negative levels, rising: y_init = -4, y_final = -2 (Δ = 2)
+    "negative": ([0, 1, 2, 3], [-4.0, -3.0, -2.0, -2.0], -4.0, -2.0,
+                 dict(t10=0.2, t90=1.8, rise_time=1.6, settling_time=1.96)),
+    # never reaches 90 %: rise NaN, t10 defined; ends outside the band: settling NaN
+    "short": ([0, 1, 2], [0.0, 0.5, 0.8], 0.0, 1.0,
+              dict(t10=0.2, t90=math.nan, rise_time=math.nan, settling_time=math.nan)),
+}
+
+
+@pytest.mark.parametrize("case", list(HAND))
+def test_step_info_hand_built(case):
+    t, y, y0, yf, expected = HAND[case]
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    si = jax.jit(M.step_info)(jnp.asarray(t), jnp.asarray(y), y0, yf)
+    _check(si, expected)
+    _check(si, ref_step_info(t, y, y0, yf))      # the hand values are the semantics'
+
+
+def test_step_info_settles_on_a_trace_and_custom_levels():
+    t = np.arange(6.0)
+    y = np.array([0.0, 0.5, 1.5, 2.6, 3.05, 3.0])
+    ref = np.array([0.0, 1.0, 2.0, 3.0, 3.0, 3.0])
+    si = jax.jit(M.step_info)(jnp.asarray(t), jnp.asarray(y), 0.0, 3.0, jnp.asarray(ref))
+    # band 0.06 around the trace: |r - y| = 0, .5, .5, .4, .05, 0 -> entry between 3 and 4
+    np.testing.assert_allclose(si["settling_time"], 3 + (0.4 - 0.06) / 0.35, rtol=1e-12)
+    np.testing.assert_allclose(si["settling_time"], ref_settling(t, np.abs(y - ref), 0.06),
+                               rtol=1e-12)
+    # 5 % band, 20-80 % rise levels
+    si = jax.jit(M.step_info, static_argnames=("settle_frac", "rise_limits"))(
+        jnp.asarray(t), jnp.asarray(y), 0.0, 3.0, settle_frac=0.05, rise_limits=(0.2, 0.8))
+    np.testing.assert_allclose([si["t10"], si["t90"]], [1.1, 2.0 + 0.9 / 1.1], rtol=1e-12)
+    np.testing.assert_allclose(si["settling_time"], 3 + (0.4 - 0.15) / 0.35, rtol=1e-12)
+
+
+def test_step_info_matches_the_reference_on_random_signals():
+    rng = np.random.default_rng(3)
+    fn = jax.jit(M.step_info)
+    for _ in range(40):
+        n = int(rng.integers(5, 40))
+        t = np.cumsum(rng.uniform(0.1, 1.0, n)) + rng.normal()
+        y0, yf = rng.normal(), rng.normal() * 3
+        # a noisy approach to y_final, ending inside the band half of the time
+        y = yf + (y0 - yf) * np.exp(-np.linspace(0, rng.uniform(2, 8), n)) \
+            + rng.normal(size=n) * 0.05 * abs(yf - y0) * np.linspace(1, 0, n) ** 3
+        y[0] = y0
+        if rng.random() < 0.3:
+            y[-1] = yf + 0.1 * (yf - y0)
+        _check(fn(jnp.asarray(t), jnp.asarray(y), y0, yf), ref_step_info(t, y, y0, yf))
+
+
+def test_settling_time_edges():
+    t = jnp.asarray([1.0, 2.0, 3.0, 4.0])
+    st = jax.jit(M.settling_time)
+    assert float(st(t, jnp.asarray([0.5, 0.3, 0.1, 0.0]), 0.2)) == pytest.approx(1.5, abs=1e-12)
+    assert float(st(t, jnp.asarray([0.1, 0.1, 0.1, 0.1]), 0.2)) == 0.0       # never outside
+    assert float(st(t, jnp.asarray([0.2, 0.2, 0.2, 0.2]), 0.2)) == 0.0       # on the edge: in
+    assert np.isnan(st(t, jnp.asarray([0.0, 0.0, 0.0, 0.3]), 0.2))          # outside at the end
+    assert np.isnan(st(t, jnp.asarray([0.0, 0.0, 0.0, 0.0]), 0.0))          # band not positive
+    assert float(st(t, jnp.asarray([np.nan, 0.5, 0.1, 0.0]), 0.2)) == pytest.approx(
+        1.75, abs=1e-12)                                                     # NaN is outside
+    assert float(st(t, jnp.asarray([0.3, np.nan, 0.1, 0.0]), 0.2)) == pytest.approx(
+        2.0, abs=1e-12)                 # entry after a NaN sample: at the next sample
+
+
+def test_summarize_uses_the_reference_rule_on_a_coarse_step():
+    """A 0 -> 2 step at t = 1 (kind step): y_final = r[-1] = 2, |y - 2| band 0.04."""
+    t = jnp.arange(0.0, 8.0, 1.0)
+    p = R.make_reference("step", t1=1.0, a1=2.0, t2=1.0, a2=0.0)
+    r, _ = jax.jit(R.reference)(t, p)
+    np.testing.assert_allclose(r, [0, 2, 2, 2, 2, 2, 2, 2])
+    y = jnp.asarray([0.0, 0.0, 1.0, 2.0, 2.1, 2.05, 2.0, 2.0])
+    s = jax.jit(M.summarize)(t, y, r, y - r, jnp.zeros(8, jnp.int32), p)
+    _check(s, dict(t10=1.2, t90=2.8, rise_time=1.6, settling_time=5.0 + 0.01 / 0.05))
+    np.testing.assert_allclose(s["rmse"], np.sqrt(np.mean(np.square(np.asarray(y - r)))),
+                               rtol=1e-14)
+    np.testing.assert_allclose(s["max_abs_u"], 2.0)
 
 
 def test_step_info_gradient_finite():

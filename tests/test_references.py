@@ -1,7 +1,6 @@
 """References: the spec's values, analytic ṙ, mixed-kind vmap, validation."""
 import csv
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +10,6 @@ import pytest
 from gcjax import references as R
 
 REF = jax.jit(R.reference)   # one compile per input shape, reused by every test
-PAPER_CSV = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "paper", "bifw_table.csv")
 
 
 def r_at(name, t, **kw):
@@ -49,7 +47,18 @@ def test_rdot_values(name, t, expected):
     assert r_at(name, t)[1] == pytest.approx(expected, abs=1e-9)
 
 
-needs_csv = pytest.mark.skipif(not os.path.exists(PAPER_CSV), reason="shared/paper not present")
+def test_missing_shared_data_skips_locally_and_fails_in_ci(tmp_path):
+    from shared_data import shared_file
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "paper" / "t.csv").write_text("x\n")
+    assert shared_file("paper/t.csv", root=tmp_path, environ={"CI": "true"}).exists()
+    with pytest.raises(pytest.skip.Exception, match="missing"):
+        shared_file("paper/absent.csv", root=tmp_path, environ={})
+    for ci in ("", "0", "false"):
+        with pytest.raises(pytest.skip.Exception):
+            shared_file("paper/absent.csv", root=tmp_path, environ={"CI": ci})
+    with pytest.raises(pytest.fail.Exception, match="CI must run"):
+        shared_file("paper/absent.csv", root=tmp_path, environ={"CI": "true"})
 
 
 def test_ids():
@@ -58,19 +67,17 @@ def test_ids():
                                  "sine1")
 
 
-@needs_csv
-def test_ids_match_paper_table():
-    with open(PAPER_CSV) as f:
+def test_ids_match_paper_table(paper_csv):
+    with open(paper_csv) as f:
         ids = list(dict.fromkeys(row["reference"] for row in csv.DictReader(f)))
     assert set(ids) == set(R.BIFW_REFERENCES) and len(R.BIFW_REFERENCES) == 12
     assert set(R.HEXA_REFERENCES) == {"altitude", "roll", "pitch"}
     assert all(k in R.PRESETS for ids in R.HEXA_REFERENCES.values() for k in ids)
 
 
-@needs_csv
-def test_excursion_matches_paper_max_amplitude():
+def test_excursion_matches_paper_max_amplitude(paper_csv):
     """The table's 'maximum amplitude' is the Δ level the metrics use for non-step kinds."""
-    with open(PAPER_CSV) as f:
+    with open(paper_csv) as f:
         amp = {row["reference"]: float(row["max_amplitude_m"]) for row in csv.DictReader(f)}
     for name in R.BIFW_REFERENCES:
         p = R.make_reference(name)
