@@ -20,6 +20,9 @@ G_LAWS = ("paper", "leak")
 #: How α evolves: "paper" (Kayacan's |u_ARC| ramp, only rises while ν = 0) or
 #: "gradient" (sign-carrying: α̇_j = γ_j (s x_j - ν_j α_j), s the sliding variable).
 ALPHA_LAWS = ("paper", "gradient")
+#: The learning parts `learn` can switch on: consequents (ω and G, step 5), the sliding
+#: gains (α, step 6) and the structure (rules after the first one, steps 8-10).
+LEARN_PARTS = ("consequents", "alpha", "structure")
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,9 @@ class GSpec:
       GParams.x_scale and clipped to [-1, 1].
     g_law, alpha_law: the learning laws of G and α (G_LAWS, ALPHA_LAWS); "paper"
       is the print's.
+    learn: the parts that learn (LEARN_PARTS); a part left out keeps its state bit for
+      bit: ω and G, or α, or every rule field once the first rule exists (no growth,
+      no premise adaptation, no prune or merge). () is the fixed law u = u_ARC(α_init).
     """
 
     capacity: int
@@ -48,6 +54,7 @@ class GSpec:
     consequent_inputs: tuple | None = None
     g_law: str = "paper"
     alpha_law: str = "paper"
+    learn: tuple = LEARN_PARTS
 
     def __post_init__(self):
         integer("capacity", self.capacity, lo=1)
@@ -78,6 +85,11 @@ class GSpec:
                 fail("consequent_inputs", ci,
                      f"None or a tuple of distinct names from {CONSEQUENT_INPUTS}")
             object.__setattr__(self, "consequent_inputs", ci)
+        ln = self.learn
+        if isinstance(ln, str) or not isinstance(ln, (tuple, list)) or any(
+                p not in LEARN_PARTS for p in ln) or len(set(ln)) != len(tuple(ln)):
+            fail("learn", ln, f"a tuple of distinct names from {LEARN_PARTS}")
+        object.__setattr__(self, "learn", tuple(p for p in LEARN_PARTS if p in ln))
         for name in ("prune", "merge"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, getattr(self, name), "True or False")

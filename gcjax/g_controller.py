@@ -50,25 +50,35 @@ def g_controller(spec: GSpec) -> Controller:
         psi = regressor(spec, lam, xe)                                       # 5
         G_in, Gpsi, bad_G = repair_G(spec, state.G, g_times(spec, state.G, psi), psi, params)
         n_rep = n_rep + bad_G.astype(jnp.int32)
-        G_l, omega_l = consequents(spec, G_in, Gpsi, state.omega, psi, u_arc, dt)
-        if spec.g_law == "leak":
-            G_l = leak_G(spec, G_l, params)
-        G = jnp.where(sat, G_in, G_l)
-        omega = jnp.where(sat, state.omega, omega_l)
+        G, omega = G_in, state.omega
+        if "consequents" in spec.learn:
+            G_l, omega_l = consequents(spec, G_in, Gpsi, state.omega, psi, u_arc, dt)
+            if spec.g_law == "leak":
+                G_l = leak_G(spec, G_l, params)
+            G = jnp.where(sat, G_in, G_l)
+            omega = jnp.where(sat, state.omega, omega_l)
         x_arc = jnp.stack([e, edot, int_e])                                  # 6
-        alpha = jnp.where(sat, alpha, alpha_step(spec, alpha, u_arc, x_arc, params))
+        if "alpha" in spec.learn:
+            alpha = jnp.where(sat, alpha, alpha_step(spec, alpha, u_arc, x_arc, params))
         err_n, err_mean, err_m2, level, rising = error_trend(               # 7
             state.err_n, state.err_mean, state.err_m2, state.err_prev, u_arc)
         state = state._replace(G=G, omega=omega, alpha=alpha, int_e=int_e, err_n=err_n,
                                err_mean=err_mean, err_m2=err_m2, err_prev=level)
 
+        before = state
         state, s8 = vigilance(spec, state, z, m, logv, L, rising, params)   # 8 (and 11)
         freed = gone = jnp.zeros((spec.capacity,), bool)
         merged = jnp.asarray(False)
-        if spec.prune:                                                       # 9
+        evolve = "structure" in spec.learn
+        if spec.prune and evolve:                                            # 9
             state, freed = prune(spec, state, s8, params)
-        if spec.merge:                                                       # 10
+        if spec.merge and evolve:                                            # 10
             state, merged, gone = merge(spec, state, s8, params)
+        if not evolve:   # only the first rule is created; the rules then stay as they are
+            first = ~jnp.any(before.active)
+            state = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), state, before)
+            s8 = s8._replace(case=jnp.where(first, s8.case, -2), grew=s8.grew & first,
+                             new=s8.new & first, overflow=s8.overflow & first)
         # G rows/columns of created and freed slots become canonical in one pass.
         G = reset_G_slots(spec, state.G, s8.new | freed | gone, params.g0)
 

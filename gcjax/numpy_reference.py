@@ -81,7 +81,8 @@ class RefController:
 
     def __init__(self, capacity, features=("e", "edot"), g_mode="global",
                  prune=False, merge=False, width_init="kfs", consequent_inputs=None,
-                 g_law="paper", alpha_law="paper", **params):
+                 g_law="paper", alpha_law="paper",
+                 learn=("consequents", "alpha", "structure"), **params):
         if int(capacity) < 1:
             raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
         features = tuple(features)
@@ -101,6 +102,9 @@ class RefController:
             raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
         if alpha_law not in ("paper", "gradient"):
             raise ValueError(f"alpha_law={alpha_law!r}: must be 'paper' or 'gradient'")
+        learn = tuple(learn)
+        if any(part not in ("consequents", "alpha", "structure") for part in learn):
+            raise ValueError(f"learn={learn!r}: names from consequents, alpha, structure")
         unknown = set(params) - set(DEFAULTS)
         if unknown:
             raise ValueError(f"params {sorted(unknown)!r}: unknown, allowed {sorted(DEFAULTS)}")
@@ -113,6 +117,7 @@ class RefController:
         self.consequent_inputs = consequent_inputs
         self.g_law = g_law
         self.alpha_law = alpha_law
+        self.learn = set(learn)
         self.k = len(features)
         self.n = 1 + (self.k if consequent_inputs is None else len(consequent_inputs))
         p = {**DEFAULTS, **params}
@@ -396,22 +401,26 @@ class RefController:
                               -p["u_arc_max"], p["u_arc_max"]))
         u = u_arc - u_g
         if not sat:
-            if self.rules:                                              # 5
+            if self.rules and "consequents" in self.learn:              # 5
                 self._adapt_consequents(lam, xe, u_arc)
-            if self.alpha_law == "paper":                               # 6
-                drive = abs(u_arc)
-            else:   # sliding variable s = u_ARC / α1 times each gain's own signal
-                drive = (u_arc / a1) * np.array([e, edot, self.int_e])
-            self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"]
-                                 * (drive - p["nu"] * self.alpha),
-                                 p["alpha_min"], p["alpha_max"])
+            if "alpha" in self.learn:                                   # 6
+                if self.alpha_law == "paper":
+                    drive = abs(u_arc)
+                else:   # sliding variable s = u_ARC / α1 times each gain's own signal
+                    drive = (u_arc / a1) * np.array([e, edot, self.int_e])
+                self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"]
+                                     * (drive - p["nu"] * self.alpha),
+                                     p["alpha_min"], p["alpha_max"])
         rising = self._error_trend(u_arc)                               # 7
-        case, grew, win = self._structure(z, m, logv, rising)           # 8
         pruned = merged = False
-        if self.prune and not grew:                                     # 9
-            pruned = self._prune() > 0
-        if self.merge and not grew:                                     # 10
-            merged = self._merge(win)
+        if self.rules and "structure" not in self.learn:   # frozen: the rules stay as they are
+            case, grew = -2, False
+        else:
+            case, grew, win = self._structure(z, m, logv, rising)       # 8
+            if self.prune and not grew:                                 # 9
+                pruned = self._prune() > 0
+            if self.merge and not grew:                                 # 10
+                merged = self._merge(win)
         info = dict(u_arc=u_arc, u_g=u_g, n_rules=len(self.rules), case=case,
                     grew=grew, pruned=pruned, merged=merged)
         self.u_last = u

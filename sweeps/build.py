@@ -3,6 +3,8 @@
 Shared by every command. The config sections it reads (schemas below) are the same
 in the paper experiment and the studies, so a study config can reuse a paper config.
 """
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,7 +27,10 @@ EXPERIMENT_SCHEMA = {
 }
 G_SCHEMA = {
     "spec": {"capacity": 16, "features": ["e", "edot"], "g_mode": "global", "prune": False,
-             "merge": False, "width_init": "kfs"},
+             "merge": False, "width_init": "kfs",
+             "consequent_inputs": [],   # [] = the premise features (the paper)
+             "g_law": "paper", "alpha_law": "paper",
+             "learn": ["consequents", "alpha", "structure"]},
     "params": FREE,          # gcjax.make_params overrides shared by every channel
     "channels": FREE,        # channel name -> overrides for that channel only
 }
@@ -37,6 +42,7 @@ GUST_SCHEMA = {"amplitude": 40.0, "direction": [1.0, 0.0, 0.0], "start": 2.0, "r
                "hold": 2.0}
 
 PLANTS = ("fwmav", "hexacopter", "vertical_mass")
+TS_INPUTS = ("e", "edot", "int_e")
 #: hexacopter CG loops regulate attitude (cg_output="attitude"): they follow these references
 CHANNEL_ALIAS = {"cg_x": "pitch", "cg_y": "roll"}
 
@@ -50,14 +56,72 @@ def _prefixed(where, fn, *args, **kwargs):
     """Call a component's validator, prefixing its one-line error with the config table."""
     try:
         return fn(*args, **kwargs)
-    except InputError as exc:
+    except ValueError as exc:  # InputError, or a component's own one-line ValueError
         raise ConfigError(f"config {where}: {str(exc).splitlines()[0]}") from None
     except TypeError as exc:  # an unknown keyword of a make_params
         raise ConfigError(f"config {where}: {exc}") from None
 
 
+SEED_MAX = 2**31 - 1
+
+
+def _int_at_least(key, value, lo, hi=None):
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (
+            hi is not None and value > hi):
+        span = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ConfigError(f"config key {key} = {value!r}: must be an integer {span}")
+    return value
+
+
+def check_experiment(exp, where="experiment"):
+    """The experiment table's ranges (types and finiteness are the schema's)."""
+    _int_at_least(f"{where}.seed", exp["seed"], 0, SEED_MAX)
+    _int_at_least(f"{where}.n_sub", exp["n_sub"], 1)
+    _int_at_least(f"{where}.record_every", exp["record_every"], 1)
+    for key in ("horizon", "quick_horizon"):
+        if key in exp and not exp[key] > 0:
+            raise ConfigError(f"config key {where}.{key} = {exp[key]!r}: must be > 0 (s)")
+    if exp["dt"] < 0:
+        raise ConfigError(f"config key {where}.dt = {exp['dt']!r}: must be > 0 "
+                          f"(0 = plant default)")
+
+
+def check_ts(tcfg, need_train=False):
+    """The TS table: inputs, rule count, ridge, consequents, training references; returns
+    its controller (so nothing about it fails after the PID batch has run)."""
+    inputs = tuple(tcfg["inputs"])
+    if inputs not in (TS_INPUTS[:2], TS_INPUTS):
+        raise ConfigError(f"config key ts.inputs = {list(inputs)}: must be [\"e\", \"edot\"] "
+                          f"or [\"e\", \"edot\", \"int_e\"]")
+    _int_at_least("ts.n_rules", tcfg["n_rules"], 1)
+    if tcfg["ridge"] < 0:
+        raise ConfigError(f"config key ts.ridge = {tcfg['ridge']!r}: must be >= 0")
+    _check_choice("ts.consequents", tcfg["consequents"], ("local", "global"))
+    refs = tcfg["train_references"]
+    if need_train and not refs:
+        raise ConfigError("config key ts.train_references = []: must name at least one "
+                          "reference id")
+    for i, r in enumerate(refs):
+        check_reference_id(r, f"ts.train_references[{i}]")
+    return ts_fuzzy.ts_controller(n_rules=tcfg["n_rules"], n_inputs=len(inputs))
+
+
+def check_reference_id(name, key):
+    """A reference id that `references.make_reference` knows."""
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"config key {key} = {name!r}: must be a reference id")
+    try:
+        references.make_reference(name)
+    except (InputError, TypeError) as exc:
+        msg = str(exc).splitlines()[0]
+        msg = msg[msg.index("must be"):] if "must be" in msg else msg
+        raise ConfigError(f"config key {key} = {name!r}: {msg}") from None
+    return name
+
+
 def build_plant(exp, plant_overrides):
     """(plant, plant_params, dt) from the experiment table and the `plant` table."""
+    check_experiment(exp)
     _check_choice("experiment.plant", exp["plant"], PLANTS)
     if exp["plant"] == "fwmav":
         _check_choice("experiment.fidelity", exp["fidelity"], ("resolved", "averaged"))
@@ -74,16 +138,21 @@ def build_plant(exp, plant_overrides):
     return plant, pp, float(dt)
 
 
-def horizon_steps(exp, dt, horizon=None):
-    """Number of control steps, rounded down to a multiple of record_every."""
-    m = int(exp["record_every"])
-    if m < 1:
-        raise ConfigError(f"config key experiment.record_every = {m}: must be >= 1")
+def horizon_steps(exp, dt, horizon=None, key="experiment.horizon"):
+    """Number of control steps: the horizon must be a whole number of steps of `dt`, and
+    that number a multiple of record_every (nothing is rounded away silently)."""
+    m = _int_at_least("experiment.record_every", exp["record_every"], 1)
     h = exp["horizon"] if horizon is None else horizon
-    steps = int(round(h / dt)) // m * m
-    if steps < m:
-        raise ConfigError(f"config key experiment.horizon = {h}: must cover at least "
-                          f"record_every = {m} steps of dt = {dt}")
+    if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
+        raise ConfigError(f"config key {key} = {h!r}: must be a finite number > 0 (s)")
+    n = h / dt
+    steps = int(round(n))
+    if abs(n - steps) > 1e-6 * max(1.0, n) or steps < 1:
+        raise ConfigError(f"config key {key} = {h!r}: must be a whole number of steps of "
+                          f"dt = {dt:g} s")
+    if steps % m:
+        raise ConfigError(f"config key {key} = {h!r}: its {steps} steps must be a multiple "
+                          f"of experiment.record_every = {m}")
     return steps
 
 
@@ -99,7 +168,9 @@ def g_spec(gcfg):
     s = gcfg["spec"]
     return _prefixed("g.spec", gcjax.GSpec, capacity=s["capacity"], features=tuple(s["features"]),
                      g_mode=s["g_mode"], prune=s["prune"], merge=s["merge"],
-                     width_init=s["width_init"])
+                     width_init=s["width_init"],
+                     consequent_inputs=tuple(s["consequent_inputs"]) or None,
+                     g_law=s["g_law"], alpha_law=s["alpha_law"], learn=tuple(s["learn"]))
 
 
 def build_g(gcfg, plant, dt):
@@ -126,6 +197,8 @@ def wind_for(gust_cfg, with_gust):
     if not with_gust:
         return wind.none()
     g = gust_cfg
+    if len(g["direction"]) != 3:
+        raise ConfigError(f"config key gust.direction = {g['direction']!r}: must be 3 numbers")
     return _prefixed("gust", wind.gust, amplitude=g["amplitude"], direction=tuple(g["direction"]),
                      start=g["start"], ramp_up=g["ramp_up"], hold=g["hold"])
 
@@ -138,7 +211,7 @@ def reference_set(plant, run_refs):
     out = []
     for ch in plant.channels:
         name = run_refs.get(ch) or run_refs.get(CHANNEL_ALIAS.get(ch, ""))
-        out.append(_prefixed(f"reference {ch}", references.make_reference, name)
+        out.append(_prefixed(f"reference {ch} = {name!r}", references.make_reference, name)
                    if name else references.make_reference("step", a1=0.0, a2=0.0))
     return loop.stack(out)
 
@@ -155,11 +228,8 @@ def scenarios(plant, runs, gust_cfg, seed=0):
 
 def fit_ts_from_traces(tcfg, traces, dt, channel=0):
     """Train the TS baseline on a PID batch's recorded (e, ė(, ∫e)) -> u (record_every = 1)."""
+    check_ts(tcfg)
     inputs = tuple(tcfg["inputs"])
-    allowed = ("e", "edot", "int_e")
-    if inputs not in (allowed[:2], allowed):
-        raise ConfigError(f"config key ts.inputs = {list(inputs)}: must be [\"e\", \"edot\"] "
-                          f"or [\"e\", \"edot\", \"int_e\"]")
     e = np.asarray(traces.e[..., channel])
     cols = [e, np.asarray(traces.edot[..., channel])]
     if "int_e" in inputs:
@@ -175,5 +245,6 @@ def fit_ts_from_traces(tcfg, traces, dt, channel=0):
 
 
 __all__ = ["EXPERIMENT_SCHEMA", "G_SCHEMA", "PID_SCHEMA", "TS_SCHEMA", "GUST_SCHEMA",
+           "check_experiment", "check_ts", "check_reference_id",
            "build_plant", "horizon_steps", "g_spec", "build_g", "build_pid", "wind_for",
            "reference_set", "scenarios", "fit_ts_from_traces"]

@@ -1,7 +1,9 @@
 """Argument parsing and dispatch for `python -m sweeps COMMAND`.
 
 Each command lives in its own module exposing `add_arguments(parser)` and
-`run(args) -> int`. Bad input (any `InputError`) exits with status 2 and one line.
+`run(args) -> int`; one entry of `COMMANDS` registers it. Bad input (any `InputError`,
+or a bad argument) exits with status 2 and one line on stderr; Ctrl-C exits with
+status 130 and one line saying what was kept and how to resume.
 """
 import argparse
 import importlib
@@ -16,15 +18,23 @@ COMMANDS = {
     "grid": ("sweeps.grid", "hyperparameter sweep over a grid, one compile"),
     "montecarlo": ("sweeps.montecarlo", "Monte Carlo wind robustness over N keys"),
     "grad": ("sweeps.grad", "gradients of a tracking cost w.r.t. the sliding gains, and tuning"),
+    "ablation": ("sweeps.ablation", "what each learning part is worth: variants, tuned "
+                 "baselines, held-out references"),
     "bench": ("sweeps.bench", "throughput benchmark against the NumPy reference"),
 }
 
 
 class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (no usage block): exit 2."""
+
     def error(self, message):
-        self.print_usage(sys.stderr)
-        print(f"error: {message}", file=sys.stderr)
+        first = " ".join(str(message).split())
+        print(f"error: {first} (python -m sweeps {self._command()}--help)", file=sys.stderr)
         sys.exit(2)
+
+    def _command(self):
+        parts = self.prog.split()
+        return f"{parts[-1]} " if len(parts) > 3 else ""
 
 
 def _parser(chosen):
@@ -38,13 +48,25 @@ def _parser(chosen):
     return p
 
 
+def _one_line(exc):
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    args = _parser(chosen).parse_args(argv)
-    module = importlib.import_module(COMMANDS[args.command][0])
+    args = _parser(chosen if chosen in COMMANDS else None).parse_args(argv)
+    from sweeps import execution
+    execution.progress.reset()
     try:
+        module = importlib.import_module(COMMANDS[args.command][0])
         return module.run(args) or 0
     except InputError as exc:
-        print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(execution.progress.interrupted_line(), file=sys.stderr)
+        return 130
+    finally:
+        execution.release_locks()

@@ -1,0 +1,365 @@
+"""`python -m sweeps ablation`: what each learning part of the G-controller is worth.
+
+Every variant flies the training references and the held-out references (fixed
+before any tuning, never tuned on) under each condition (no wind, the paper's gust,
+Dryden turbulence) as one vmapped batch, one compile per variant kind. Every tuned
+law gets the same procedure and budget (`sweeps/lawtune.py`) on the training
+references without wind: the PID, the fixed sliding-gain law, the fixed
+feedforward + feedback law, the learner's rates γ (with its own laws and with the
+paper's). The hindsight oracle is the fixed law tuned on each held-out reference
+itself: reported, never used for a choice. Writes ablation.csv, ablation.md,
+diagnostics.npz, summary.json and plots (docs/learning.md).
+"""
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gcjax import Controller, loop, references, sliding_law
+from plants_jax import wind as wind_model
+from sweeps import ablation_report, build, execution, lawtune, report
+from sweeps.config import FREE, ConfigError, load, packaged
+
+CONDITIONS = ("none", "gust", "dryden")
+SCHEMA = {
+    "experiment": {**build.EXPERIMENT_SCHEMA, "quick_horizon": 20.0},
+    "plant": FREE,
+    "gust": build.GUST_SCHEMA,
+    "ablation": {"train": list(references.TRAIN_REFERENCES),
+                 "heldout": list(references.HELDOUT_REFERENCES),
+                 "conditions": list(CONDITIONS), "turbulence": "moderate",
+                 "window": 10.0, "late_after": 20.0},
+    "tune": {"points": 6, "rounds": 3, "shrink": 4.0, "quick_points": 3, "quick_rounds": 2,
+             "pid_range": [1e-3, 30.0], "alpha_range": [1e-3, 30.0], "ff_range": [1e-3, 3.0],
+             "gamma_range": [1e-2, 100.0], "x_scale": [2.0, 4.0]},
+    "g": build.G_SCHEMA,   # the learner (variant "g_full")
+    "pid": build.PID_SCHEMA,
+}
+#: variant -> (kind, what), in table order
+VARIANTS = {
+    "g_full": ("g", "the learner: γ tuned, every part learning, from the paper's initial state"),
+    "g_paper_laws": ("g", "the print's laws (consequents on z, G without leak, |u_ARC| ramp), "
+                          "γ tuned the same way"),
+    "g_frozen_consequents": ("g", "g_full with ω and G frozen"),
+    "g_frozen_alpha": ("g", "g_full with α frozen at α_init"),
+    "g_frozen_structure": ("g", "g_full with no rule after the first"),
+    "g_all_frozen": ("g", "g_full with nothing learning: u_ARC at α_init"),
+    "fixed_law": ("sliding", "u_ARC alone, α tuned offline"),
+    "fixed_ff_fb": ("sliding", "u_ARC + fixed feedforward in ṙ, r̈: α and k_ff tuned offline"),
+    "pid": ("pid", "the PID baseline, kp, ki, kd tuned offline"),
+    "oracle": ("sliding", "u_ARC with α tuned on each held-out reference itself (hindsight)"),
+}
+LEARN = {"g_frozen_consequents": ("alpha", "structure"),
+         "g_frozen_alpha": ("consequents", "structure"),
+         "g_frozen_structure": ("consequents", "alpha"), "g_all_frozen": ()}
+
+
+def add_arguments(p):
+    p.add_argument("--plant", choices=["fwmav", "hexacopter"], default="fwmav")
+    p.add_argument("--config", default=None, help="TOML config (default: configs/ablation_PLANT.toml)")
+    p.add_argument("--out", default=None, help="output folder (default: out/ablation-PLANT)")
+    p.add_argument("--quick", action="store_true",
+                   help="short horizon and a small tuning grid (a smoke run)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+
+
+def _range(t, key):
+    if len(t[key]) != 2 or not 0 < t[key][0] < t[key][1]:
+        raise ConfigError(f"config key tune.{key} = {t[key]!r}: must be [lo, hi] with 0 < lo < hi")
+    return lawtune.log_center(*t[key])
+
+
+def prepare(cfg, quick=False):
+    """Every check and host-side input of the study (nothing compiles)."""
+    exp, ab, t = cfg["experiment"], cfg["ablation"], cfg["tune"]
+    plant, pp, dt = build.build_plant(exp, cfg["plant"])
+    hkey = "experiment.quick_horizon" if quick else "experiment.horizon"
+    steps = build.horizon_steps({**exp, "record_every": 1}, dt,
+                                exp["quick_horizon"] if quick else None, key=hkey)
+    sets = {"train": list(ab["train"]), "heldout": list(ab["heldout"])}
+    for name, refs in sets.items():
+        if not refs:
+            raise ConfigError(f"config key ablation.{name} = []: must name at least one reference")
+        for i, r in enumerate(refs):
+            build.check_reference_id(r, f"ablation.{name}[{i}]")
+    shared = sorted(set(sets["train"]) & set(sets["heldout"]))
+    if shared:
+        raise ConfigError(f"config key ablation.heldout: {shared[0]!r} is also a training "
+                          f"reference (the sets must be disjoint)")
+    conds = list(ab["conditions"])
+    if not conds or len(set(conds)) != len(conds) or any(c not in CONDITIONS for c in conds):
+        raise ConfigError(f"config key ablation.conditions = {conds!r}: distinct names from "
+                          f"{', '.join(CONDITIONS)}")
+    if ab["turbulence"] not in ("light", "moderate", "severe"):
+        raise ConfigError(f"config key ablation.turbulence = {ab['turbulence']!r}: must be "
+                          f"light, moderate or severe")
+    window = build.horizon_steps({**exp, "record_every": 1}, dt, ab["window"],
+                                 key="ablation.window")
+    if steps % window:
+        raise ConfigError(f"config key ablation.window = {ab['window']!r}: must divide the "
+                          f"horizon ({steps * dt:g} s)")
+    late_after = min(ab["late_after"], 0.5 * steps * dt) if quick else ab["late_after"]
+    if not 0 <= late_after < steps * dt:
+        raise ConfigError(f"config key ablation.late_after = {ab['late_after']!r}: must be in "
+                          f"[0, horizon)")
+    for key in ("points", "rounds", "quick_points", "quick_rounds"):
+        build._int_at_least(f"tune.{key}", t[key], 1)
+    if not t["shrink"] >= 1:
+        raise ConfigError(f"config key tune.shrink = {t['shrink']!r}: must be >= 1")
+    ranges = {k: _range(t, k) for k in ("pid_range", "alpha_range", "ff_range", "gamma_range")}
+    if len(t["x_scale"]) != 2 or not all(x > 0 for x in t["x_scale"]):
+        raise ConfigError(f"config key tune.x_scale = {t['x_scale']!r}: must be 2 numbers > 0")
+    g_ctrl, g_params = build.build_g(cfg["g"], plant, dt)
+    variants_g = {"g_full": (g_ctrl, g_params)}
+    paper_cfg = {**cfg["g"], "spec": {**cfg["g"]["spec"], "consequent_inputs": [],
+                                      "g_law": "paper", "alpha_law": "paper"},
+                 "params": {k: v for k, v in cfg["g"]["params"].items()
+                            if k not in ("x_scale", "g_leak", "nu")}}
+    variants_g["g_paper_laws"] = build.build_g(paper_cfg, plant, dt)
+    for name, learn in LEARN.items():
+        variants_g[name] = build.build_g(
+            {**cfg["g"], "spec": {**cfg["g"]["spec"], "learn": list(learn)}}, plant, dt)
+    pid_ctrl, pid_params = build.build_pid(cfg["pid"], plant, dt)
+    sl = loop.stack([sliding_law.make_sliding_params(
+        alpha=np.asarray(g_params.alpha_init)[c],
+        u_arc_max=float(np.asarray(g_params.u_arc_max)[c]),
+        x_scale=tuple(t["x_scale"]), dt=dt) for c in range(len(plant.channels))])
+    runs = [(s, r, c) for s in ("train", "heldout") for c in conds for r in sets[s]]
+    turb = wind_model.dryden(level=ab["turbulence"])
+    sc = _scenarios(plant, runs, cfg["gust"], turb, exp["seed"])
+    train_sc = _scenarios(plant, [("train", r, "none") for r in sets["train"]], cfg["gust"],
+                          turb, exp["seed"])
+    return dict(plant=plant, pp=pp, dt=dt, gust=cfg["gust"], late_after=late_after, steps=steps, window=window, sets=sets, conds=conds,
+                runs=runs, sc=sc, train_sc=train_sc, turb=turb, ranges=ranges,
+                variants_g=variants_g, pid=(pid_ctrl, pid_params), sliding=sl,
+                points=t["quick_points"] if quick else t["points"],
+                rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"])
+
+
+def _scenarios(plant, runs, gust_cfg, turb, seed):
+    """Scenario batch of (set, reference, condition) runs; run i draws key seed + i."""
+    dtype = jnp.asarray(0.0).dtype
+    winds = {"none": wind_model.none(), "gust": build.wind_for(gust_cfg, True), "dryden": turb}
+    items = [loop.Scenario(build.reference_set(plant, {plant.channels[0]: ref}), winds[cond],
+                           jax.random.PRNGKey(seed + i), jnp.zeros((len(plant.channels),), dtype))
+             for i, (_, ref, cond) in enumerate(runs)]
+    return loop.stack(items)
+
+
+def _subset(sc, idx):
+    return jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], sc)
+
+
+def tune_all(p, say):
+    """Tuned params of every tuned law, on the training runs without wind (and the oracle's
+    per held-out reference). Returns ({variant: params}, {variant: tuning record})."""
+    plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["steps"]
+    kw = dict(points=p["points"], rounds=p["rounds"], shrink=p["shrink"], say=say)
+    rng = p["ranges"]
+    out, info = {}, {}
+
+    def record(name, axes, best, cost, n_eval, t0):
+        info[name] = {"axes": [f"{a.field}[{a.index}]" if a.index is not None else a.field
+                               for a in axes],
+                      "best": np.asarray(best).tolist(), "train_cost": np.asarray(cost).tolist(),
+                      "evaluations": n_eval, "wall_s": round(time.perf_counter() - t0, 2)}
+
+    t0 = time.perf_counter()
+    pid_ctrl, pid_base = p["pid"]
+    axes = [lawtune.Axis(f, None, *rng["pid_range"]) for f in ("kp", "ki", "kd")]
+    best, cost, n = lawtune.tune(lawtune.make_cost(plant, pid_ctrl, pp, steps, dt)(axes),
+                                 pid_base, axes, p["train_sc"], name="pid", **kw)
+    out["pid"] = lawtune.set_values(pid_base, axes, jnp.asarray(best))
+    record("pid", axes, best, cost, n, t0)
+
+    sl_cost = lawtune.make_cost(plant, sliding_law.sliding_controller(), pp, steps, dt)
+    t0 = time.perf_counter()
+    axes = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
+    fixed_cost = sl_cost(axes)
+    best, cost, n = lawtune.tune(fixed_cost, p["sliding"], axes, p["train_sc"],
+                                 name="fixed_law", **kw)
+    out["fixed_law"] = lawtune.set_values(p["sliding"], axes, jnp.asarray(best))
+    record("fixed_law", axes, best, cost, n, t0)
+
+    t0 = time.perf_counter()   # feedback centred on the fixed law's optimum, as the learner's
+    span_a = rng["alpha_range"][1] / 2
+    axes_ff = [lawtune.Axis("alpha", j, float(np.asarray(out["fixed_law"].alpha)[0, j]), span_a)
+               for j in range(3)] + [lawtune.Axis("k_ff", j, *rng["ff_range"]) for j in range(2)]
+    best, cost, n = lawtune.tune(sl_cost(axes_ff), p["sliding"], axes_ff, p["train_sc"],
+                                 name="fixed_ff_fb", **kw)
+    out["fixed_ff_fb"] = lawtune.set_values(p["sliding"], axes_ff, jnp.asarray(best))
+    record("fixed_ff_fb", axes_ff, best, cost, n, t0)
+
+    for name in ("g_full", "g_paper_laws"):
+        t0 = time.perf_counter()
+        ctrl, base = p["variants_g"][name]
+        axes = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
+        best, cost, n = lawtune.tune(lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes), base,
+                                     axes, p["train_sc"], name=name, **kw)
+        out[name] = lawtune.set_values(base, axes, jnp.asarray(best))
+        record(name, axes, best, cost, n, t0)
+    for name in LEARN:
+        out[name] = out["g_full"]
+
+    t0 = time.perf_counter()
+    axes = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
+    oracle, n_total = {}, 0
+    for ref in p["sets"]["heldout"]:
+        one = _scenarios(plant, [("heldout", ref, "none")], p["gust"], p["turb"], 0)
+        best, cost, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, **{**kw, "say": None})
+        oracle[ref] = lawtune.set_values(p["sliding"], axes, jnp.asarray(best))
+        n_total += n
+    out["oracle"] = oracle
+    info["oracle"] = {"per_reference": {r: np.asarray(v.alpha).tolist() for r, v in oracle.items()},
+                      "evaluations": n_total, "wall_s": round(time.perf_counter() - t0, 2)}
+    say(f"  tune oracle: {len(oracle)} held-out references in {info['oracle']['wall_s']} s")
+    return out, info
+
+
+def with_sums(ctrl):
+    """`ctrl` whose state also sums u_ARC², u_g², u² (per-window RMS diagnostics)."""
+    def init(params):
+        return ctrl.init(params), jnp.zeros((3,), jnp.asarray(0.0).dtype)
+
+    def update(state, obs, params):
+        inner, acc = state
+        inner, u, info = ctrl.update(inner, obs, params)
+        acc = acc + jnp.stack([info["u_arc"] ** 2, info["u_g"] ** 2, u ** 2]).astype(acc.dtype)
+        return (inner, acc), u, info
+    return Controller(init, update)
+
+
+def _diag(state):
+    """Per-window snapshot of a controller state [n_ch ...] (NaN where it has no such part)."""
+    inner, acc = state
+    nan = jnp.full(acc.shape[:-1], jnp.nan, acc.dtype)
+    out = {"sum_u_arc2": acc[..., 0], "sum_u_g2": acc[..., 1], "sum_u2": acc[..., 2]}
+    if hasattr(inner, "alpha"):
+        out["alpha"] = inner.alpha
+        active = inner.active
+        G = inner.G
+        if G.ndim == acc.ndim + 2:   # global [.., R·n, R·n]
+            n = G.shape[-1] // active.shape[-1]
+            diag = jnp.diagonal(G, axis1=-2, axis2=-1)
+            mask = jnp.repeat(active, n, axis=-1)
+            out["G_trace"] = jnp.sum(jnp.where(mask, diag, 0.0), axis=-1)
+            out["G_min_eig"] = jnp.linalg.eigvalsh(G)[..., 0]
+        else:                         # local [.., R, n, n]
+            diag = jnp.diagonal(G, axis1=-2, axis2=-1)
+            out["G_trace"] = jnp.sum(jnp.where(active[..., None], diag, 0.0), axis=(-2, -1))
+            eig = jnp.linalg.eigvalsh(G)[..., 0]
+            out["G_min_eig"] = jnp.min(jnp.where(active, eig, jnp.inf), axis=-1)
+        for k in ("n_grown", "n_pruned", "n_merged"):
+            out[k] = getattr(inner, k)
+        out["n_rules"] = jnp.sum(active, axis=-1)
+    else:
+        out.update(alpha=jnp.full(acc.shape[:-1] + (3,), jnp.nan, acc.dtype),
+                   G_trace=nan, G_min_eig=nan)
+        for k in ("n_grown", "n_pruned", "n_merged", "n_rules"):
+            out[k] = jnp.zeros(acc.shape[:-1], jnp.int32)
+    return out
+
+
+def evaluate(p, ctrl, params, sc, counter, per_run=False):
+    """One vmapped batch (`params` shared, or one per run with `per_run`): per-run RMSE, late RMSE, divergence and per-window diagnostics."""
+    plant, pp, dt, steps, window = p["plant"], p["pp"], p["dt"], p["steps"], p["window"]
+    sim = loop.build_simulate(plant, with_sums(ctrl), horizon_steps=steps, dt=dt)
+    n_win = steps // window
+
+    def one(cp, s):
+        counter.traces += 1
+        c = sim.start(pp, cp, s)
+
+        def body(c, _):
+            c, rec = sim.advance(c, pp, cp, s, window)
+            return c, (rec, _diag(c.ctrl))
+        c, (rec, diag) = jax.lax.scan(body, c, None, length=n_win)
+        rec = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), rec)
+        tr = sim.finish(c, loop.Records(*rec))
+        return loop.rmse(tr), tr.diverged, tr.e, diag
+
+    return jax.jit(jax.vmap(one, in_axes=(0 if per_run else None, 0)))(params, sc)
+
+
+class _Counter:
+    traces = 0
+
+
+def _kind_ctrl(p, name):
+    kind = VARIANTS[name][0]
+    if kind == "g":
+        return p["variants_g"][name][0]
+    return p["pid"][0] if kind == "pid" else sliding_law.sliding_controller()
+
+
+def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):
+    """Tune, evaluate every variant, write the outputs; return the summary."""
+    t_start = time.perf_counter()
+    p = prepared if prepared is not None else prepare(cfg, quick)
+    say(f"ablation: {p['plant'].name}, {len(p['runs'])} runs x {len(VARIANTS)} variants, "
+        f"{p['steps']} steps of {p['dt']:g} s")
+    tuned, tuning = tune_all(p, say)
+    late = int(round(p["late_after"] / p["dt"]))
+    results, timing = {}, {}
+    for name in VARIANTS:
+        t0 = time.perf_counter()
+        counter = _Counter()
+        ctrl = _kind_ctrl(p, name)
+        if name == "oracle":
+            idx = [i for i, (s, _, _) in enumerate(p["runs"]) if s == "heldout"]
+            params = loop.stack([tuned["oracle"][p["runs"][i][1]] for i in idx])
+            res = evaluate(p, ctrl, params, _subset(p["sc"], idx), counter, per_run=True)
+        else:
+            idx = list(range(len(p["runs"])))
+            res = evaluate(p, ctrl, tuned[name], p["sc"], counter)
+        rmse, diverged, e, diag = jax.block_until_ready(res)
+        e = np.asarray(e)[..., 0]
+        results[name] = dict(idx=idx, rmse=np.asarray(rmse)[:, 0], diverged=np.asarray(diverged),
+                             late=np.sqrt(np.mean(e[:, late:] ** 2, axis=1)),
+                             diag=jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :, 0], diag))
+        timing[name] = {"wall_s": round(time.perf_counter() - t0, 2), "traces": counter.traces}
+        say(f"  {name:22s} {timing[name]['wall_s']:7.2f} s")
+        if counter.traces != 1:
+            raise RuntimeError(f"{name}: traced {counter.traces} times, expected one compile")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
+    tables = ablation_report.write(out, rows, results, p, VARIANTS)
+    summary = {"command": "ablation", "plant": p["plant"].name, "config_file": str(config_file),
+               "config": cfg, "quick": bool(quick), "horizon_steps": p["steps"], "dt": p["dt"],
+               "runs": len(p["runs"]), "variants": {k: v[1] for k, v in VARIANTS.items()},
+               "tuning": tuning, "timing": timing, "tables": tables, **report.environment()}
+    if plots:
+        summary["plots"] = ablation_report.plots(out, results, p)
+    summary["wall_s"] = round(time.perf_counter() - t_start, 2)
+    execution.atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def run(args):
+    path = args.config or packaged(f"ablation_{args.plant}.toml")
+    cfg = load(SCHEMA, path, args.set)
+    if cfg["experiment"]["plant"] != args.plant:
+        raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
+                          f"must match --plant {args.plant}")
+    out = Path(args.out or f"out/ablation-{args.plant}")
+    execution.check_out_dir(str(out))
+    execution.check_unlocked(str(out))
+    prepared = prepare(cfg, quick=args.quick)
+    execution.acquire_lock(str(out))
+    execution.remove_temp_files(str(out))
+    summary = run_study(cfg, out, quick=args.quick, plots=not args.no_plots,
+                        say=(lambda *a: None) if args.quiet else print, config_file=path,
+                        prepared=prepared)
+    if not args.quiet:
+        print((out / "ablation.md").read_text())
+        print(f"wrote {out}/ in {summary['wall_s']:.1f} s")
+    return 0
+
+
+__all__ = ["add_arguments", "run", "run_study", "prepare", "tune_all", "evaluate", "with_sums",
+           "VARIANTS", "SCHEMA"]

@@ -1,0 +1,208 @@
+"""Tables, diagnostics and plots of the ablation study (`sweeps/ablation.py`).
+
+Comparisons are per set (train, heldout) over every run (reference x condition):
+the mean RMSE, its change against the fixed law, the share of runs a variant wins
+against it, and the learning targets of docs/learning.md on the held-out set.
+"""
+import csv
+import io
+
+import numpy as np
+
+from sweeps import execution
+
+COLUMNS = ("variant", "reference", "set", "condition", "rmse", "rmse_late", "diverged",
+           "final_rules", "n_grown", "n_pruned", "max_prunes_per_100s_late")
+
+
+def window_series(diag, window_s):
+    """Per-window series from cumulative snapshots: RMS of u_ARC, u_g, u; u_g's share."""
+    out = {}
+    for key in ("u_arc", "u_g", "u"):
+        s = diag[f"sum_{key}2"]
+        inc = np.diff(np.concatenate([np.zeros_like(s[:, :1]), s], axis=1), axis=1)
+        out[f"{key}_rms"] = np.sqrt(np.maximum(inc, 0) / max(window_s, 1e-300))
+    den = out["u_arc_rms"] + out["u_g_rms"]
+    out["u_g_share"] = np.where(den > 0, out["u_g_rms"] / np.where(den > 0, den, 1), 0.0)
+    for key in ("alpha", "G_trace", "G_min_eig", "n_rules", "n_grown", "n_pruned", "n_merged"):
+        out[key] = diag[key]
+    return out
+
+
+def _late_prune_rate(diag, window_s, late_s):
+    """Most prunes in any 100 s after `late_s` (per run), from the cumulative counter."""
+    pr = np.asarray(diag["n_pruned"], float)
+    n_win = pr.shape[1]
+    t_end = window_s * np.arange(1, n_win + 1)
+    start = int(np.searchsorted(t_end, late_s))   # first window ending after late_s
+    base = pr[:, start - 1] if start > 0 else np.zeros(pr.shape[0])
+    span = max(1, int(round(100.0 / window_s)))
+    rates = []
+    for j in range(start, n_win):
+        lo = pr[:, j - span] if j - span >= start else base
+        rates.append((pr[:, j] - lo) * (100.0 / min(100.0, window_s * (j - start + 1))))
+    return np.max(np.stack(rates, 1), axis=1) if rates else np.zeros(pr.shape[0])
+
+
+def rows(results, runs, window_s=10.0, late_s=20.0):
+    out = []
+    for name, res in results.items():
+        d = res["diag"]
+        prune_rate = _late_prune_rate(d, window_s, late_s)
+        for j, i in enumerate(res["idx"]):
+            s, ref, cond = runs[i]
+            out.append(dict(variant=name, reference=ref, set=s, condition=cond,
+                            rmse=float(res["rmse"][j]), rmse_late=float(res["late"][j]),
+                            diverged=bool(res["diverged"][j]),
+                            final_rules=int(d["n_rules"][j, -1]),
+                            n_grown=int(d["n_grown"][j, -1]), n_pruned=int(d["n_pruned"][j, -1]),
+                            max_prunes_per_100s_late=float(prune_rate[j])))
+    return out
+
+
+def _by(rows_, variant, set_):
+    return {(r["reference"], r["condition"]): r for r in rows_
+            if r["variant"] == variant and r["set"] == set_}
+
+
+def compare(rows_, variant, against, set_, key="rmse"):
+    """(mean of variant, mean of `against`, % change, share of runs won) on common runs."""
+    a, b = _by(rows_, variant, set_), _by(rows_, against, set_)
+    common = sorted(set(a) & set(b))
+    if not common:
+        return None
+    x = np.array([a[k][key] for k in common])
+    y = np.array([b[k][key] for k in common])
+    return dict(mean=float(x.mean()), against=float(y.mean()),
+                change_pct=float(100 * (x.mean() / y.mean() - 1)),
+                wins=float(np.mean(x < y)), runs=len(common))
+
+
+def targets(rows_):
+    """The learning targets on the held-out set (docs/learning.md, "Targets")."""
+    t = {}
+    vs_fixed = compare(rows_, "g_full", "fixed_law", "heldout")
+    vs_ff = compare(rows_, "g_full", "fixed_ff_fb", "heldout")
+    vs_frozen = compare(rows_, "g_full", "g_all_frozen", "heldout")
+    oracle = compare(rows_, "oracle", "fixed_law", "heldout")
+    t["vs_fixed_law"] = dict(vs_fixed, met=vs_fixed["change_pct"] <= -5 and vs_fixed["wins"] >= 0.8)
+    t["vs_fixed_ff_fb"] = dict(vs_ff, met=vs_ff["change_pct"] <= -2)
+    t["vs_all_frozen"] = dict(vs_frozen, met=vs_frozen["change_pct"] <= -5)
+    gap = oracle["against"] - oracle["mean"]
+    closed = (vs_fixed["against"] - vs_fixed["mean"]) / gap if gap > 0 else float("nan")
+    t["hindsight"] = dict(oracle_change_pct=oracle["change_pct"], gap_closed=float(closed),
+                          met=bool(closed >= 0.5))
+    return t
+
+
+def _md_table(header, body):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def write(out, rows_, results, p, variants):
+    """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows_:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    execution.atomic_write_text(out / "ablation.csv", buf.getvalue())
+    window_s = p["window"] * p["dt"]
+    arrays = {}
+    for name, res in results.items():
+        for k, v in window_series(res["diag"], window_s).items():
+            arrays[f"{name}/{k}"] = v
+        arrays[f"{name}/run_index"] = np.asarray(res["idx"])
+    execution.atomic_savez(out / "diagnostics.npz", arrays)
+
+    tables = {"sets": {}, "targets": targets(rows_)}
+    md = [f"# Ablation: {p['plant'].name}, {len(p['runs'])} runs, "
+          f"{p['steps'] * p['dt']:g} s each\n",
+          "RMSE in m (whole run; `late`: after the first 20 s). Change and wins are against "
+          "`fixed_law` on the same runs. Tuned on the training set without wind only.\n"]
+    for s in ("train", "heldout"):
+        body, tab = [], {}
+        for name in variants:
+            c = compare(rows_, name, "fixed_law", s)
+            late = compare(rows_, name, "fixed_law", s, key="rmse_late")
+            if c is None:
+                continue
+            tab[name] = dict(c, late=late["mean"])
+            div = sum(r["diverged"] for r in rows_ if r["variant"] == name and r["set"] == s)
+            body.append([f"`{name}`", f"{c['mean']:.4f}", f"{late['mean']:.4f}",
+                         f"{c['change_pct']:+.1f} %", f"{100 * c['wins']:.0f} %", div])
+        tables["sets"][s] = tab
+        md += [f"\n## {s} set\n", _md_table(["variant", "mean RMSE", "mean late RMSE",
+                                              "vs fixed_law", "runs won", "diverged"], body)]
+    t = tables["targets"]
+    md += ["\n## Targets (held-out set)\n", _md_table(["target", "measured", "met"], [
+        ["g_full ≥ 5 % below fixed_law, wins ≥ 80 %",
+         f"{t['vs_fixed_law']['change_pct']:+.1f} %, {100 * t['vs_fixed_law']['wins']:.0f} %",
+         t["vs_fixed_law"]["met"]],
+        ["g_full ≥ 2 % below fixed_ff_fb", f"{t['vs_fixed_ff_fb']['change_pct']:+.1f} %",
+         t["vs_fixed_ff_fb"]["met"]],
+        ["g_full ≥ 5 % below g_all_frozen", f"{t['vs_all_frozen']['change_pct']:+.1f} %",
+         t["vs_all_frozen"]["met"]],
+        ["half the hindsight gap closed",
+         f"oracle {t['hindsight']['oracle_change_pct']:+.1f} %, closed "
+         f"{100 * t['hindsight']['gap_closed']:.0f} %", t["hindsight"]["met"]]])]
+    refs = sorted({(r["reference"], r["condition"]) for r in rows_ if r["set"] == "heldout"})
+    names = [n for n in variants if _by(rows_, n, "heldout")]
+    body = [[ref, cond] + [f"{_by(rows_, n, 'heldout')[(ref, cond)]['rmse']:.4f}" for n in names]
+            for ref, cond in refs]
+    md += ["\n## Held-out runs\n", _md_table(["reference", "condition"] + names, body)]
+    g = [r for r in rows_ if r["variant"] == "g_full"]
+    md += ["\n## Structure of g_full\n",
+           f"Most rules at the end of a run: {max(r['final_rules'] for r in g)}; most prunes in "
+           f"any 100 s after the first 20 s: {max(r['max_prunes_per_100s_late'] for r in g):g}; "
+           f"rules grown per run: {min(r['n_grown'] for r in g)} to "
+           f"{max(r['n_grown'] for r in g)}.\n"]
+    execution.atomic_write_text(out / "ablation.md", "\n".join(md) + "\n")
+    return tables
+
+
+def plots(out, results, p):
+    """diagnostics.png (learners on the held-out runs) and rmse.png; [] without matplotlib."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    window_s = p["window"] * p["dt"]
+    held = [j for j, i in enumerate(results["g_full"]["idx"]) if p["runs"][i][0] == "heldout"]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for name, color in (("g_full", "C0"), ("g_paper_laws", "C3")):
+        s = window_series(results[name]["diag"], window_s)
+        t = window_s * np.arange(1, s["u_arc_rms"].shape[1] + 1)
+        for key, a, label in (("u_arc_rms", ax[0, 0], "|u_ARC| RMS per window"),
+                              ("u_g_share", ax[0, 1], "share of u carried by u_g"),
+                              ("G_trace", ax[1, 1], "trace of G (active slots)")):
+            a.plot(t, np.median(s[key][held], axis=0), color=color, label=name)
+            a.set_title(label)
+        for j in range(3):
+            ax[1, 0].plot(t, np.median(s["alpha"][held][:, :, j], axis=0), color=color,
+                          ls=("-", "--", ":")[j], label=f"{name} α{j + 1}")
+    ax[1, 0].set_title("α (median over held-out runs)")
+    ax[0, 0].set_yscale("log")
+    ax[1, 1].set_yscale("log")
+    for a in ax.flat:
+        a.legend(fontsize=7)
+    for a in ax[1]:
+        a.set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(out / "diagnostics.png", dpi=110)
+    plt.close(fig)
+    names = list(results)
+    means = [float(np.mean([results[n]["rmse"][j] for j, i in enumerate(results[n]["idx"])
+                            if p["runs"][i][0] == "heldout"])) for n in names]
+    fig, a = plt.subplots(figsize=(9, 4))
+    a.bar(range(len(names)), means)
+    a.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    a.set_ylabel("mean held-out RMSE [m]")
+    fig.tight_layout()
+    fig.savefig(out / "rmse.png", dpi=110)
+    plt.close(fig)
+    return ["diagnostics.png", "rmse.png"]

@@ -1,0 +1,111 @@
+"""Step-by-step agreement with the NumPy reference for the learning options.
+
+Each case turns on one option the learning study uses (consequent inputs with the
+reference's derivatives, the G leak, the sign-carrying α law with a leak, every
+`learn` subset, non-finite samples held) on scripted inputs whose ṙ and r̈ vary.
+Every step must give the same u, u_ARC, u_g, case and rule count; at the end α,
+∫e, the rules' ω and G and the counters must agree.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax.numpy_reference import DEFAULTS, RefController
+from scripted_inputs import DT, T, chirp, levels
+
+TOL = dict(rtol=1e-9, atol=1e-9)
+BASE = dict(rho_a=0.9, rho_b=0.05, g=0.3, k_fs=2.0, g0=10.0, z_scale=(1.0, 0.5),
+            gamma=(2.0, 0.5, 0.1), alpha_max=(5.0, 1.0, 1.0), u_arc_max=2.0, dt=DT)
+FF = dict(consequent_inputs=("rdot", "rddot"))
+CASES = {
+    "feedforward": (dict(FF), dict(x_scale=(2.0, 4.0))),
+    "e_edot_rdot": (dict(consequent_inputs=("e", "edot", "rdot")), dict(x_scale=(1.0, 0.5, 2.0))),
+    "g_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0)),
+    "alpha_gradient_leak": (dict(alpha_law="gradient"),
+                            dict(nu=(0.5, 0.5, 0.5), gamma=(3.0, 1.0, 0.5),
+                                 alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),
+    "alpha_paper_leak_floor": (dict(), dict(nu=(40.0, 40.0, 40.0), alpha_min=(0.5, 0.1, 0.0),
+                                            alpha_init=(1.0, 0.3, 0.1))),
+    "frozen_consequents": (dict(FF, learn=("alpha", "structure")), dict(x_scale=(2.0, 4.0))),
+    "frozen_alpha": (dict(learn=("consequents", "structure")), dict()),
+    "frozen_structure": (dict(learn=("consequents", "alpha"), prune=True), dict()),
+    "all_frozen": (dict(learn=()), dict(alpha_init=(0.8, 0.2, 0.3))),
+}
+
+
+def _inputs(seed=4):
+    e, edot = levels(seed=seed)
+    _, rdot = chirp(seed=seed + 1, amp=0.7)
+    rddot = np.gradient(rdot, DT)
+    sat = np.zeros(T, bool)
+    sat[700:760] = True
+    x = dict(e=e, edot=edot, y=np.zeros(T), r=np.cumsum(rdot) * DT, rdot=rdot, rddot=rddot,
+             saturated=sat)
+    for t, field in ((300, "e"), (301, "edot"), (900, "rdot"), (1400, "rddot"), (1401, "e")):
+        x[field] = x[field].copy()
+        x[field][t] = np.nan if t % 2 == 0 else np.inf
+    return x
+
+
+def _run_jax(spec, params, x):
+    ctrl = gcjax.g_controller(spec)
+
+    def body(state, xs):
+        obs = gcjax.make_obs(xs["e"], xs["edot"], xs["y"], xs["r"], xs["saturated"],
+                             xs["rdot"], xs["rddot"])
+        state, u, info = ctrl.update(state, obs, params)
+        return state, (u, info)
+    xs = {k: jnp.asarray(v) for k, v in x.items()}
+    return jax.jit(lambda s: jax.lax.scan(body, s, xs))(ctrl.init(params))
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
+@pytest.mark.parametrize("name", list(CASES))
+def test_learning_option_agrees(name, mode):
+    spec_kw, extra = CASES[name]
+    spec_kw = dict(capacity=6, features=("e", "edot"), g_mode=mode, **spec_kw)
+    pkw = {**BASE, **extra}
+    spec = gcjax.GSpec(**spec_kw)
+    params = gcjax.make_params(spec, **pkw)
+    x = _inputs()
+    state, (u_j, info_j) = _run_jax(spec, params, x)
+    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
+    u_r, info_r = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"],
+                          x["rddot"])
+    for key, got, want in (("u", u_j, u_r), ("u_arc", info_j["u_arc"], info_r["u_arc"]),
+                           ("u_g", info_j["u_g"], info_r["u_g"])):
+        bad = np.flatnonzero(~np.isclose(np.asarray(got), want, **TOL))
+        assert bad.size == 0, f"{name}/{mode}: {key} differs first at step {bad[0]}"
+    for key in ("case", "n_rules"):
+        np.testing.assert_array_equal(np.asarray(info_j[key]), info_r[key], err_msg=key)
+    assert int(state.n_bad_obs) == ref.n_bad_obs == 5
+    np.testing.assert_allclose(state.alpha, ref.alpha, **TOL)
+    np.testing.assert_allclose(state.int_e, ref.int_e, **TOL)
+    got = {c: int(getattr(state, c)) for c in ref.counters()}
+    assert got == ref.counters()
+    active = np.flatnonzero(np.asarray(state.active))
+    assert len(active) == len(ref.rules)
+    n = spec.n
+    for i, rule in zip(active, ref.rules):   # slots fill in order when nothing is freed
+        np.testing.assert_allclose(state.center[i], rule.center, **TOL)
+        np.testing.assert_allclose(state.omega[i], rule.omega, **TOL)
+        if mode == "local":
+            np.testing.assert_allclose(state.G[i], rule.G, **TOL)
+    if mode == "global":
+        idx = np.concatenate([np.arange(s * n, (s + 1) * n) for s in active])
+        np.testing.assert_allclose(np.asarray(state.G)[np.ix_(idx, idx)], ref.G, **TOL)
+
+
+def test_options_reach_their_branches():
+    """The cases exercise what they claim: α reaches alpha_min, frozen runs have rules."""
+    x = _inputs()
+    spec_kw, extra = CASES["alpha_paper_leak_floor"]
+    ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
+    ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+    np.testing.assert_array_equal(ref.alpha[:2], extra["alpha_min"][:2])
+    spec_kw, extra = CASES["frozen_structure"]
+    ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
+    _, info = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+    assert ref.n_grown == 1 and (info["case"] == -2).sum() > 2000
