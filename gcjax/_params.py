@@ -22,6 +22,7 @@ class GParams(NamedTuple):
     k_fs: jax.Array             # Σ⁻¹ = k_fs·I of a new rule (and of a repair)
     volume_power: jax.Array     # p in W = V^p (DS and ERS); 0.5, or k for the print
     prune_min_count: jax.Array  # a rule is not pruned before it has won this many samples
+    prune_utility: jax.Array    # ... nor while it wins more than this share of the steps, (0, 1]
     k_win: jax.Array            # case-III shrink factor of Σ⁻¹ per stage, > 1
     eps: jax.Array              # ε-completeness level of width_init="distance", (0, 1)
     sigma_min: jax.Array        # floor of the "distance" width
@@ -38,16 +39,17 @@ class GParams(NamedTuple):
     dt: jax.Array               # controller step, s
     x_scale: jax.Array          # (n-1,) consequent inputs x = clip(x_raw / x_scale, -1, 1)
     g_leak: jax.Array           # g_law="leak": rate (1/s) of G's pull back to g0·I
+    omega_sat_leak: jax.Array   # rate (1/s) at which ω decays to 0 while the actuator saturates
 
 
 #: Defaults (starting points; tune per plant in configs/). z_scale defaults to ones(k).
 DEFAULTS = dict(
     rho_a=0.9, rho_b=0.01, g=0.5, k_fs=10.0, volume_power=0.5,
-    prune_min_count=50.0, k_win=1.1, eps=0.5, sigma_min=1e-2, k_e=1e-3,
+    prune_min_count=50.0, prune_utility=1.0, k_win=1.1, eps=0.5, sigma_min=1e-2, k_e=1e-3,
     merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
     gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
     alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=None, dt=1e-3,
-    x_scale=None, g_leak=0.0,
+    x_scale=None, g_leak=0.0, omega_sat_leak=0.0,
 )
 VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -101,6 +103,7 @@ def make_params(spec: GSpec, **overrides) -> GParams:
     positive("k_fs", v["k_fs"])
     positive("volume_power", v["volume_power"])
     nonnegative("prune_min_count", v["prune_min_count"])
+    in_range("prune_utility", v["prune_utility"], 0.0, 1.0, lo_open=True)
     in_range("k_win", v["k_win"], 1.0, lo_open=True)
     in_range("eps", v["eps"], 0.0, 1.0, lo_open=True, hi_open=True)
     positive("sigma_min", v["sigma_min"])
@@ -113,6 +116,9 @@ def make_params(spec: GSpec, **overrides) -> GParams:
     positive("z_scale", v["z_scale"])
     positive("x_scale", v["x_scale"])
     nonnegative("g_leak", v["g_leak"])
+    nonnegative("omega_sat_leak", v["omega_sat_leak"])
+    if not v["omega_sat_leak"] * v["dt"] <= 1.0:
+        fail("omega_sat_leak", v["omega_sat_leak"], f"<= 1/dt = {1.0 / v['dt']:g}")
     if not v["g_leak"] * v["dt"] <= 1.0:
         fail("g_leak", v["g_leak"], f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of "
              "itself and g0·I)")

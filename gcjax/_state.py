@@ -21,6 +21,7 @@ class GState(NamedTuple):
     center: jax.Array      # [R, k] Θ
     prec: jax.Array        # [R, k, k] Σ⁻¹
     count: jax.Array       # [R] N, samples won (float)
+    born: jax.Array        # [R] `step` at the rule's creation (float; 0 in a free slot)
     omega: jax.Array       # [R, n] consequents ω
     G: jax.Array           # [R·n, R·n] (global) or [R, n, n] (local)
     alpha: jax.Array       # [3] sliding gains α
@@ -58,6 +59,7 @@ def init_state(spec: GSpec, params: GParams) -> GState:
         center=jnp.zeros((R, k), dtype),
         prec=params.k_fs * jnp.broadcast_to(jnp.eye(k, dtype=dtype), (R, k, k)),
         count=jnp.zeros((R,), dtype),
+        born=jnp.zeros((R,), dtype),
         omega=jnp.zeros((R, n), dtype),
         G=canonical_G(spec, params.g0, dtype),
         alpha=jnp.asarray(params.alpha_init, dtype),
@@ -94,6 +96,7 @@ def reset_rules(spec: GSpec, state: GState, slots, params: GParams) -> GState:
         center=jnp.where(s1, 0.0, state.center),
         prec=jnp.where(s2, params.k_fs * jnp.eye(k, dtype=dtype)[None], state.prec),
         count=jnp.where(slots, 0.0, state.count),
+        born=jnp.where(slots, 0.0, state.born),
         omega=jnp.where(s1, 0.0, state.omega),
     )
 

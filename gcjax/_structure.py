@@ -118,6 +118,7 @@ def vigilance(spec, state: GState, z, m, logv, L, rising, params):
         center=jnp.where(c1, th_w[None], jnp.where(n1, z[None], state.center)),
         prec=jnp.where(c2, P_w[None], jnp.where(n2, P_new[None], state.prec)),
         count=jnp.where(oh_w, N + 1.0, jnp.where(oh_new, 1.0, state.count)),
+        born=jnp.where(oh_new, state.step.astype(state.born.dtype), state.born),
         omega=jnp.where(n1, om_new[None], state.omega),
     )
     L_w = cholesky(P_w)
@@ -128,7 +129,9 @@ def vigilance(spec, state: GState, z, m, logv, L, rising, params):
 
 
 def prune(spec, state: GState, s8: Step8, params):
-    """Step 9: free rules with E_i = Σ|ω_i|·W_i/ΣW ≤ k_e that have won ≥ prune_min_count.
+    """Step 9: free rules with E_i = Σ|ω_i|·W_i/ΣW ≤ k_e that have won ≥ prune_min_count
+    samples and whose utility, the share of the steps since their creation that they won
+    (N_i / (step - born_i + 1)), is ≤ prune_utility (1: every rule, the paper's ERS).
 
     If every active rule is a candidate the one with the largest E is kept. Not in
     a step that grew. Returns (state, freed bool[R]); G of the freed slots is the
@@ -139,7 +142,10 @@ def prune(spec, state: GState, s8: Step8, params):
     share = jnp.exp(jnp.where(act, wlog, 0.0) - masked_logsumexp(wlog, act))
     size = jnp.sum(jnp.abs(jnp.where(act[:, None], state.omega, 0.0)), axis=-1)
     E = jnp.where(act, size * share, -jnp.inf)
-    cand = act & (E <= params.k_e) & (state.count >= params.prune_min_count)
+    age = state.step.astype(state.count.dtype) - state.born + 1.0
+    utility = state.count / jnp.maximum(age, 1.0)
+    cand = act & (E <= params.k_e) & (state.count >= params.prune_min_count) & (
+        utility <= params.prune_utility)
     all_cand = jnp.all(cand | ~act)
     keep = jnp.arange(spec.capacity) == jnp.argmax(E)
     freed = cand & ~(all_cand & keep) & ~s8.grew
@@ -196,6 +202,8 @@ def merge(spec, state: GState, s8: Step8, params):
         center=jnp.where(k1, th_m[None], state.center),
         prec=jnp.where(k2, P_m[None], state.prec),
         count=jnp.where(oh_keep, tot, state.count),
+        born=jnp.where(oh_keep, jnp.minimum(pick(state.born, oh_win), pick(state.born, oh_b)),
+                       state.born),
         omega=jnp.where(k1, om_m[None], state.omega),
     )
     return reset_rules(spec, merged, oh_gone, params), do, oh_gone

@@ -56,7 +56,9 @@ def g_controller(spec: GSpec) -> Controller:
             if spec.g_law == "leak":
                 G_l = leak_G(spec, G_l, params)
             G = jnp.where(sat, G_in, G_l)
-            omega = jnp.where(sat, state.omega, omega_l)
+            # saturated: ω frozen (anti-windup), or decaying so a learned u_g that holds
+            # the actuator at its limit cannot lock the loop there
+            omega = jnp.where(sat, state.omega * (1.0 - params.omega_sat_leak * dt), omega_l)
         x_arc = jnp.stack([e, edot, int_e])                                  # 6
         if "alpha" in spec.learn:
             alpha = jnp.where(sat, alpha, alpha_step(spec, alpha, u_arc, x_arc, params))

@@ -21,7 +21,9 @@ from gcjax import references
 #: never blown up by this rule); every diverged run counts as blown up
 BLOWUP_FACTOR = 10.0
 #: the metrics that are NaN for a diverged run
-DIVERGED_NAN = ("rmse", "rise_time", "settling_time", "t10", "t90", "max_abs_u")
+DIVERGED_NAN = ("rmse", "rmse_late", "rise_time", "settling_time", "t10", "t90", "max_abs_u")
+#: s: `rmse_late` is the RMSE after this time (what a learner reaches once it has learned)
+LATE_AFTER = 20.0
 
 
 def frozen_since(t, y):
@@ -136,8 +138,8 @@ def summarize(t, y, r, u, n_rules, ref_params, info=None, settle_frac=0.02,
               rise_limits=(0.1, 0.9)):
     """Scalars of one channel's run: traces t, y, r, u, n_rules of shape [T].
 
-    Keys: rmse, rise_time, settling_time, t10, t90, max_abs_u, final_rules, max_rules,
-    mean_rules, nonfinite; with `info` (dict of [T] traces holding grew/pruned/merged),
+    Keys: rmse, rmse_late (after LATE_AFTER s; the whole run if shorter), rise_time,
+    settling_time, t10, t90, max_abs_u, final_rules, max_rules, mean_rules, nonfinite; with `info` (dict of [T] traces holding grew/pruned/merged),
     also n_grown, n_pruned, n_merged. Rise/settling are NaN when anything is non-finite.
     """
     y, r, u = jnp.asarray(y), jnp.asarray(r), jnp.asarray(u)
@@ -145,7 +147,8 @@ def summarize(t, y, r, u, n_rules, ref_params, info=None, settle_frac=0.02,
     y_init, y_final, settle_ref = step_targets(y, r, ref_params)
     si = step_info(t, y, y_init, y_final, settle_ref, settle_frac, rise_limits)
     nan = jnp.asarray(jnp.nan, y.dtype)
-    out = {"rmse": rmse(r, y)}
+    late = jnp.asarray(t) >= jnp.minimum(LATE_AFTER, jnp.asarray(t)[-1])
+    out = {"rmse": rmse(r, y), "rmse_late": rmse(r, y, late)}
     out.update({k: jnp.where(nonfinite, nan, v) for k, v in si.items()})
     n_rules = jnp.asarray(n_rules)
     out.update(max_abs_u=jnp.max(jnp.abs(u)),

@@ -18,24 +18,26 @@ CONSEQUENT_INPUTS = FEATURES + ("rdot", "rddot")
 #: Defaults of this reference only (the tests pass every value explicitly).
 DEFAULTS = dict(
     rho_a=0.9, rho_b=0.01, g=0.5, k_fs=10.0, volume_power=0.5,
-    prune_min_count=50.0, k_win=1.1, eps=0.5, sigma_min=1e-2, k_e=1e-3,
+    prune_min_count=50.0, prune_utility=1.0, k_win=1.1, eps=0.5, sigma_min=1e-2, k_e=1e-3,
     merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
     gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
     alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=1.0, dt=1e-3,
-    x_scale=1.0, g_leak=0.0,
+    x_scale=1.0, g_leak=0.0, omega_sat_leak=0.0,
 )
 _VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
 
 class Rule:
-    """One fuzzy rule: centre Θ, precision Σ⁻¹, population N, consequents ω.
+    """One fuzzy rule: centre Θ, precision Σ⁻¹, population N, consequents ω, the step
+    it was created at (`born`).
 
     `G` is the rule's own n×n block in local mode (None in global mode).
     """
 
-    __slots__ = ("center", "prec", "count", "omega", "G")
+    __slots__ = ("center", "prec", "count", "omega", "G", "born")
 
-    def __init__(self, center, prec, count, omega, G=None):
+    def __init__(self, center, prec, count, omega, G=None, born=0):
+        self.born = int(born)
         self.center = np.array(center, dtype=float)
         self.prec = np.array(prec, dtype=float)
         self.count = float(count)
@@ -142,6 +144,7 @@ class RefController:
         self.n_grown = self.n_pruned = self.n_merged = 0
         self.n_overflow = self.n_repairs = 0
         self.n_bad_obs = 0
+        self.n_steps = 0                # steps taken (held steps do not count)
         self.u_last = 0.0
         self.n_prune_kept = 0           # diagnostic: prunes that had to keep the best rule
         self.n_merge_into_partner = 0   # diagnostic: merges kept in the partner's slot
@@ -164,7 +167,7 @@ class RefController:
             block = None
         else:
             block = g0 * np.eye(n)
-        self.rules.append(Rule(center, prec, 1.0, omega, block))
+        self.rules.append(Rule(center, prec, 1.0, omega, block, born=self.n_steps))
 
     def _delete(self, indices):
         """Remove rules (and their G rows/columns) by list index."""
@@ -324,7 +327,10 @@ class RefController:
         share = np.exp(w_log - _logsumexp(w_log))
         E = np.array([np.sum(np.abs(r.omega)) for r in self.rules]) * share
         counts = np.array([r.count for r in self.rules])
-        cand = (E <= p["k_e"]) & (counts >= p["prune_min_count"])
+        # utility: the share of the steps since its creation that the rule won
+        utility = np.array([r.count / (self.n_steps - r.born + 1) for r in self.rules])
+        cand = (E <= p["k_e"]) & (counts >= p["prune_min_count"]) & (
+            utility <= p["prune_utility"])
         if cand.all():
             cand[int(np.argmax(E))] = False
             self.n_prune_kept += 1
@@ -362,6 +368,7 @@ class RefController:
         merged.omega = (na * ra.omega + nb * rb.omega) / tot
         merged.prec = _sym(np.linalg.inv(cov))
         merged.count = tot
+        merged.born = min(ra.born, rb.born)
         self._delete([free])
         self.n_merged += 1
         return True
@@ -403,6 +410,10 @@ class RefController:
         if not sat:
             if self.rules and "consequents" in self.learn:              # 5
                 self._adapt_consequents(lam, xe, u_arc)
+        elif self.rules and "consequents" in self.learn:   # saturated: ω decays (0: frozen)
+            for rule in self.rules:
+                rule.omega = rule.omega * (1.0 - p["omega_sat_leak"] * p["dt"])
+        if not sat:
             if "alpha" in self.learn:                                   # 6
                 if self.alpha_law == "paper":
                     drive = abs(u_arc)
@@ -424,6 +435,7 @@ class RefController:
         info = dict(u_arc=u_arc, u_g=u_g, n_rules=len(self.rules), case=case,
                     grew=grew, pruned=pruned, merged=merged)
         self.u_last = u
+        self.n_steps += 1
         return u, info
 
     def run(self, e, edot, saturated=None, y=None, r=None, rdot=None, rddot=None):

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import Controller, loop, references, sliding_law
+from gcjax import Controller, loop, references, sliding_law, tracking_floor
 from plants_jax import wind as wind_model
 from sweeps import ablation_report, build, execution, lawtune, report
 from sweeps.config import FREE, ConfigError, load, packaged
@@ -30,8 +30,10 @@ SCHEMA = {
     "ablation": {"train": list(references.TRAIN_REFERENCES),
                  "heldout": list(references.HELDOUT_REFERENCES),
                  "conditions": list(CONDITIONS), "turbulence": "moderate",
-                 "window": 10.0, "late_after": 20.0},
-    "tune": {"points": 6, "rounds": 3, "shrink": 4.0, "quick_points": 3, "quick_rounds": 2,
+                 "window": 10.0, "late_after": 20.0,
+                 "variants": []},   # [] = every variant of VARIANTS
+    "tune": {"points": 5, "rounds": 3, "shrink": 4.0, "horizon": 50.0, "quick_points": 3,
+             "quick_rounds": 2,
              "pid_range": [1e-3, 30.0], "alpha_range": [1e-3, 30.0], "ff_range": [1e-3, 3.0],
              "gamma_range": [1e-2, 100.0], "x_scale": [2.0, 4.0]},
     "g": build.G_SCHEMA,   # the learner (variant "g_full")
@@ -40,8 +42,8 @@ SCHEMA = {
 #: variant -> (kind, what), in table order
 VARIANTS = {
     "g_full": ("g", "the learner: γ tuned, every part learning, from the paper's initial state"),
-    "g_paper_laws": ("g", "the print's laws (consequents on z, G without leak, |u_ARC| ramp), "
-                          "γ tuned the same way"),
+    "g_paper_laws": ("g", "the print's laws (consequents on z, G without leak, |u_ARC| ramp "
+                          "without leak, no pruning), γ tuned the same way"),
     "g_frozen_consequents": ("g", "g_full with ω and G frozen"),
     "g_frozen_alpha": ("g", "g_full with α frozen at α_init"),
     "g_frozen_structure": ("g", "g_full with no rule after the first"),
@@ -51,14 +53,19 @@ VARIANTS = {
     "pid": ("pid", "the PID baseline, kp, ki, kd tuned offline"),
     "oracle": ("sliding", "u_ARC with α tuned on each held-out reference itself (hindsight)"),
 }
+#: what "g_paper_laws" drops from the learner's params: the print has no leaks, no ERS
+#: utility and no ω decay under saturation (and its runs grew rules only: prune off)
+PAPER_DROP = ("x_scale", "g_leak", "nu", "omega_sat_leak", "prune_utility")
 LEARN = {"g_frozen_consequents": ("alpha", "structure"),
          "g_frozen_alpha": ("consequents", "structure"),
          "g_frozen_structure": ("consequents", "alpha"), "g_all_frozen": ()}
 
 
 def add_arguments(p):
-    p.add_argument("--plant", choices=["fwmav", "hexacopter"], default="fwmav")
-    p.add_argument("--config", default=None, help="TOML config (default: configs/ablation_PLANT.toml)")
+    # the reference sets are altitude references: the flapping MAV's one loop
+    p.add_argument("--plant", choices=["fwmav"], default="fwmav")
+    p.add_argument("--config", default=None,
+                   help="TOML config (default: configs/ablation_PLANT.toml)")
     p.add_argument("--out", default=None, help="output folder (default: out/ablation-PLANT)")
     p.add_argument("--quick", action="store_true",
                    help="short horizon and a small tuning grid (a smoke run)")
@@ -97,6 +104,8 @@ def prepare(cfg, quick=False):
     if ab["turbulence"] not in ("light", "moderate", "severe"):
         raise ConfigError(f"config key ablation.turbulence = {ab['turbulence']!r}: must be "
                           f"light, moderate or severe")
+    tune_steps = steps if quick else build.horizon_steps(
+        {**exp, "record_every": 1}, dt, t["horizon"], key="tune.horizon")
     window = build.horizon_steps({**exp, "record_every": 1}, dt, ab["window"],
                                  key="ablation.window")
     if steps % window:
@@ -106,6 +115,11 @@ def prepare(cfg, quick=False):
     if not 0 <= late_after < steps * dt:
         raise ConfigError(f"config key ablation.late_after = {ab['late_after']!r}: must be in "
                           f"[0, horizon)")
+    variants = list(ab["variants"]) or list(VARIANTS)
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or len(set(variants)) != len(variants):
+        raise ConfigError(f"config key ablation.variants = {ab['variants']!r}: distinct names "
+                          f"from {', '.join(VARIANTS)} ([] = all)")
     for key in ("points", "rounds", "quick_points", "quick_rounds"):
         build._int_at_least(f"tune.{key}", t[key], 1)
     if not t["shrink"] >= 1:
@@ -116,9 +130,8 @@ def prepare(cfg, quick=False):
     g_ctrl, g_params = build.build_g(cfg["g"], plant, dt)
     variants_g = {"g_full": (g_ctrl, g_params)}
     paper_cfg = {**cfg["g"], "spec": {**cfg["g"]["spec"], "consequent_inputs": [],
-                                      "g_law": "paper", "alpha_law": "paper"},
-                 "params": {k: v for k, v in cfg["g"]["params"].items()
-                            if k not in ("x_scale", "g_leak", "nu")}}
+                                      "g_law": "paper", "alpha_law": "paper", "prune": False},
+                 "params": {k: v for k, v in cfg["g"]["params"].items() if k not in PAPER_DROP}}
     variants_g["g_paper_laws"] = build.build_g(paper_cfg, plant, dt)
     for name, learn in LEARN.items():
         variants_g[name] = build.build_g(
@@ -133,7 +146,9 @@ def prepare(cfg, quick=False):
     sc = _scenarios(plant, runs, cfg["gust"], turb, exp["seed"])
     train_sc = _scenarios(plant, [("train", r, "none") for r in sets["train"]], cfg["gust"],
                           turb, exp["seed"])
-    return dict(plant=plant, pp=pp, dt=dt, gust=cfg["gust"], late_after=late_after, steps=steps, window=window, sets=sets, conds=conds,
+    return dict(plant=plant, pp=pp, dt=dt, gust=cfg["gust"], late_after=late_after,
+                variants=[v for v in VARIANTS if v in variants],
+                tune_steps=tune_steps, steps=steps, window=window, sets=sets, conds=conds,
                 runs=runs, sc=sc, train_sc=train_sc, turb=turb, ranges=ranges,
                 variants_g=variants_g, pid=(pid_ctrl, pid_params), sliding=sl,
                 points=t["quick_points"] if quick else t["points"],
@@ -154,70 +169,68 @@ def _subset(sc, idx):
     return jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], sc)
 
 
+def _tune_law(p, cost_fn, base, axes, scenarios, name, info, say):
+    """One law through `lawtune.tune`; its tuned params, its record in `info`."""
+    t0 = time.perf_counter()
+    best, cost, n = lawtune.tune(cost_fn, base, axes, scenarios, points=p["points"],
+                                 rounds=p["rounds"], shrink=p["shrink"], say=say, name=name)
+    info[name] = {"axes": [f"{a.field}[{a.index}]" if a.index is not None else a.field
+                           for a in axes],
+                  "best": np.asarray(best).tolist(), "train_cost": np.asarray(cost).tolist(),
+                  "evaluations": n, "wall_s": round(time.perf_counter() - t0, 2)}
+    return lawtune.set_values(base, axes, jnp.asarray(best))
+
+
 def tune_all(p, say):
-    """Tuned params of every tuned law, on the training runs without wind (and the oracle's
-    per held-out reference). Returns ({variant: params}, {variant: tuning record})."""
-    plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["steps"]
-    kw = dict(points=p["points"], rounds=p["rounds"], shrink=p["shrink"], say=say)
-    rng = p["ranges"]
+    """Tuned params of the chosen variants' laws, on the training runs without wind (the
+    oracle: per held-out reference). Returns ({variant: params}, {variant: record})."""
+    plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["tune_steps"]
+    want, rng, train = set(p["variants"]), p["ranges"], p["train_sc"]
     out, info = {}, {}
-
-    def record(name, axes, best, cost, n_eval, t0):
-        info[name] = {"axes": [f"{a.field}[{a.index}]" if a.index is not None else a.field
-                               for a in axes],
-                      "best": np.asarray(best).tolist(), "train_cost": np.asarray(cost).tolist(),
-                      "evaluations": n_eval, "wall_s": round(time.perf_counter() - t0, 2)}
-
-    t0 = time.perf_counter()
-    pid_ctrl, pid_base = p["pid"]
-    axes = [lawtune.Axis(f, None, *rng["pid_range"]) for f in ("kp", "ki", "kd")]
-    best, cost, n = lawtune.tune(lawtune.make_cost(plant, pid_ctrl, pp, steps, dt)(axes),
-                                 pid_base, axes, p["train_sc"], name="pid", **kw)
-    out["pid"] = lawtune.set_values(pid_base, axes, jnp.asarray(best))
-    record("pid", axes, best, cost, n, t0)
-
+    if "pid" in want:
+        ctrl, base = p["pid"]
+        axes = [lawtune.Axis(f, None, *rng["pid_range"]) for f in ("kp", "ki", "kd")]
+        out["pid"] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes), base,
+                               axes, train, "pid", info, say)
     sl_cost = lawtune.make_cost(plant, sliding_law.sliding_controller(), pp, steps, dt)
-    t0 = time.perf_counter()
-    axes = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
-    fixed_cost = sl_cost(axes)
-    best, cost, n = lawtune.tune(fixed_cost, p["sliding"], axes, p["train_sc"],
-                                 name="fixed_law", **kw)
-    out["fixed_law"] = lawtune.set_values(p["sliding"], axes, jnp.asarray(best))
-    record("fixed_law", axes, best, cost, n, t0)
-
-    t0 = time.perf_counter()   # feedback centred on the fixed law's optimum, as the learner's
-    span_a = rng["alpha_range"][1] / 2
-    axes_ff = [lawtune.Axis("alpha", j, float(np.asarray(out["fixed_law"].alpha)[0, j]), span_a)
-               for j in range(3)] + [lawtune.Axis("k_ff", j, *rng["ff_range"]) for j in range(2)]
-    best, cost, n = lawtune.tune(sl_cost(axes_ff), p["sliding"], axes_ff, p["train_sc"],
-                                 name="fixed_ff_fb", **kw)
-    out["fixed_ff_fb"] = lawtune.set_values(p["sliding"], axes_ff, jnp.asarray(best))
-    record("fixed_ff_fb", axes_ff, best, cost, n, t0)
-
+    axes_a = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
+    fixed_cost = sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle"} else None
+    if want & {"fixed_law", "fixed_ff_fb"}:
+        out["fixed_law"] = _tune_law(p, fixed_cost, p["sliding"], axes_a, train, "fixed_law",
+                                     info, say)
+    if "fixed_ff_fb" in want:   # feedback centred on the fixed law's optimum
+        alpha = np.asarray(out["fixed_law"].alpha)[0]
+        axes = [lawtune.Axis("alpha", j, float(alpha[j]), rng["alpha_range"][1] / 2)
+                for j in range(3)] + [lawtune.Axis("k_ff", j, *rng["ff_range"]) for j in range(2)]
+        out["fixed_ff_fb"] = _tune_law(p, sl_cost(axes), p["sliding"], axes, train,
+                                       "fixed_ff_fb", info, say)
+    axes_g = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
     for name in ("g_full", "g_paper_laws"):
-        t0 = time.perf_counter()
-        ctrl, base = p["variants_g"][name]
-        axes = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
-        best, cost, n = lawtune.tune(lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes), base,
-                                     axes, p["train_sc"], name=name, **kw)
-        out[name] = lawtune.set_values(base, axes, jnp.asarray(best))
-        record(name, axes, best, cost, n, t0)
-    for name in LEARN:
+        if name in want or (name == "g_full" and want & set(LEARN)):
+            ctrl, base = p["variants_g"][name]
+            out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
+                                  base, axes_g, train, name, info, say)
+    for name in want & set(LEARN):
         out[name] = out["g_full"]
+    if "oracle" in want:
+        out["oracle"], info["oracle"] = _tune_oracle(p, fixed_cost, axes_a)
+        say(f"  tune oracle: {len(out['oracle'])} held-out references in "
+            f"{info['oracle']['wall_s']} s")
+    return out, info
 
+
+def _tune_oracle(p, fixed_cost, axes):
+    """The fixed law tuned on each held-out reference itself (no wind): hindsight."""
     t0 = time.perf_counter()
-    axes = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
     oracle, n_total = {}, 0
     for ref in p["sets"]["heldout"]:
-        one = _scenarios(plant, [("heldout", ref, "none")], p["gust"], p["turb"], 0)
-        best, cost, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, **{**kw, "say": None})
+        one = _scenarios(p["plant"], [("heldout", ref, "none")], p["gust"], p["turb"], 0)
+        best, _, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, points=p["points"],
+                                  rounds=p["rounds"], shrink=p["shrink"])
         oracle[ref] = lawtune.set_values(p["sliding"], axes, jnp.asarray(best))
         n_total += n
-    out["oracle"] = oracle
-    info["oracle"] = {"per_reference": {r: np.asarray(v.alpha).tolist() for r, v in oracle.items()},
-                      "evaluations": n_total, "wall_s": round(time.perf_counter() - t0, 2)}
-    say(f"  tune oracle: {len(oracle)} held-out references in {info['oracle']['wall_s']} s")
-    return out, info
+    return oracle, {"per_reference": {r: np.asarray(v.alpha).tolist() for r, v in oracle.items()},
+                    "evaluations": n_total, "wall_s": round(time.perf_counter() - t0, 2)}
 
 
 def with_sums(ctrl):
@@ -242,7 +255,7 @@ def _diag(state):
         out["alpha"] = inner.alpha
         active = inner.active
         G = inner.G
-        if G.ndim == acc.ndim + 2:   # global [.., R·n, R·n]
+        if G.ndim == active.ndim + 1:   # global [.., R·n, R·n]; local is [.., R, n, n]
             n = G.shape[-1] // active.shape[-1]
             diag = jnp.diagonal(G, axis1=-2, axis2=-1)
             mask = jnp.repeat(active, n, axis=-1)
@@ -285,6 +298,15 @@ def evaluate(p, ctrl, params, sc, counter, per_run=False):
     return jax.jit(jax.vmap(one, in_axes=(0 if per_run else None, 0)))(params, sc)
 
 
+def _floors(p):
+    """{held-out reference: the lowest whole-run RMSE the plant's acceleration range allows}."""
+    lo, hi = build.acceleration_range(p["plant"], p["pp"], p["dt"])
+    t = jnp.asarray(p["dt"] * np.arange(p["steps"]))
+    return {ref: tracking_floor.rmse_floor_windows(
+        np.asarray(references.reference(t, references.make_reference(ref))[0]), p["dt"], lo, hi,
+        window_steps=250, iters=3000) for ref in p["sets"]["heldout"]}
+
+
 class _Counter:
     traces = 0
 
@@ -300,12 +322,12 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     """Tune, evaluate every variant, write the outputs; return the summary."""
     t_start = time.perf_counter()
     p = prepared if prepared is not None else prepare(cfg, quick)
-    say(f"ablation: {p['plant'].name}, {len(p['runs'])} runs x {len(VARIANTS)} variants, "
+    say(f"ablation: {p['plant'].name}, {len(p['runs'])} runs x {len(p['variants'])} variants, "
         f"{p['steps']} steps of {p['dt']:g} s")
     tuned, tuning = tune_all(p, say)
     late = int(round(p["late_after"] / p["dt"]))
     results, timing = {}, {}
-    for name in VARIANTS:
+    for name in p["variants"]:
         t0 = time.perf_counter()
         counter = _Counter()
         ctrl = _kind_ctrl(p, name)
@@ -328,10 +350,12 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
-    tables = ablation_report.write(out, rows, results, p, VARIANTS)
+    floors = _floors(p)
+    tables = ablation_report.write(out, rows, results, p, p["variants"], floors)
     summary = {"command": "ablation", "plant": p["plant"].name, "config_file": str(config_file),
                "config": cfg, "quick": bool(quick), "horizon_steps": p["steps"], "dt": p["dt"],
-               "runs": len(p["runs"]), "variants": {k: v[1] for k, v in VARIANTS.items()},
+               "runs": len(p["runs"]),
+               "variants": {k: VARIANTS[k][1] for k in p["variants"]},
                "tuning": tuning, "timing": timing, "tables": tables, **report.environment()}
     if plots:
         summary["plots"] = ablation_report.plots(out, results, p)

@@ -73,26 +73,50 @@ def compare(rows_, variant, against, set_, key="rmse"):
         return None
     x = np.array([a[k][key] for k in common])
     y = np.array([b[k][key] for k in common])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        geo = float(np.exp(np.mean(np.log(x / y))))
     return dict(mean=float(x.mean()), against=float(y.mean()),
                 change_pct=float(100 * (x.mean() / y.mean() - 1)),
-                wins=float(np.mean(x < y)), runs=len(common))
+                geo_change_pct=float(100 * (geo - 1)), wins=float(np.mean(x < y)),
+                runs=len(common))
 
 
 def targets(rows_):
-    """The learning targets on the held-out set (docs/learning.md, "Targets")."""
+    """The learning targets on the held-out set (docs/learning.md, "Targets"), those the
+    study's variants allow."""
     t = {}
-    vs_fixed = compare(rows_, "g_full", "fixed_law", "heldout")
-    vs_ff = compare(rows_, "g_full", "fixed_ff_fb", "heldout")
-    vs_frozen = compare(rows_, "g_full", "g_all_frozen", "heldout")
+    for key, against, limit in (("vs_fixed_law", "fixed_law", -5), ("vs_fixed_ff_fb",
+                                "fixed_ff_fb", -2), ("vs_all_frozen", "g_all_frozen", -5)):
+        c = compare(rows_, "g_full", against, "heldout")
+        if c is not None:
+            met = c["change_pct"] <= limit and (key != "vs_fixed_law" or c["wins"] >= 0.8)
+            t[key] = dict(c, met=bool(met))
     oracle = compare(rows_, "oracle", "fixed_law", "heldout")
-    t["vs_fixed_law"] = dict(vs_fixed, met=vs_fixed["change_pct"] <= -5 and vs_fixed["wins"] >= 0.8)
-    t["vs_fixed_ff_fb"] = dict(vs_ff, met=vs_ff["change_pct"] <= -2)
-    t["vs_all_frozen"] = dict(vs_frozen, met=vs_frozen["change_pct"] <= -5)
-    gap = oracle["against"] - oracle["mean"]
-    closed = (vs_fixed["against"] - vs_fixed["mean"]) / gap if gap > 0 else float("nan")
-    t["hindsight"] = dict(oracle_change_pct=oracle["change_pct"], gap_closed=float(closed),
-                          met=bool(closed >= 0.5))
+    if oracle is not None and "vs_fixed_law" in t:
+        gap = oracle["against"] - oracle["mean"]
+        closed = (t["vs_fixed_law"]["against"] - t["vs_fixed_law"]["mean"]) / gap \
+            if gap > 0 else float("nan")
+        t["hindsight"] = dict(oracle_change_pct=oracle["change_pct"], gap_closed=float(closed),
+                              met=bool(closed >= 0.5))
     return t
+
+
+def _target_rows(t):
+    rows_ = []
+    if "vs_fixed_law" in t:
+        c = t["vs_fixed_law"]
+        rows_.append(["g_full ≥ 5 % below fixed_law, wins ≥ 80 %",
+                      f"{c['change_pct']:+.1f} % (geo-mean {c['geo_change_pct']:+.1f} %), "
+                      f"{100 * c['wins']:.0f} %", c["met"]])
+    for key, text in (("vs_fixed_ff_fb", "g_full ≥ 2 % below fixed_ff_fb"),
+                      ("vs_all_frozen", "g_full ≥ 5 % below g_all_frozen")):
+        if key in t:
+            rows_.append([text, f"{t[key]['change_pct']:+.1f} %", t[key]["met"]])
+    if "hindsight" in t:
+        h = t["hindsight"]
+        rows_.append(["half the hindsight gap closed", f"oracle {h['oracle_change_pct']:+.1f} %, "
+                      f"closed {100 * h['gap_closed']:.0f} %", h["met"]])
+    return rows_
 
 
 def _md_table(header, body):
@@ -101,7 +125,7 @@ def _md_table(header, body):
     return "\n".join(lines)
 
 
-def write(out, rows_, results, p, variants):
+def write(out, rows_, results, p, variants, floors=None):
     """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
@@ -120,8 +144,11 @@ def write(out, rows_, results, p, variants):
     tables = {"sets": {}, "targets": targets(rows_)}
     md = [f"# Ablation: {p['plant'].name}, {len(p['runs'])} runs, "
           f"{p['steps'] * p['dt']:g} s each\n",
-          "RMSE in m (whole run; `late`: after the first 20 s). Change and wins are against "
-          "`fixed_law` on the same runs. Tuned on the training set without wind only.\n"]
+          "RMSE in m (whole run; `late`: after the first "
+          f"{p['late_after']:g} s). Change and wins are against `fixed_law` on the same runs; "
+          "the geometric mean of the per-run ratios weighs every run alike (the plain mean "
+          "is dominated by the runs with the largest RMSE). Every law was tuned on the "
+          "training set without wind only.\n"]
     for s in ("train", "heldout"):
         body, tab = [], {}
         for name in variants:
@@ -132,29 +159,30 @@ def write(out, rows_, results, p, variants):
             tab[name] = dict(c, late=late["mean"])
             div = sum(r["diverged"] for r in rows_ if r["variant"] == name and r["set"] == s)
             body.append([f"`{name}`", f"{c['mean']:.4f}", f"{late['mean']:.4f}",
-                         f"{c['change_pct']:+.1f} %", f"{100 * c['wins']:.0f} %", div])
+                         f"{c['change_pct']:+.1f} %", f"{c['geo_change_pct']:+.1f} %",
+                         f"{late['change_pct']:+.1f} %", f"{100 * c['wins']:.0f} %",
+                         f"{100 * late['wins']:.0f} %", div])
         tables["sets"][s] = tab
-        md += [f"\n## {s} set\n", _md_table(["variant", "mean RMSE", "mean late RMSE",
-                                              "vs fixed_law", "runs won", "diverged"], body)]
-    t = tables["targets"]
-    md += ["\n## Targets (held-out set)\n", _md_table(["target", "measured", "met"], [
-        ["g_full ≥ 5 % below fixed_law, wins ≥ 80 %",
-         f"{t['vs_fixed_law']['change_pct']:+.1f} %, {100 * t['vs_fixed_law']['wins']:.0f} %",
-         t["vs_fixed_law"]["met"]],
-        ["g_full ≥ 2 % below fixed_ff_fb", f"{t['vs_fixed_ff_fb']['change_pct']:+.1f} %",
-         t["vs_fixed_ff_fb"]["met"]],
-        ["g_full ≥ 5 % below g_all_frozen", f"{t['vs_all_frozen']['change_pct']:+.1f} %",
-         t["vs_all_frozen"]["met"]],
-        ["half the hindsight gap closed",
-         f"oracle {t['hindsight']['oracle_change_pct']:+.1f} %, closed "
-         f"{100 * t['hindsight']['gap_closed']:.0f} %", t["hindsight"]["met"]]])]
+        md += [f"\n## {s} set\n", _md_table(
+            ["variant", "mean RMSE", "mean late RMSE", "vs fixed_law (mean)",
+             "vs fixed_law (geo-mean of run ratios)", "late vs fixed_law", "runs won",
+             "runs won late", "diverged"], body)]
+    md += ["\n## Targets (held-out set)\n",
+           _md_table(["target", "measured", "met"], _target_rows(tables["targets"]))]
     refs = sorted({(r["reference"], r["condition"]) for r in rows_ if r["set"] == "heldout"})
     names = [n for n in variants if _by(rows_, n, "heldout")]
-    body = [[ref, cond] + [f"{_by(rows_, n, 'heldout')[(ref, cond)]['rmse']:.4f}" for n in names]
+    floors = floors or {}
+    body = [[ref, cond, f"{floors[ref]:.3f}" if ref in floors else "-"]
+            + [f"{_by(rows_, n, 'heldout')[(ref, cond)]['rmse']:.4f}" for n in names]
             for ref, cond in refs]
-    md += ["\n## Held-out runs\n", _md_table(["reference", "condition"] + names, body)]
+    md += ["\n## Held-out runs\n",
+           "`floor`: the lowest RMSE the vehicle's acceleration range allows on the reference "
+           "(gcjax.tracking_floor, no wind); a run near it is limited by physics, not by "
+           "its controller.\n",
+           _md_table(["reference", "condition", "floor"] + names, body)]
+    tables["floors"] = floors
     g = [r for r in rows_ if r["variant"] == "g_full"]
-    md += ["\n## Structure of g_full\n",
+    md += [] if not g else ["\n## Structure of g_full\n",
            f"Most rules at the end of a run: {max(r['final_rules'] for r in g)}; most prunes in "
            f"any 100 s after the first 20 s: {max(r['max_prunes_per_100s_late'] for r in g):g}; "
            f"rules grown per run: {min(r['n_grown'] for r in g)} to "
@@ -172,9 +200,11 @@ def plots(out, results, p):
     except ImportError:
         return []
     window_s = p["window"] * p["dt"]
-    held = [j for j, i in enumerate(results["g_full"]["idx"]) if p["runs"][i][0] == "heldout"]
+    learners = [(n, c) for n, c in (("g_full", "C0"), ("g_paper_laws", "C3")) if n in results]
+    held = [j for j, i in enumerate(results[learners[0][0]]["idx"])
+            if p["runs"][i][0] == "heldout"] if learners else []
     fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    for name, color in (("g_full", "C0"), ("g_paper_laws", "C3")):
+    for name, color in learners:
         s = window_series(results[name]["diag"], window_s)
         t = window_s * np.arange(1, s["u_arc_rms"].shape[1] + 1)
         for key, a, label in (("u_arc_rms", ax[0, 0], "|u_ARC| RMS per window"),

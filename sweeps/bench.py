@@ -207,12 +207,18 @@ def scripted_signal(steps, dt=DT_UPDATE):
     return e, edot, (np.arange(steps) % 97) == 0
 
 
-def paper_config(plant_name):
-    """The paper config of `plant_name` (defaults when configs/ has none)."""
-    from sweeps import paper
-    from sweeps.config import load
+#: the bench's workloads: the print's laws at the PID-seeded start, which every peer
+#: (NumPy reference, Numba port) implements, so its numbers stay comparable over time
+BENCH_CONFIGS = {"fwmav": "paper_fwmav_pid_seeded.toml"}
 
-    path = paper.default_config(plant_name)
+
+def paper_config(plant_name):
+    """The bench's paper config of `plant_name` (defaults when configs/ has none)."""
+    from sweeps import paper
+    from sweeps.config import load, packaged
+
+    path = (packaged(BENCH_CONFIGS[plant_name]) if plant_name in BENCH_CONFIGS
+            else paper.default_config(plant_name))
     if path.exists():
         return load(paper.SCHEMA, path, [])
     # every FREE table named, so the defaults hold tables, not the FREE marker

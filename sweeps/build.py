@@ -11,7 +11,7 @@ import numpy as np
 
 import gcjax
 from gcjax import loop, pid, references, ts_fuzzy
-from plants_jax import fwmav, hexacopter, small, wind
+from plants_jax import fwmav, hexacopter, integrate, small, wind
 from plants_jax.validate import InputError
 from sweeps.config import FREE, ConfigError
 
@@ -226,6 +226,19 @@ def scenarios(plant, runs, gust_cfg, seed=0):
     return loop.stack(items)
 
 
+def acceleration_range(plant, pp, dt):
+    """(lowest, highest) first-channel acceleration from rest at the actuator's two limits
+    (what bounds the references a vehicle can follow: gcjax.tracking_floor)."""
+    s0 = plant.init_state(pp)
+    n_ch = len(plant.channels)
+    out = []
+    for u in (-1e6, 1e6):
+        act, _ = plant.actuator(jnp.full((n_ch,), u), pp)
+        s1 = integrate.step(plant, s0, act, jnp.zeros(3), pp, dt, 1)
+        out.append(float((plant.outputs(s1, pp)[1] - plant.outputs(s0, pp)[1])[0] / dt))
+    return tuple(out)
+
+
 def fit_ts_from_traces(tcfg, traces, dt, channel=0):
     """Train the TS baseline on a PID batch's recorded (e, ė(, ∫e)) -> u (record_every = 1)."""
     check_ts(tcfg)
@@ -247,4 +260,4 @@ def fit_ts_from_traces(tcfg, traces, dt, channel=0):
 __all__ = ["EXPERIMENT_SCHEMA", "G_SCHEMA", "PID_SCHEMA", "TS_SCHEMA", "GUST_SCHEMA",
            "check_experiment", "check_ts", "check_reference_id",
            "build_plant", "horizon_steps", "g_spec", "build_g", "build_pid", "wind_for",
-           "reference_set", "scenarios", "fit_ts_from_traces"]
+           "reference_set", "scenarios", "fit_ts_from_traces", "acceleration_range"]

@@ -8,14 +8,15 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from gcjax import loop, metrics
+from gcjax import loop, metrics, references, tracking_floor
 from sweeps import build, execution, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
 CONTROLLERS = ("pid", "ts_fuzzy", "g_controller")
-METRICS = ("rmse", "rise_time", "settling_time")
+METRICS = ("rmse", "rmse_late", "rise_time", "settling_time")
 PAPER_METRIC = {"rmse": "rmse", "rise_time": "rise_time_s", "settling_time": "settling_time_s"}
 
 SCHEMA = {
@@ -190,12 +191,15 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     out.mkdir(parents=True, exist_ok=True)
     rows = _rows(results, run_names, run_refs, conditions, plant)
     paper_table = report.paper_table() if plant.name == "fwmav" else {}
-    n_ok, n_rows = report.write_tables(out, rows, paper_table, CONTROLLERS, METRICS, PAPER_METRIC)
+    floors = unreachable_rows(plant, pp, dt, run_names, run_refs)
+    n_ok, n_rows = report.write_tables(out, rows, paper_table, CONTROLLERS, METRICS, PAPER_METRIC,
+                                       floors=floors)
     summary = {
         "command": "paper", "plant": plant.name, "config_file": str(config_file), "config": cfg,
         "quick": bool(quick), "horizon_steps": steps, "dt": dt, "runs": len(runs),
         "timing": timing, "ts_fit_rmse": fit, "counters": _counters(results, run_names, conditions),
-        "ordering_holds": {"rows": n_rows, "holds": n_ok}, **report.environment(),
+        "ordering_holds": {"rows": n_rows, "holds": n_ok}, "physically_unreachable": floors,
+        **report.environment(),
     }
     if plots:
         summary["plots"] = report.paper_plots(out, results, run_names, conditions, cfg["paper"],
@@ -203,6 +207,30 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     summary["wall_s"] = round(time.perf_counter() - t_start, 3)
     report.write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def unreachable_rows(plant, pp, dt, run_names, run_refs, periods=2):
+    """{run: floor} for periodic references (>= 0.5 Hz) the first channel cannot follow:
+    their RMSE floor under the plant's acceleration range (gcjax.tracking_floor), over
+    `periods` periods, exceeds 5 % of the reference's excursion. fwmav only (its one loop)."""
+    if plant.name != "fwmav":
+        return {}
+    lo, hi = build.acceleration_range(plant, pp, dt)
+    out = {}
+    for name, refs in zip(run_names, run_refs):
+        p = references.make_reference(refs[plant.channels[0]])
+        f = float(p.freq)
+        if int(p.kind) not in (references.KIND_SQUARE, references.KIND_SAW,
+                               references.KIND_SINE) or f < 0.5:
+            continue
+        t = dt * np.arange(int(round(periods / f / dt)))
+        r = np.asarray(references.reference(jnp.asarray(t), p)[0])
+        floor, _ = tracking_floor.rmse_floor(r, dt, lo, hi)
+        if floor > 0.05 * max(np.ptp(r), 1e-12):
+            out[name] = {"rmse_floor": round(floor, 4), "acc_range": [round(lo, 2), round(hi, 2)],
+                         "peak_acc_needed": "unbounded" if int(p.kind) != references.KIND_SINE
+                         else round(float(p.amp) * (2 * np.pi * f) ** 2, 1)}
+    return out
 
 
 def _train_ts(cfg, plant, pid_trace, runs, dt):

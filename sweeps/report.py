@@ -77,7 +77,15 @@ def _fmt(v):
     return "N/A" if not np.isfinite(v) else f"{v:.4g}"
 
 
-def write_tables(out, rows, paper, controllers, metrics, paper_metric):
+def _mark_unreachable(line, floors):
+    """A table line about one of the `floors` runs, with its run marked."""
+    run = line.split("|")[1].strip() if line.startswith("| ") else ""
+    if run not in floors:
+        return line
+    return line.replace(f"| {run} |", f"| {run} (physically unreachable) |", 1)
+
+
+def write_tables(out, rows, paper, controllers, metrics, paper_metric, floors=None):
     """table.csv (long form, ours beside the paper's) and table.md (with ordering checks)."""
     out = Path(out)
     header = ["run", "channel", "gust", "metric"]
@@ -98,7 +106,8 @@ def write_tables(out, rows, paper, controllers, metrics, paper_metric):
             run, ch, _ = key
             for m in metrics:
                 ours = {c: rows[key][c][m] for c in controllers}
-                ref = paper.get((run, paper_metric[m]), {}) if ch == channels[0] else {}
+                ref = paper.get((run, paper_metric.get(m, m)), {}) if ch == channels[0] \
+                    else {}
                 theirs = {c: ref.get(c + COND[gust], math.nan) for c in controllers}
                 lo_o, lo_p = _lowest(ours), _lowest(theirs)
                 holds = "" if not lo_p or m == "rise_time" else str(lo_o == lo_p)
@@ -117,6 +126,14 @@ def write_tables(out, rows, paper, controllers, metrics, paper_metric):
                 f"on {n_ok} of {len(agree)} rows where the paper has a winner.\n")
     else:
         head = "# Comparison\n\nThe paper gives no table for this plant: our numbers only.\n"
+    if floors:
+        head += ("\nRuns marked *physically unreachable*: the vehicle's acceleration range "
+                 "cannot follow them; the floor is the lowest RMSE any controller can reach "
+                 "(gcjax.tracking_floor, thrust range at rest).\n\n| run | RMSE floor | "
+                 "acceleration range (m/s²) | peak acceleration needed (m/s²) |\n|---|---|---|---|\n"
+                 + "".join(f"| {r} | {f['rmse_floor']:.3f} | {f['acc_range']} | "
+                           f"{f['peak_acc_needed']} |\n" for r, f in floors.items()))
+        md = [_mark_unreachable(ln, floors) for ln in md]
     write_text_atomic(out / "table.md", head + "\n".join(md) + "\n")
     return n_ok, len(agree)
 

@@ -23,6 +23,8 @@ CASES = {
     "feedforward": (dict(FF), dict(x_scale=(2.0, 4.0))),
     "e_edot_rdot": (dict(consequent_inputs=("e", "edot", "rdot")), dict(x_scale=(1.0, 0.5, 2.0))),
     "g_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0)),
+    "omega_sat_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0,
+                                                    omega_sat_leak=5.0)),
     "alpha_gradient_leak": (dict(alpha_law="gradient"),
                             dict(nu=(0.5, 0.5, 0.5), gamma=(3.0, 1.0, 0.5),
                                  alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),
@@ -32,6 +34,9 @@ CASES = {
     "frozen_alpha": (dict(learn=("consequents", "structure")), dict()),
     "frozen_structure": (dict(learn=("consequents", "alpha"), prune=True), dict()),
     "all_frozen": (dict(learn=()), dict(alpha_init=(0.8, 0.2, 0.3))),
+    "prune_utility": (dict(FF, prune=True, merge=True),
+                      dict(x_scale=(2.0, 4.0), k_e=0.05, prune_min_count=20.0,
+                           prune_utility=0.3, merge_threshold=0.5)),
 }
 
 
@@ -88,8 +93,14 @@ def test_learning_option_agrees(name, mode):
     active = np.flatnonzero(np.asarray(state.active))
     assert len(active) == len(ref.rules)
     n = spec.n
-    for i, rule in zip(active, ref.rules):   # slots fill in order when nothing is freed
+    centers = np.asarray(state.center)[active]
+    slots = [int(active[np.argmin(np.linalg.norm(centers - r.center, axis=1))])
+             for r in ref.rules]                  # freed slots are reused: match by centre
+    assert len(set(slots)) == len(slots)
+    active = np.asarray(slots, int)
+    for i, rule in zip(active, ref.rules):
         np.testing.assert_allclose(state.center[i], rule.center, **TOL)
+        assert float(state.born[i]) == rule.born
         np.testing.assert_allclose(state.omega[i], rule.omega, **TOL)
         if mode == "local":
             np.testing.assert_allclose(state.G[i], rule.G, **TOL)
@@ -109,3 +120,12 @@ def test_options_reach_their_branches():
     ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
     _, info = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
     assert ref.n_grown == 1 and (info["case"] == -2).sum() > 2000
+    # utility decides: with prune_utility = 1 more rules are pruned than with 0.3
+    spec_kw, extra = CASES["prune_utility"]
+    pruned = {}
+    for u in (0.3, 1.0):
+        ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra,
+                                                      "prune_utility": u})
+        ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+        pruned[u] = ref.n_pruned
+    assert 0 < pruned[0.3] < pruned[1.0], pruned

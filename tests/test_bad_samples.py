@@ -1,4 +1,4 @@
-"""Bad sensor samples in the PID and TS baselines: a non-finite e or edot is a held step.
+"""Bad sensor samples in every controller kind: a non-finite e or edot is a held step.
 
 A run with a NaN (or inf) burst mid-run must end in the same state, bit for bit (apart
 from the counter `n_bad_obs`), as a run of the same sequence with the bad samples left
@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import gcjax
+from gcjax import sliding_law
 from gcjax import ts_fuzzy as TS
 from gcjax._types import Obs
 from gcjax.pid import make_pid_params, pid_controller
@@ -29,10 +31,18 @@ def _controllers():
                                   z_scale=(2.0, 3.0, 1.0), u_max=4.0)
     return {"pid": (pid_controller(), make_pid_params(kp=2.0, ki=0.7, kd=0.3, dt=0.05,
                                                         tau_d=0.1, u_max=3.0)),
-            "ts": (TS.ts_controller(5, 3), ts_params)}
+            "ts": (TS.ts_controller(5, 3), ts_params),
+            "sliding": (sliding_law.sliding_controller(),
+                        sliding_law.make_sliding_params(alpha=(1.0, 0.3, 0.5), u_arc_max=3.0,
+                                                        dt=0.05)),
+            "g": (gcjax.g_controller(gcjax.GSpec(capacity=4, g_law="leak")),
+                  gcjax.make_params(gcjax.GSpec(capacity=4, g_law="leak"), dt=0.05,
+                                    g_leak=0.5, alpha_init=(1.0, 0.3, 0.5), nu=0.1,
+                                    alpha_max=(5.0, 3.0, 3.0), u_arc_max=3.0))}
+KINDS = ["pid", "ts", "sliding", "g"]
 
 
-@pytest.mark.parametrize("kind", ["pid", "ts"])
+@pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("field", ["e", "edot", "both"])
 def test_burst_is_a_hold(kind, bad, field):

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sweeps import config, paper, report
@@ -33,7 +34,7 @@ def test_outputs_written(small_run):
         assert (out / name).exists()
     lines = (out / "table.csv").read_text().splitlines()
     # 3 runs x 2 conditions x 3 metrics, plus the header
-    assert len(lines) == 1 + 3 * 2 * 3
+    assert len(lines) == 1 + 3 * 2 * len(paper.METRICS)
     saved = json.loads((out / "summary.json").read_text())
     assert saved["runs"] == 6 and saved["git_revision"]
     assert "tracking_sine1.png" in saved["plots"] and "rules_sine1.png" in saved["plots"]
@@ -91,3 +92,15 @@ def test_pid_tuning_procedure_improves_on_its_start():
                           "tune.points=1", "tune.rounds=1", "tune.span=[0.01, 3.0]"])
     _, cost_centre = tune.tune(centre, say=lambda *a: None)
     assert cost["z"] < cost_centre["z"]
+
+
+@pytest.mark.parametrize("name", ["paper_fwmav.toml", "paper_fwmav_pid_seeded.toml",
+                                  "paper_hexacopter.toml"])
+def test_packaged_paper_configs_prepare(name):
+    """Every shipped paper config passes every check; the main one learns from scratch."""
+    cfg = config.load(paper.SCHEMA, config.packaged(name))
+    prepared = paper.prepare(cfg, quick=True)
+    alpha0 = np.asarray(prepared["g_params"].alpha_init)[0]
+    if name == "paper_fwmav.toml":
+        np.testing.assert_array_equal(alpha0, [0.01, 0.001, 0.0])
+        assert cfg["g"]["spec"]["prune"] and cfg["g"]["spec"]["consequent_inputs"]

@@ -1,0 +1,104 @@
+"""The ablation study: its checks come before anything runs, its tuning procedure finds
+an optimum, its comparisons count what they say, and a tiny run writes every output."""
+import csv
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sweeps import ablation, ablation_report, cli, lawtune
+from sweeps.config import load, packaged
+
+
+def _cfg(*sets):
+    return load(ablation.SCHEMA, packaged("ablation_fwmav.toml"), list(sets))
+
+
+@pytest.mark.parametrize("override, field", [
+    ('ablation.heldout=["ho_chirp_a1", "custom"]', "ablation.heldout"),
+    ('ablation.conditions=["none", "rain"]', "ablation.conditions"),
+    ("ablation.window=7.0", "ablation.window"),
+    ("tune.horizon=0.01", "tune.horizon"),
+    ("tune.alpha_range=[1.0, 0.1]", "tune.alpha_range"),
+    ('ablation.variants=["g_full", "g_nope"]', "ablation.variants"),
+    ('g.spec.learn=["alpha", "rules"]', "learn"),
+])
+def test_bad_config_is_one_line_before_anything_runs(override, field, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = cli.main(["ablation", "--out", str(out), "--set", override])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and field in err[0], err
+    assert not out.exists()
+
+
+class _Params:
+    def __init__(self, x):
+        self.x = x
+
+    def _replace(self, **kw):
+        return _Params(kw["x"])
+
+
+def test_tuner_finds_the_optimum_of_a_known_cost():
+    best_true = np.array([0.3, 2.0, 0.05])
+
+    def cost(base, values, scenarios):   # [G, n_ch, d] -> [G, n_ch]
+        return jnp.sum(jnp.log(values / best_true[None, None, :]) ** 2, axis=-1)
+    axes = [lawtune.Axis("x", j, 0.1, 2.0) for j in range(3)]
+    best, c, n = lawtune.tune(cost, _Params(jnp.zeros((1, 3))), axes, None, points=5,
+                              rounds=6, shrink=2.0)
+    np.testing.assert_allclose(best[0], best_true, rtol=0.15)
+    assert n == 6 * 125
+    assert lawtune.axis_points(5, 5) ** 5 <= 2 * 5 ** 3
+
+
+def _rows(values):
+    return [dict(variant=v, reference=f"r{i}", set="heldout", condition="none", rmse=x,
+                 rmse_late=x) for v, xs in values.items() for i, x in enumerate(xs)]
+
+
+def test_targets_count_what_they_say():
+    rows = _rows({"g_full": [0.9, 0.9, 1.1, 0.5], "fixed_law": [1.0, 1.0, 1.0, 1.0],
+                  "fixed_ff_fb": [0.9, 1.0, 1.0, 1.0], "g_all_frozen": [2.0] * 4,
+                  "oracle": [0.8, 0.8, 0.8, 0.8]})
+    t = ablation_report.targets(rows)
+    assert t["vs_fixed_law"]["change_pct"] == pytest.approx(-15.0)
+    assert t["vs_fixed_law"]["wins"] == 0.75 and not t["vs_fixed_law"]["met"]
+    assert t["vs_fixed_ff_fb"]["change_pct"] == pytest.approx(100 * (0.85 / 0.975 - 1))
+    assert t["hindsight"]["gap_closed"] == pytest.approx(0.15 / 0.2)
+
+
+VARIANTS = ("g_full", "g_frozen_alpha", "fixed_law", "oracle")   # a subset: four compiles
+
+
+def test_tiny_run_writes_every_output(tmp_path):
+    """A few steps of a subset of the variants (the full set is the same code per kind)."""
+    out = tmp_path / "ab"
+    rc = cli.main(["ablation", "--quick", "--quiet", "--no-plots", "--out", str(out),
+                   "--set", "experiment.quick_horizon=0.4", "--set", "ablation.window=0.2",
+                   "--set", "tune.quick_points=2", "--set", "tune.quick_rounds=1",
+                   "--set", 'ablation.train=["step_0_10", "tr_sine02_a2"]',
+                   "--set", 'ablation.heldout=["ho_chirp_a1"]',
+                   "--set", 'ablation.conditions=["none", "gust"]',
+                   "--set", f"ablation.variants={list(VARIANTS)!r}".replace("'", '"')])
+    assert rc == 0
+    rows = list(csv.DictReader((out / "ablation.csv").open()))
+    n_runs = 2 * 2 + 1 * 2
+    assert len(rows) == 3 * n_runs + 2          # the oracle flies the held-out runs only
+    assert {r["variant"] for r in rows} == set(VARIANTS)
+    assert {r["set"] for r in rows} == {"train", "heldout"}
+    assert {r["reference"] for r in rows if r["set"] == "heldout"} == {"ho_chirp_a1"}
+    assert all(np.isfinite(float(r["rmse"])) for r in rows)
+    s = json.loads((out / "summary.json").read_text())
+    assert all(v["traces"] == 1 for v in s["timing"].values())
+    assert set(s["tuning"]) == {"fixed_law", "g_full", "oracle"}
+    d = np.load(out / "diagnostics.npz")
+    assert d["g_full/alpha"].shape == (n_runs, 2, 3)
+    frozen = d["g_frozen_alpha/alpha"]
+    np.testing.assert_array_equal(frozen, np.broadcast_to(frozen[:, :1], frozen.shape))
+    g = s["config"]["g"]
+    bound = g["params"]["g0"] * g["spec"]["capacity"] * (1 + len(g["spec"]["consequent_inputs"]))
+    assert np.all(d["g_full/G_trace"] <= bound + 1e-9) and np.all(d["g_full/G_min_eig"] > 0)
+    assert np.all(np.isnan(d["fixed_law/G_trace"]))
+    assert "Targets (held-out set)" in (out / "ablation.md").read_text()
