@@ -70,11 +70,23 @@ def _run_jax(spec, params, x):
 @pytest.mark.parametrize("name", list(CASES))
 def test_learning_option_agrees(name, mode):
     spec_kw, extra = CASES[name]
+    _agree(name, mode, spec_kw, {**BASE, **extra}, _inputs())
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
+def test_vigilance_tie_at_rho_a_agrees(mode):
+    """rho_a = 1 and exactly repeated samples: the winner fires with R = 1 = rho_a, a tie
+    that `R_win >= rho_a` counts as firing (case III here: replace and shrink)."""
+    x = _inputs()
+    levels = np.repeat(np.array([0.3, -0.2, 0.3, 0.5, -0.2, 0.3]), T // 6)
+    x.update(e=levels, edot=0.5 * levels, saturated=np.zeros(T, bool))
+    _agree("rho_a_tie", mode, dict(), {**BASE, "rho_a": 1.0}, x, expect_cases=(3,))
+
+
+def _agree(name, mode, spec_kw, pkw, x, expect_cases=()):
     spec_kw = dict(capacity=6, features=("e", "edot"), g_mode=mode, **spec_kw)
-    pkw = {**BASE, **extra}
     spec = gcjax.GSpec(**spec_kw)
     params = gcjax.make_params(spec, **pkw)
-    x = _inputs()
     state, (u_j, info_j) = _run_jax(spec, params, x)
     ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
     u_r, info_r = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"],
@@ -85,7 +97,8 @@ def test_learning_option_agrees(name, mode):
         assert bad.size == 0, f"{name}/{mode}: {key} differs first at step {bad[0]}"
     for key in ("case", "n_rules"):
         np.testing.assert_array_equal(np.asarray(info_j[key]), info_r[key], err_msg=key)
-    assert int(state.n_bad_obs) == ref.n_bad_obs == 5
+    assert int(state.n_bad_obs) == ref.n_bad_obs == np.sum(
+        ~np.all(np.isfinite(np.stack([x[k] for k in ("e", "edot", "rdot", "rddot")])), axis=0))
     np.testing.assert_allclose(state.alpha, ref.alpha, **TOL)
     np.testing.assert_allclose(state.int_e, ref.int_e, **TOL)
     got = {c: int(getattr(state, c)) for c in ref.counters()}
@@ -93,20 +106,20 @@ def test_learning_option_agrees(name, mode):
     active = np.flatnonzero(np.asarray(state.active))
     assert len(active) == len(ref.rules)
     n = spec.n
-    centers = np.asarray(state.center)[active]
-    slots = [int(active[np.argmin(np.linalg.norm(centers - r.center, axis=1))])
-             for r in ref.rules]                  # freed slots are reused: match by centre
+    born = np.asarray(state.born)[active]   # freed slots are reused: match by creation step
+    slots = [int(active[np.flatnonzero(born == r.born)[0]]) for r in ref.rules]
     assert len(set(slots)) == len(slots)
     active = np.asarray(slots, int)
     for i, rule in zip(active, ref.rules):
         np.testing.assert_allclose(state.center[i], rule.center, **TOL)
-        assert float(state.born[i]) == rule.born
         np.testing.assert_allclose(state.omega[i], rule.omega, **TOL)
         if mode == "local":
             np.testing.assert_allclose(state.G[i], rule.G, **TOL)
     if mode == "global":
         idx = np.concatenate([np.arange(s * n, (s + 1) * n) for s in active])
         np.testing.assert_allclose(np.asarray(state.G)[np.ix_(idx, idx)], ref.G, **TOL)
+    for case in expect_cases:
+        assert np.any(info_r["case"] == case), f"{name}: case {case} never reached"
 
 
 def test_options_reach_their_branches():

@@ -104,3 +104,13 @@ def test_packaged_paper_configs_prepare(name):
     if name == "paper_fwmav.toml":
         np.testing.assert_array_equal(alpha0, [0.01, 0.001, 0.0])
         assert cfg["g"]["spec"]["prune"] and cfg["g"]["spec"]["consequent_inputs"]
+
+
+def test_unreachable_rows_are_the_fast_periodic_references():
+    """The flapping MAV cannot follow 1 Hz sines, squares or saws; it can follow the rest."""
+    cfg = config.load(paper.SCHEMA, config.packaged("paper_fwmav.toml"))
+    p = paper.prepare(cfg, quick=True)
+    floors = paper.unreachable_rows(p["plant"], p["pp"], p["dt"], p["run_names"], p["run_refs"])
+    assert set(floors) == {"sq1_a1", "sq1_a4", "saw1", "sine1"}
+    assert floors["sine1"]["peak_acc_needed"] == pytest.approx(39.5, abs=0.1)
+    assert 0.3 < floors["sine1"]["rmse_floor"] < 1 / np.sqrt(2)   # below never moving
