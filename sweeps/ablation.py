@@ -278,13 +278,14 @@ def _diag(state):
 
 
 def evaluate(p, ctrl, params, sc, counter, per_run=False):
-    """One vmapped batch (`params` shared, or one per run with `per_run`): per-run RMSE, late RMSE, divergence and per-window diagnostics."""
+    """One vmapped batch (`params` shared, or one per run with `per_run`): per-run RMSE,
+    divergence, the error trace and per-window diagnostics; `counter` (an
+    execution.TraceCounter) counts its traces."""
     plant, pp, dt, steps, window = p["plant"], p["pp"], p["dt"], p["steps"], p["window"]
     sim = loop.build_simulate(plant, with_sums(ctrl), horizon_steps=steps, dt=dt)
     n_win = steps // window
 
     def one(cp, s):
-        counter.traces += 1
         c = sim.start(pp, cp, s)
 
         def body(c, _):
@@ -295,7 +296,7 @@ def evaluate(p, ctrl, params, sc, counter, per_run=False):
         tr = sim.finish(c, loop.Records(*rec))
         return loop.rmse(tr), tr.diverged, tr.e, diag
 
-    return jax.jit(jax.vmap(one, in_axes=(0 if per_run else None, 0)))(params, sc)
+    return jax.jit(jax.vmap(counter.wrap(one), in_axes=(0 if per_run else None, 0)))(params, sc)
 
 
 def _floors(p):
@@ -305,10 +306,6 @@ def _floors(p):
     return {ref: tracking_floor.rmse_floor_windows(
         np.asarray(references.reference(t, references.make_reference(ref))[0]), p["dt"], lo, hi,
         window_steps=250, iters=3000) for ref in p["sets"]["heldout"]}
-
-
-class _Counter:
-    traces = 0
 
 
 def _kind_ctrl(p, name):
@@ -329,7 +326,7 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     results, timing = {}, {}
     for name in p["variants"]:
         t0 = time.perf_counter()
-        counter = _Counter()
+        counter = execution.TraceCounter()
         ctrl = _kind_ctrl(p, name)
         if name == "oracle":
             idx = [i for i, (s, _, _) in enumerate(p["runs"]) if s == "heldout"]
@@ -343,10 +340,10 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
         results[name] = dict(idx=idx, rmse=np.asarray(rmse)[:, 0], diverged=np.asarray(diverged),
                              late=np.sqrt(np.mean(e[:, late:] ** 2, axis=1)),
                              diag=jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :, 0], diag))
-        timing[name] = {"wall_s": round(time.perf_counter() - t0, 2), "traces": counter.traces}
+        timing[name] = {"wall_s": round(time.perf_counter() - t0, 2), "traces": counter.count}
         say(f"  {name:22s} {timing[name]['wall_s']:7.2f} s")
-        if counter.traces != 1:
-            raise RuntimeError(f"{name}: traced {counter.traces} times, expected one compile")
+        if counter.count != 1:
+            raise RuntimeError(f"{name}: traced {counter.count} times, expected one compile")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
@@ -367,15 +364,9 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
 def run(args):
     path = args.config or packaged(f"ablation_{args.plant}.toml")
     cfg = load(SCHEMA, path, args.set)
-    if cfg["experiment"]["plant"] != args.plant:
-        raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
-                          f"must match --plant {args.plant}")
+    build.check_plant_matches(cfg, args.plant)
     out = Path(args.out or f"out/ablation-{args.plant}")
-    execution.check_out_dir(str(out))
-    execution.check_unlocked(str(out))
-    prepared = prepare(cfg, quick=args.quick)
-    execution.acquire_lock(str(out))
-    execution.remove_temp_files(str(out))
+    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
     summary = run_study(cfg, out, quick=args.quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,
                         prepared=prepared)

@@ -119,6 +119,13 @@ def check_reference_id(name, key):
     return name
 
 
+def check_plant_matches(cfg, plant_flag):
+    """A config run with `--plant X` must be for plant X."""
+    if cfg["experiment"]["plant"] != plant_flag:
+        raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
+                          f"must match --plant {plant_flag}")
+
+
 def build_plant(exp, plant_overrides):
     """(plant, plant_params, dt) from the experiment table and the `plant` table."""
     check_experiment(exp)
@@ -259,5 +266,6 @@ def fit_ts_from_traces(tcfg, traces, dt, channel=0):
 
 __all__ = ["EXPERIMENT_SCHEMA", "G_SCHEMA", "PID_SCHEMA", "TS_SCHEMA", "GUST_SCHEMA",
            "check_experiment", "check_ts", "check_reference_id",
-           "build_plant", "horizon_steps", "g_spec", "build_g", "build_pid", "wind_for",
+           "check_plant_matches", "build_plant", "horizon_steps", "g_spec", "build_g",
+           "build_pid", "wind_for",
            "reference_set", "scenarios", "fit_ts_from_traces", "acceleration_range"]

@@ -579,6 +579,19 @@ def acquire_lock(out_dir, flag="--out"):
     raise ConfigError(f"{flag} {out_dir}: could not take the lock {path}")
 
 
+def claim_out_dir(out_dir, prepare):
+    """The single-folder jobs' order (paper, ablation): the folder can be written and is
+    not another writer's, then `prepare()` (every other check, nothing compiled), then
+    the lock is taken and stale temp files removed. Returns what `prepare` returned."""
+    check_out_dir(out_dir)
+    check_unlocked(out_dir)
+    prepared = prepare()
+    acquire_lock(out_dir)
+    remove_temp_files(out_dir)
+    progress.note(out_dir)
+    return prepared
+
+
 def release_locks():
     """Remove the locks this process holds (at the end of a command, and at exit)."""
     while _held_locks:
@@ -910,7 +923,7 @@ def stop_on_exists(out_dir, resume):
 
 __all__ = ["atomic_write", "atomic_write_text", "atomic_write_json", "atomic_savez", "read_json",
            "read_json_checked", "sha256_file", "remove_temp_files", "note", "progress",
-           "check_out_dir", "check_unlocked", "acquire_lock", "release_locks",
+           "check_out_dir", "check_unlocked", "acquire_lock", "claim_out_dir", "release_locks",
            "load_npz", "fingerprint", "add_distributed_arguments", "initialize_distributed",
            "is_writer", "batch_mesh", "to_global", "to_host", "run_info", "TraceCounter",
            "compile_once", "memory_bytes", "abstract", "rows", "pad_rows", "n_rows_of",

@@ -101,16 +101,9 @@ def _with_metrics(sim, pp, cp, sc):
 def run(args):
     path = args.config or default_config(args.plant)
     cfg = load(SCHEMA, path, args.set)
-    if cfg["experiment"]["plant"] != args.plant:
-        raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
-                          f"must match --plant {args.plant}")
+    build.check_plant_matches(cfg, args.plant)
     out = Path(args.out or f"out/paper-{args.plant}")
-    execution.check_out_dir(str(out))
-    execution.check_unlocked(str(out))
-    prepared = prepare(cfg, quick=args.quick)       # every check before anything runs
-    execution.acquire_lock(str(out))
-    execution.remove_temp_files(str(out))
-    execution.progress.note(str(out))
+    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
     summary = run_paper(cfg, out, quick=args.quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,
                         prepared=prepared)
