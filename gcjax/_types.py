@@ -45,4 +45,4 @@ class Controller(NamedTuple):
     update: Callable[[Any, Obs, Any], tuple]
 
 
-INFO_KEYS = ("u_arc", "u_g", "n_rules", "case", "grew", "pruned", "merged")
+INFO_KEYS = ("u_arc", "u_g", "n_rules", "case", "grew", "pruned", "merged", "rising")

@@ -96,7 +96,8 @@ def g_controller(spec: GSpec) -> Controller:
             u_last=u,
         )
         info = dict(u_arc=u_arc, u_g=u_g, n_rules=jnp.sum(state.active, dtype=i32),
-                    case=s8.case, grew=s8.grew, pruned=jnp.any(freed), merged=merged)
+                    case=s8.case, grew=s8.grew, pruned=jnp.any(freed), merged=merged,
+                    rising=rising)
         return state, u, info
 
     return Controller(init, update)
@@ -110,7 +111,7 @@ def _hold(old: GState, new: GState, u, info, ok):
     keep = keep._replace(n_bad_obs=old.n_bad_obs + (~ok).astype(jnp.int32))
     u = jnp.where(ok, u, old.u_last)
     held = dict(u_arc=jnp.zeros_like(info["u_arc"]), u_g=-old.u_last, grew=jnp.asarray(False),
-                pruned=jnp.asarray(False), merged=jnp.asarray(False),
+                pruned=jnp.asarray(False), merged=jnp.asarray(False), rising=jnp.asarray(False),
                 n_rules=jnp.sum(old.active, dtype=jnp.int32), case=jnp.asarray(-1, jnp.int32))
     info = {k: jnp.where(ok, v, held[k]) for k, v in info.items()}
     return keep, u, info

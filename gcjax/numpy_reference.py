@@ -141,6 +141,7 @@ class RefController:
         self.n_err = 0
         self.mu = 0.0
         self.m2 = 0.0
+        self.level = 0.0                # μ_n + σ²_n of the last step
         self.n_grown = self.n_pruned = self.n_merged = 0
         self.n_overflow = self.n_repairs = 0
         self.n_bad_obs = 0
@@ -262,7 +263,8 @@ class RefController:
         delta = eps_n - self.mu
         self.mu += delta / self.n_err
         self.m2 += delta * (eps_n - self.mu)
-        return (self.mu + self.m2 / self.n_err) - before > 0.0
+        self.level = self.mu + self.m2 / self.n_err
+        return self.level - before > 0.0
 
     def _new_width(self, z, center_win):
         k, p = self.k, self.p
@@ -385,7 +387,8 @@ class RefController:
         if not all(math.isfinite(v) for v in (e, edot, y, r, rdot, rddot)):
             self.n_bad_obs += 1
             return self.u_last, dict(u_arc=0.0, u_g=-self.u_last, n_rules=len(self.rules),
-                                     case=-1, grew=False, pruned=False, merged=False)
+                                     case=-1, grew=False, pruned=False, merged=False,
+                                     rising=False)
         sat = bool(saturated)
         logv = self._repair()                                           # 0
         if not sat:                                                     # 1
@@ -433,7 +436,7 @@ class RefController:
             if self.merge and not grew:                                 # 10
                 merged = self._merge(win)
         info = dict(u_arc=u_arc, u_g=u_g, n_rules=len(self.rules), case=case,
-                    grew=grew, pruned=pruned, merged=merged)
+                    grew=grew, pruned=pruned, merged=merged, rising=rising)
         self.u_last = u
         self.n_steps += 1
         return u, info

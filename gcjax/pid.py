@@ -63,7 +63,8 @@ def baseline_info(u, n_rules):
     """The shared info dict for rule-free / fixed-rule baselines (u_arc = u, u_g = 0)."""
     false = jnp.asarray(False)
     return {"u_arc": u, "u_g": jnp.zeros_like(u), "n_rules": jnp.asarray(n_rules, jnp.int32),
-            "case": jnp.asarray(-1, jnp.int32), "grew": false, "pruned": false, "merged": false}
+            "case": jnp.asarray(-1, jnp.int32), "grew": false, "pruned": false, "merged": false,
+            "rising": false}
 
 
 def bad_obs(*fields):

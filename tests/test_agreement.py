@@ -20,7 +20,9 @@ SCENARIOS = {s.name: s for s in scenarios()}
 MODES = ("global", "local")
 CHECKPOINTS = (150, 600, 1200, 1800, T - 1)
 TOL = dict(rtol=1e-9, atol=1e-9)
-DISCRETE = ("case", "n_rules", "grew", "pruned", "merged")
+DISCRETE = ("case", "n_rules", "grew", "pruned", "merged", "rising")
+# step 7's error statistics: JAX state field -> reference attribute
+TREND = {"err_n": "n_err", "err_mean": "mu", "err_m2": "m2", "err_prev": "level"}
 COUNTERS = ("n_grown", "n_pruned", "n_merged", "n_overflow", "n_repairs")
 
 
@@ -55,7 +57,7 @@ def _run_reference_with_snapshots(scn, mode, steps=None, ctrl=None):
         u, info = ctrl.step(inp["e"][t], inp["edot"][t], inp["y"][t], inp["r"][t],
                             inp["saturated"][t])
         us.append(u)
-        infos.append(info)
+        infos.append({**info, **{f: getattr(ctrl, a) for f, a in TREND.items()}})
         if t in CHECKPOINTS:
             snaps[t] = _snapshot(ctrl)
     info = {k: np.array([i[k] for i in infos]) for k in infos[0]}
@@ -259,8 +261,18 @@ def test_agreement(name, mode, gcjax, jax_runner, reference_runs):
     label = f"{name}/{mode}"
     assert set(gcjax.INFO_KEYS) <= set(info_j), sorted(info_j)
     _compare_steps(u_j, info_j, u_r, info_r, label)
+    _compare_trend(states, info_r, label)
     for t in CHECKPOINTS:
         _compare_state(_state_at(states, t), snaps[t], params, spec, f"{label}@{t}")
+
+
+def _compare_trend(states, info_r, label):
+    """Step 7's Welford statistics and level μ + σ² agree at every step (the `rising`
+    flag is compared with the discrete info)."""
+    for field in TREND:
+        t = _first_bad(np.asarray(getattr(states, field)), info_r[field], TOL)
+        assert t is None, (f"{label}: {field} first differs at step {t}: jax "
+                           f"{float(getattr(states, field)[t])!r} ref {info_r[field][t]!r}")
 
 
 @pytest.mark.parametrize("mode", MODES)
