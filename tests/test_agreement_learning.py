@@ -83,6 +83,34 @@ def test_vigilance_tie_at_rho_a_agrees(mode):
     _agree("rho_a_tie", mode, dict(), {**BASE, "rho_a": 1.0}, x, expect_cases=(3,))
 
 
+@pytest.mark.parametrize("mode", ("global", "local"))
+def test_vigilance_tie_at_rho_b_agrees(mode):
+    """Two rules of unit volume and rho_b = 1/2: V_win = rho_b · ΣV exactly, a tie that
+    `V_win <= V_max` counts as small (case I; with `<` it would be case III)."""
+    spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode)
+    pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "g": 1e-3, "z_scale": (1.0, 1.0)}
+    spec = gcjax.GSpec(**spec_kw)
+    params = gcjax.make_params(spec, **pkw)
+    ctrl = gcjax.g_controller(spec)
+    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
+    samples = ((0.1, 0.0), (1.5, 1.0))      # the second grows a rule far from the first
+    obs = [gcjax.make_obs(e, de, 0.0, 0.0, False) for e, de in samples]
+    state = ctrl.init(params)
+    for o, (e, de) in zip(obs, samples):
+        state, _, info_j = ctrl.update(state, o, params)
+        _, info_r = ref.step(e, de)
+        assert int(info_j["case"]) == info_r["case"] and info_r["grew"]
+    eye = np.eye(2)
+    for rule in ref.rules:
+        rule.prec = eye.copy()
+    state = state._replace(prec=jnp.where(state.active[:, None, None], jnp.asarray(eye),
+                                          state.prec))
+    _, u_j, info_j = ctrl.update(state, obs[0], params)
+    u_r, info_r = ref.step(*samples[0])
+    assert info_r["case"] == int(info_j["case"]) == 1
+    np.testing.assert_allclose(float(u_j), u_r, **TOL)
+
+
 def _agree(name, mode, spec_kw, pkw, x, expect_cases=()):
     spec_kw = dict(capacity=6, features=("e", "edot"), g_mode=mode, **spec_kw)
     spec = gcjax.GSpec(**spec_kw)

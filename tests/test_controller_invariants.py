@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fd import assert_matches_fd
 
 import gcjax
 from gcjax._adapt import g_times
@@ -372,7 +373,7 @@ def test_anti_windup_freezes_learning_while_saturated(mode):
         assert np.all(st.err_n == h0.err_n + np.arange(1, T + 1))
 
 
-def test_gradients_wrt_sliding_gains_are_finite():
+def test_gradients_wrt_sliding_gains_match_differences():
     """d(Σ e²)/d(alpha_init, gamma) through a closed loop on a double integrator."""
     spec = gcjax.GSpec(4)
     ctrl = gcjax.g_controller(spec)
@@ -395,5 +396,9 @@ def test_gradients_wrt_sliding_gains_are_finite():
         return jnp.sum(e2)
 
     g_a, g_g = jax.jit(jax.grad(loss, argnums=(0, 1)))(p0.alpha_init, p0.gamma)
-    assert np.all(np.isfinite(g_a)) and np.all(np.isfinite(g_g))
-    assert np.any(g_a != 0) and np.any(g_g != 0)
+    f = jax.jit(loss)
+    for j in (0, 1):
+        assert_matches_fd(g_a[j], lambda v: f(p0.alpha_init.at[j].set(v), p0.gamma),
+                          p0.alpha_init[j], label=f"alpha_init[{j}]")
+        assert_matches_fd(g_g[j], lambda v: f(p0.alpha_init, p0.gamma.at[j].set(v)),
+                          p0.gamma[j], label=f"gamma[{j}]")

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fd import assert_matches_fd
 
 from plants_jax import step
 from plants_jax._fwmav_aero import span_mean_square, stroke_shape, wing_force
@@ -234,14 +235,20 @@ def test_jit_vmap_grad_through_one_second_averaged(params):
         jnp.array([0.0, 0.1, 0.2]), jnp.array([0.04, 0.04, 0.035]), params)
     assert np.all(np.isfinite(z)) and z[0] < z[1] and z[2] > 0  # more amplitude, higher
     g_u, g_m = jax.jit(jax.grad(final_z, argnums=(0, 1)))(0.1, 0.04, params)
-    assert np.isfinite(g_u) and np.isfinite(g_m) and g_u > 0 and g_m < 0  # heavier, lower
+    assert g_u > 0 and g_m < 0                                    # heavier, lower
+    f = jax.jit(final_z)
+    assert_matches_fd(g_u, lambda v: f(v, 0.04, params), 0.1, label="u")
+    assert_matches_fd(g_m, lambda v: f(0.1, v, params), 0.04, label="mass")
 
 
 def test_grad_through_resolved_simulation(params):
     plant = F.fwmav("resolved", "free")
     final_z = _final_z(plant, 125, ZERO_WIND)
     g_u, g_m = jax.jit(jax.grad(final_z, argnums=(0, 1)))(0.2, 0.04, params)
-    assert np.isfinite(g_u) and np.isfinite(g_m) and g_u > 0 and g_m < 0
+    assert g_u > 0 and g_m < 0
+    f = jax.jit(final_z)
+    assert_matches_fd(g_u, lambda v: f(v, 0.04, params), 0.2, label="u")
+    assert_matches_fd(g_m, lambda v: f(0.2, v, params), 0.04, label="mass")
 
 
 def test_float32_stays_float32():

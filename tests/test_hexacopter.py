@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fd import assert_matches_fd
 
 from plants_jax import Plant, step
 from plants_jax import _hexa_model as model
@@ -296,10 +297,12 @@ def test_jit_vmap_grad(rate_plant, params, dyn):
             rate_plant.init_state(p))
         return s.pos[2] + 0.1 * quat_to_euler(s.quat)[0]
 
-    g_p, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)), compiler_options=FAST_COMPILE)(
-        params, hover_trim(params).at[3].set(0.02))
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves((g_p, g_u)))
-    assert float(g_u[0]) > 0.0 and float(g_p.mass_body) < 0.0
+    u0 = hover_trim(params).at[3].set(0.02)
+    g_p, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)), compiler_options=FAST_COMPILE)(params, u0)
+    f = jax.jit(loss, compiler_options=FAST_COMPILE)
+    assert_matches_fd(g_u[0], lambda v: f(params, u0.at[0].set(v)), u0[0], label="u[0]")
+    assert_matches_fd(g_p.mass_body, lambda v: f(params._replace(mass_body=v), u0),
+                      params.mass_body, label="mass_body")
 
 
 @pytest.mark.parametrize("field,value,needle", [

@@ -1,4 +1,5 @@
 """The paper job on a tiny config: one compile per controller kind, outputs, bad configs."""
+import csv
 import json
 import os
 import subprocess
@@ -39,6 +40,23 @@ def test_outputs_written(small_run):
     assert saved["runs"] == 6 and saved["git_revision"]
     assert "tracking_sine1.png" in saved["plots"] and "rules_sine1.png" in saved["plots"]
     assert summary["counters"]["diverged_runs"] == {c: 0 for c in paper.CONTROLLERS}
+
+
+def test_table_numbers_match_the_stored_table(small_run):
+    """Every number of the small run's table equals the stored one (rtol 1e-6; NaN where
+    the stored one is NaN): a change to the loop, a controller or a metric shows here."""
+    out, _ = small_run
+    with open(DATA / "paper_small_table.csv") as f:
+        stored = list(csv.DictReader(line for line in f if not line.startswith("#")))
+    with open(out / "table.csv") as f:
+        got = {(r["run"], r["gust"], r["metric"]): r for r in csv.DictReader(f)}
+    assert len(stored) == len(got) == 24
+    for row in stored:
+        new = got[row["run"], row["gust"], row["metric"]]
+        for col in ("ours_pid", "ours_ts_fuzzy", "ours_g_controller"):
+            want, have = float(row[col]), float(new[col])
+            assert (np.isnan(want) and np.isnan(have)) or have == pytest.approx(
+                want, rel=1e-6), (row["run"], row["gust"], row["metric"], col, have, want)
 
 
 def test_paper_table_is_packaged():

@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fd import assert_matches_fd
 
 from plants_jax import Plant, step
 from plants_jax.small import (pendulum, pendulum_trim, vertical_mass,
@@ -123,10 +124,27 @@ def test_jit_vmap_grad(plant):
         s, y = _run(plant, params, u, n)
         return s.z + jnp.sum(y) * plant.dt
 
-    g_p, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, jnp.asarray([0.05]))
-    leaves = jax.tree_util.tree_leaves(g_p)
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
-    assert bool(jnp.isfinite(g_u[0])) and float(g_u[0]) > 0.0   # more input, higher z
+    u0 = jnp.asarray([0.05])
+    g_p, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, u0)
+    f = jax.jit(loss)
+    assert_matches_fd(g_u[0], lambda v: f(p, jnp.reshape(v, (1,))), u0[0], label="u")
+    assert float(g_u[0]) > 0.0                                   # more input, higher z
+    # every float parameter: AD along a random direction == the difference along it
+    leaves, tree = jax.tree_util.tree_flatten(p)
+    floats = [i for i, x in enumerate(leaves) if jnp.issubdtype(jnp.asarray(x).dtype,
+                                                                 jnp.floating)]
+    rng = np.random.default_rng(0)
+    d = [rng.normal(size=np.shape(leaves[i])) * np.maximum(np.abs(leaves[i]), 1e-3)
+         for i in floats]
+
+    def along(s):
+        moved = list(leaves)
+        for i, di in zip(floats, d):
+            moved[i] = leaves[i] + s * di
+        return f(jax.tree_util.tree_unflatten(tree, moved), u0)
+    g_leaves = jax.tree_util.tree_leaves(g_p)
+    assert_matches_fd(sum(float(jnp.sum(g_leaves[i] * di)) for i, di in zip(floats, d)),
+                      along, 0.0, label="params along a direction")
 
 
 @pytest.mark.parametrize("factory,field,value,needle", [

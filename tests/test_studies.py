@@ -13,6 +13,7 @@ import pytest
 from gcjax import loop
 from study_files import summary
 from sweeps import build, cli, config, grid, studies
+from sweeps import grad as sweeps_grad
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -89,6 +90,7 @@ def test_gradient_matches_central_differences(tmp_path):
         assert r["rel_err"] <= 1e-4, r
     assert max(abs(r["grad"]) for r in grads) > 1e-2    # a gradient, not zeros
     assert summary(out)["run"]["traces"] == {"grad": 1, "forward": 1}
+    _check_against_own_differences(res, grads)
     tuned = res["tuned"]
     assert len(tuned["losses"]) == 3 + 1 and tuned["losses"][-1] < tuned["losses"][0]
     with open(os.path.join(out, "tuned.toml"), "rb") as f:
@@ -96,6 +98,34 @@ def test_gradient_matches_central_differences(tmp_path):
     assert len(frag["g"]["params"]["alpha_init"]) == 3
     assert frag["g"]["params"]["alpha_init"][0] == pytest.approx(tuned["theta"]["g.alpha_init[0]"])
     assert tuned["best_loss"] == min(tuned["losses"])
+
+
+def _check_against_own_differences(res, grads):
+    """Recompute the study's cost and central differences here, from the config, with
+    the loop and `_replace` on the controller params (not the study's paths, FD or
+    classification): the reported gradient must match them."""
+    cfg = _cfg(sweeps_grad.SCHEMA, "grad_small.toml")
+    pl = sweeps_grad.prepare(cfg)
+    setup, runs = pl["setup"], pl["runs"]
+    sim = jax.jit(studies.simulator(setup))
+    noise = jnp.zeros((len(setup.channels),))
+    sc = loop.Scenario(jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), runs["ref"]),
+                       pl["wind_params"], jnp.asarray(runs["key"][0]), noise)
+    assert len(runs["key"]) == 1                          # one reference, one seed
+
+    def cost(field, i, value):
+        cp = setup.ctrl_params
+        cp = cp._replace(**{field: getattr(cp, field).at[:, i].set(value)})
+        return float(jnp.sum(sim(setup.plant_params, cp, sc).sum_e2) * setup.dt)
+
+    assert cost("alpha_init", 0, setup.ctrl_params.alpha_init[0, 0]) == pytest.approx(
+        res["value"], rel=1e-12)
+    for r in grads:
+        field, i = r["path"][2:-3], int(r["path"][-2])
+        x0 = float(getattr(setup.ctrl_params, field)[0, i])
+        h = 1e-5 * max(1.0, abs(x0))
+        fd = (cost(field, i, x0 + h) - cost(field, i, x0 - h)) / (2 * h)
+        assert abs(r["grad"] - fd) <= 1e-5 * max(abs(fd), 1e-2), (r["path"], r["grad"], fd)
 
 
 def test_montecarlo_statistics_and_common_winds(tmp_path):
