@@ -9,7 +9,7 @@ import pytest
 from gcjax import references as R
 from gcjax import ts_fuzzy as TS
 from gcjax._types import INFO_KEYS, Obs, make_obs
-from gcjax.pid import make_pid_params, pid_controller
+from gcjax.pid import bad_obs, make_pid_params, pid_controller
 
 PID = pid_controller()
 
@@ -229,3 +229,17 @@ def test_ts_bad_input_one_line(call, field):
     with pytest.raises(ValueError) as err:
         call()
     assert str(err.value).startswith(field) and "\n" not in str(err.value)
+
+
+def test_pid_param_defaults():
+    """make_pid_params() is a pure P controller with gain 1, no filter, no clip."""
+    p = make_pid_params()
+    assert (float(p.kp), float(p.ki), float(p.kd), float(p.tau_d)) == (1.0, 0.0, 0.0, 0.0)
+    assert float(p.dt) == 1e-3 and math.isinf(float(p.u_max))
+
+
+def test_bad_obs_flags_any_non_finite_entry():
+    """A field with one non-finite entry among finite ones is bad (not only all-bad)."""
+    assert bool(bad_obs(jnp.asarray([1.0, jnp.nan]), jnp.zeros(2)))
+    assert bool(bad_obs(jnp.zeros(2), jnp.asarray([jnp.inf, 0.0])))
+    assert not bool(bad_obs(jnp.zeros(2), jnp.ones(2)))

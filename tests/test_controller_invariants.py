@@ -316,11 +316,10 @@ def _param_batch(spec, n):
 
 
 def test_vmap_over_states_and_params_equals_separate_calls(busy_run):
-    """One vmapped program over 64 states, 64 observation sequences and 64 params."""
+    """One vmapped program over a batch of states, observation sequences and params
+    (64 in global mode, 16 in local mode)."""
     spec, p, (_, info, states), _ = busy_run
-    if spec.g_mode != "global":
-        pytest.skip("vmap is checked once, in global mode")
-    B = 64
+    B = 64 if spec.g_mode == "global" else 16
     run = runner(spec)
     ps, pb = _param_batch(spec, B)
     ts = np.linspace(1, len(info["case"]) - 1, B).astype(int)
