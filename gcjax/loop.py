@@ -14,13 +14,20 @@ start + advance(all blocks) + finish, so both paths run the same code.
 Controller params and state carry a leading channel axis `[n_ch]`: one controller
 per plant channel, all of one kind, run as one vmapped state (the hexacopter's
 five loops; the flapping MAV's single altitude loop has `n_ch = 1`).
+
+`Scenario.events` (optional, `ScenarioEvents`) adds what a robustness study varies per
+run (docs/scenarios.md): plant randomisation, a payload change and an actuator fault
+(`plants_jax.events`), latency, noise, dropouts and a rate limit (`gcjax.sensing`).
+Without it the loop is the one it always was; with neutral values it is bit-identical.
 """
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from gcjax import sensing
 from gcjax._types import Obs
+from plants_jax import events as plant_events
 from plants_jax import integrate
 from plants_jax import wind as wind_model
 from plants_jax.validate import fail, integer
@@ -33,6 +40,14 @@ class Scenario(NamedTuple):
     wind: Any           # WindParams
     key: jax.Array      # PRNG key (sensor noise and turbulence)
     noise_std: jax.Array  # [n_ch], standard deviation of additive noise on y
+    events: Any = None    # ScenarioEvents or None (nothing beyond the above)
+
+
+class ScenarioEvents(NamedTuple):
+    """Per-run scenario params (docs/scenarios.md); either part may be None (static)."""
+
+    plant: Any = None     # plants_jax.events.PlantEvents
+    sensing: Any = None   # gcjax.sensing.SensingParams
 
 
 class Trace(NamedTuple):
@@ -53,6 +68,7 @@ class Trace(NamedTuple):
     ctrl_state: Any       # final controller state (counters live here)
     plant_state: Any      # final plant state
     sum_u2: Any = None    # [n_ch] Σ u² over every step (control effort at any stride)
+    sense: Any = None     # final gcjax.sensing.SenseState (its counters), with sensing events
 
 
 class Records(NamedTuple):
@@ -82,6 +98,7 @@ class Carry(NamedTuple):
     diverged: jax.Array
     k: jax.Array
     sum_u2: jax.Array
+    sense: Any = None     # gcjax.sensing.SenseState when the scenario has sensing events
 
 
 def default_reference():
@@ -92,7 +109,7 @@ def default_reference():
 def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: int = 1,
                    record_every: int = 1, checkpoint: bool = False,
                    reference_fn: Callable | None = None,
-                   diverge_bound: float = 1e6) -> Callable:
+                   diverge_bound: float = 1e6, max_latency: int = 0) -> Callable:
     """Build `simulate(plant_params, ctrl_params, scenario) -> Trace` (static structure fixed here).
 
     horizon_steps: number of control steps; must be a multiple of `record_every`.
@@ -101,6 +118,8 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     checkpoint: rematerialise each recorded block under reverse mode
       (`jax.checkpoint` on the inner scan) so gradient memory grows with the number
       of blocks, not of steps; choose `record_every ≈ sqrt(horizon_steps)`.
+    max_latency: length of the sensing latency buffer (static; a scenario's latency is
+      clipped to it). Only used by scenarios with sensing events.
 
     The returned function carries `start(pp, cp, scenario) -> Carry`,
     `advance(carry, pp, cp, scenario, n_blocks) -> (Carry, Records)` and
@@ -110,6 +129,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     horizon_steps = integer("horizon_steps", horizon_steps, lo=1)
     record_every = integer("record_every", record_every, lo=1)
     n_sub = integer("n_sub", n_sub, lo=1)
+    max_latency = integer("max_latency", max_latency, lo=0)
     if not dt > 0:
         fail("dt", dt, "> 0")
     if horizon_steps % record_every:
@@ -117,22 +137,54 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     n_rec = horizon_steps // record_every
     ref_fn = reference_fn or default_reference()
     n_ch = len(plant.channels)
+    # the plant under events: its params are (params, EventInputs) of the step
+    ev_plant = None if plant.dynamics_ev is None else plant._replace(
+        dynamics=lambda s, a, w, p: plant.dynamics_ev(s, a, w, p[0], p[1]))
+
+    def _parts(sc):
+        ev = sc.events
+        return (None, None) if ev is None else (ev.plant, ev.sensing)
+
+    def _plant_at(pp, t, pev):
+        """(plant, params) of the dynamics at time t (pp: the run's randomised params)."""
+        if pev is None:
+            return plant, pp
+        if ev_plant is None:
+            raise ValueError(f"plant {plant.name!r} has no payload or actuator-fault model "
+                             f"(Plant.dynamics_ev); its scenario events must be sensing only")
+        return ev_plant, (pp, plant_events.at(t, pev))
+
+    def _run_params(pp, sc):
+        """The run's plant params: randomised (once, outside the time loop) with events."""
+        pev = _parts(sc)[0]
+        return pp if pev is None else plant_events.randomised(pp, pev)
 
     def one_step(c: Carry, pp, cp, sc: Scenario):
         dtype = c.sum_e2.dtype
         t = c.k.astype(dtype) * dt
+        pev, sev = _parts(sc)
+        dyn_plant, dyn_params = _plant_at(pp, t, pev)
         ref = jax.vmap(ref_fn, in_axes=(None, 0))(t, sc.ref)
         r, rdot = ref[0], ref[1]
         rddot = ref[2] if len(ref) > 2 else jnp.zeros_like(r)
         y, ydot = plant.outputs(c.plant, pp)
         key, k_noise = jax.random.split(c.key)
         y_meas = y + sc.noise_std * jax.random.normal(k_noise, y.shape, dtype)
-        obs = Obs(e=r - y_meas, edot=rdot - ydot, y=y_meas, r=r, saturated=c.saturated,
+        ydot_meas, sense = ydot, c.sense
+        if sev is not None:
+            sense, y_meas, ydot_meas = sensing.measure(sense, sev, c.k, t, y_meas, ydot,
+                                                       k_noise, max_latency)
+        obs = Obs(e=r - y_meas, edot=rdot - ydot_meas, y=y_meas, r=r, saturated=c.saturated,
                   rdot=rdot, rddot=rddot)
         ctrl, u, info = jax.vmap(controller.update)(c.ctrl, obs, cp)
-        act, sat = plant.actuator(u, pp)
+        u_act = u
+        if sev is not None:
+            sense, u_act, limited = sensing.rate_limit(sense, sev, c.k, t, u, dt)
+        act, sat = plant.actuator(u_act, pp)
+        if sev is not None:
+            sat = sat | limited
         wstate, w = wind_model.step(c.wind, t, dt, sc.wind)
-        new_plant = integrate.step(plant, c.plant, act, w, pp, dt, n_sub)
+        new_plant = integrate.step(dyn_plant, c.plant, act, w, dyn_params, dt, n_sub)
         leaves = jax.tree_util.tree_leaves(new_plant)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
         big = jnp.any(jnp.stack([jnp.any(jnp.abs(x) > diverge_bound) for x in leaves]))
@@ -143,7 +195,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         carry = Carry(new_plant, ctrl, wstate, key, sat,
                       c.sum_e2 + jnp.where(diverged, 0.0, e * e),
                       jnp.maximum(c.max_abs_u, jnp.abs(u)), diverged, c.k + 1,
-                      c.sum_u2 + jnp.where(diverged, 0.0, u * u))
+                      c.sum_u2 + jnp.where(diverged, 0.0, u * u), sense)
         rec = (t, r, y, obs.e, obs.edot, u, info["n_rules"], c.saturated)
         return carry, rec
 
@@ -169,19 +221,26 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
 
     def start(plant_params, ctrl_params, scenario: Scenario) -> Carry:
         """The carry at t = 0 (step k = 0)."""
-        pstate = plant.init_state(plant_params)
+        sev = _parts(scenario)[1]
+        pp0 = _run_params(plant_params, scenario)
+        pstate = plant.init_state(pp0)
         dtype = jnp.asarray(jax.tree_util.tree_leaves(pstate)[0]).dtype
         cstate = jax.vmap(controller.init)(ctrl_params)
         key, k_wind = jax.random.split(scenario.key)
         wstate = wind_model.init(k_wind, scenario.wind)
         zeros = jnp.zeros((n_ch,), dtype)
+        sense = None
+        if sev is not None:
+            y0, ydot0 = plant.outputs(pstate, pp0)
+            sense = sensing.init(y0, ydot0, max_latency)
         return Carry(pstate, cstate, wstate, key, jnp.zeros((n_ch,), bool), zeros, zeros,
-                     jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros)
+                     jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros, sense)
 
     def advance(carry: Carry, plant_params, ctrl_params, scenario: Scenario,
                 n_blocks: int) -> tuple[Carry, Records]:
         """Run `n_blocks` (static) recorded blocks of `record_every` steps from `carry`."""
         n_blocks = integer("n_blocks", n_blocks, lo=1)
+        plant_params = _run_params(plant_params, scenario)
         carry, rec = jax.lax.scan(lambda c, _: block(c, plant_params, ctrl_params, scenario),
                                   carry, None, length=n_blocks)
         return carry, Records(*rec)
@@ -189,7 +248,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     def finish(carry: Carry, records: Records) -> Trace:
         """The Trace of a run from its final carry and all its records (time-concatenated)."""
         return Trace(*records, carry.sum_e2, carry.k, carry.max_abs_u, carry.diverged,
-                     carry.ctrl, carry.plant, carry.sum_u2)
+                     carry.ctrl, carry.plant, carry.sum_u2, carry.sense)
 
     def simulate(plant_params, ctrl_params, scenario: Scenario) -> Trace:
         c0 = start(plant_params, ctrl_params, scenario)
@@ -201,6 +260,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     simulate.n_channels = n_ch
     simulate.record_every = record_every
     simulate.n_blocks = n_rec
+    simulate.max_latency = max_latency
     simulate.start = start
     simulate.advance = advance
     simulate.finish = finish

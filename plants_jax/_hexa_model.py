@@ -100,8 +100,9 @@ def _point_inertia(m, r):
     return m * (jnp.sum(r * r) * jnp.eye(3, dtype=r.dtype) - r[:, None] * r[None, :])
 
 
-def inertia_about_cg(masses, params):
-    """(J_cg (3,3), S = Σ m_j r_j) of the whole vehicle; `masses` from `mass_vectors`."""
+def inertia_about_cg(masses, params, payload=None):
+    """(J_cg (3,3), S = Σ m_j r_j) of the whole vehicle; `masses` from `mass_vectors`;
+    `payload`: optional (mass, body position (3,)) of a fixed point payload."""
     m = params.mass_moving
     eye = jnp.eye(3, dtype=m.dtype)
     j_o = params.inertia_body[None, :] * eye
@@ -109,17 +110,27 @@ def inertia_about_cg(masses, params):
     for j, (r, _, _) in enumerate(masses):
         j_o = j_o + _point_inertia(m[j], r)
         s = s + m[j] * r
-    return j_o - _point_inertia(1.0 / total_mass(params), s), s
+    mtot = total_mass(params)
+    if payload is not None:
+        m_p, r_p = payload
+        j_o = j_o + _point_inertia(m_p, r_p)
+        s = s + m_p * r_p
+        mtot = mtot + m_p
+    return j_o - _point_inertia(1.0 / mtot, s), s
 
 
-def accelerations(dcm, omega, masses, f_body, tau_body, params):
+def accelerations(dcm, omega, masses, f_body, tau_body, params, payload=None):
     """(world acceleration of O, ω̇) from body-frame external force/torque about O.
 
     `dcm` is body->world; `masses` from `mass_vectors`; `f_body` and `tau_body`
-    exclude gravity, which is applied here to every body.
+    exclude gravity, which is applied here to every body. `payload`: optional
+    (mass, body position (3,)) of a point mass fixed to the frame (a payload change);
+    mass 0 adds exact zeros.
     """
     g_b = -params.gravity * dcm[2, :]          # gravity in the body frame (dcm row 2 = ẑ_body)
     mtot = total_mass(params)
+    if payload is not None:
+        mtot = mtot + payload[0]
     f_t = f_body + mtot * g_b
     f_r = tau_body - _cross(omega, params.inertia_body * omega)
     w2 = jnp.sum(omega * omega)
@@ -128,7 +139,12 @@ def accelerations(dcm, omega, masses, f_body, tau_body, params):
         k = omega * jnp.sum(omega * r) - r * w2 + 2.0 * _cross(omega, rd) + rdd
         f_t = f_t - params.mass_moving[j] * k
         f_r = f_r + params.mass_moving[j] * _cross(r, g_b - k)
-    j_cg, s = inertia_about_cg(masses, params)
+    if payload is not None:                    # fixed to the frame: ṙ = r̈ = 0
+        m_p, r_p = payload
+        k = omega * jnp.sum(omega * r_p) - r_p * w2
+        f_t = f_t - m_p * k
+        f_r = f_r + m_p * _cross(r_p, g_b - k)
+    j_cg, s = inertia_about_cg(masses, params, payload)
     omega_dot = _solve3(j_cg, f_r - _cross(s, f_t) / mtot)
     acc_body = (f_t + _cross(s, omega_dot)) / mtot
     return _matvec(dcm, acc_body), omega_dot
@@ -170,14 +186,26 @@ def inner_loop(state, roll_pitch_cmd, attitude_mode, params):
     return torque, int_dot, d
 
 
-def derivative(state, cmd, wind, params, attitude_mode):
-    """state_dot of the full hexacopter (see `plants_jax.hexacopter.HexaState`)."""
+def rotor_wrench(rotor, alloc, rotor_gain=None):
+    """[T, τx, τy, τz] of the rotors at speeds `rotor` (6,); `rotor_gain` (6,): each rotor's
+    thrust (and drag torque) efficiency, 1 = nominal (a damaged or failing rotor < 1)."""
+    w2 = rotor * rotor
+    if rotor_gain is not None:
+        w2 = rotor_gain * w2
+    return jnp.sum(alloc * w2[None, :], axis=1)
+
+
+def derivative(state, cmd, wind, params, attitude_mode, rotor_gain=None, payload=None):
+    """state_dot of the full hexacopter (see `plants_jax.hexacopter.HexaState`).
+
+    rotor_gain (6,), optional: rotor thrust efficiencies the mixer does not know of;
+    payload, optional: (mass, body position (3,)) of a point payload fixed to the frame."""
     torque_cmd, int_dot, filt_dot = inner_loop(state, cmd.att, attitude_mode, params)
     wrench_cmd = jnp.concatenate([jnp.reshape(cmd.thrust, (1,)), torque_cmd])
     alloc = allocation(params)
     rotor_dot = (rotor_commands(wrench_cmd, params, alloc) - state.rotor) / params.tau_motor
 
-    wrench = jnp.sum(alloc * (state.rotor * state.rotor)[None, :], axis=1)
+    wrench = rotor_wrench(state.rotor, alloc, rotor_gain)
     dcm = quat_to_dcm(state.quat)
     up = jnp.asarray((0.0, 0.0, 1.0), wrench.dtype)
     f_body = wrench[0] * up + body_drag(dcm, state.vel, wind, params)
@@ -185,7 +213,8 @@ def derivative(state, cmd, wind, params, attitude_mode):
     wn, zeta = params.servo_wn, params.servo_zeta
     mass_acc = wn * wn * (cmd.mass - state.mass_pos) - 2.0 * zeta * wn * state.mass_vel
     masses = mass_vectors(state.mass_pos, state.mass_vel, mass_acc, params)
-    acc, omega_dot = accelerations(dcm, state.omega, masses, f_body, wrench[1:], params)
+    acc, omega_dot = accelerations(dcm, state.omega, masses, f_body, wrench[1:], params,
+                                   payload)
     return type(state)(
         t=jnp.ones_like(state.t), pos=state.vel, vel=acc,
         quat=quat_derivative(state.quat, state.omega), omega=omega_dot,

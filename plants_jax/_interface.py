@@ -11,6 +11,9 @@ class Plant(NamedTuple):
     `wind` is the air velocity in the world frame, shape (3,).
     actuator(u, params) -> (actuator, saturated): u has one entry per channel.
     outputs(state, params) -> (y, ydot), one entry per channel.
+    dynamics_ev(state, actuator, wind, params, ex) -> state_dot: the dynamics under the
+    scenario events of one step (`plants_jax.events.EventInputs`: actuator authority,
+    payload); None where the plant has no payload or fault model.
     """
 
     name: str
@@ -22,3 +25,4 @@ class Plant(NamedTuple):
     outputs: Callable[[Any, Any], tuple]
     normalize: Callable[[Any], Any]
     dt: float
+    dynamics_ev: Callable | None = None

@@ -25,7 +25,8 @@ from plants_jax.rigid_body import (RigidState, normalize_quat, quat_derivative, 
                                    rigid_state)
 
 __all__ = ["FwmavActuator", "FwmavParams", "actuator_from_wings", "forces_and_moments",
-           "fwmav", "hover_trim", "make_params", "mean_vertical_force", "DEFAULTS",
+           "fwmav", "hover_trim", "make_params", "payload_params", "mean_vertical_force",
+           "DEFAULTS",
            "WING_SIDE", "WING_FRONT", "WING_DIAG", "DT_RESOLVED", "DT_AVERAGED"]
 
 FIDELITIES = ("resolved", "averaged")
@@ -119,14 +120,42 @@ def forces_and_moments(state, act, wind, params, fidelity="averaged", coefficien
     return (jnp.stack([jnp.sum(x) for x in f]), jnp.stack([jnp.sum(x) for x in m]))
 
 
+def payload_params(p, mass, pos):
+    """Params with a point payload `mass` (kg) at body position `pos` (3,) on board: total
+    mass, CG (moments act about it) and the principal inertias about the new CG by the
+    parallel-axis theorem (products of inertia dropped: exact for an offset along one
+    axis). mass = 0 returns every field bit for bit (c' = c + 0, I' = I + 0)."""
+    m_new = p.mass + mass
+    c = (p.cg_x, p.cg_y, p.cg_z)
+    c_new = tuple(ci + mass * (ri - ci) / m_new for ci, ri in zip(c, (pos[0], pos[1], pos[2])))
+    d_body = tuple(ci - cn for ci, cn in zip(c, c_new))          # old CG from the new one
+    d_load = tuple(pos[i] - c_new[i] for i in range(3))          # payload from the new CG
+
+    def axis(i_old, a, b):
+        return (i_old + p.mass * (d_body[a] * d_body[a] + d_body[b] * d_body[b])
+                + mass * (d_load[a] * d_load[a] + d_load[b] * d_load[b]))
+
+    return p._replace(mass=m_new, cg_x=c_new[0], cg_y=c_new[1], cg_z=c_new[2],
+                      inertia_xx=axis(p.inertia_xx, 1, 2), inertia_yy=axis(p.inertia_yy, 0, 2),
+                      inertia_zz=axis(p.inertia_zz, 0, 1))
+
+
 def _make_dynamics(fidelity, attitude, coefficients, n_phase, clip=True):
-    def dynamics(state, act, wind, params):
+    def dynamics(state, act, wind, params, ex=None):
+        """ex (plants_jax.events.EventInputs, optional): payload on board, and each wing's
+        amplitude authority (the stroke it achieves = gain x the commanded, clipped one)."""
         p = params
+        if ex is not None:   # the barrier keeps XLA from fusing (and so rounding) the
+            # nominal arithmetic differently when the payload is 0 (bit-identity)
+            p = jax.lax.optimization_barrier(
+                payload_params(params, ex.payload_mass, ex.payload_pos))
         dcm = quat_to_dcm(state.quat)
         if attitude == "hold":
             act = _attitude_hold(dcm, state.omega, act, p)
         if clip:  # the stroke limits
             act = act._replace(amplitude=jnp.clip(act.amplitude, p.amp_min, p.amp_max))
+        if ex is not None:
+            act = act._replace(amplitude=act.amplitude * ex.gain)
         force, moment = forces_and_moments(state, act, wind, p, fidelity, coefficients, n_phase,
                                            dcm)
         return _newton_euler_diag(state, dcm, force, moment, p)
@@ -179,9 +208,9 @@ def fwmav(fidelity: str = "averaged", attitude: str = "hold", coefficients: str 
         return jnp.reshape(state.pos[2], (1,)), jnp.reshape(state.vel[2], (1,))
 
     dt = DT_RESOLVED if fidelity == "resolved" else DT_AVERAGED
-    return Plant("fwmav", ("z",), make_params, init_state,
-                 _make_dynamics(fidelity, attitude, coefficients, n_phase), actuator, outputs,
-                 normalize_quat, dt)
+    dynamics = _make_dynamics(fidelity, attitude, coefficients, n_phase)
+    return Plant("fwmav", ("z",), make_params, init_state, dynamics, actuator, outputs,
+                 normalize_quat, dt, dynamics)
 
 
 def _hover_state(params):

@@ -110,6 +110,12 @@ def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "d
     def dynamics(state, cmd, wind, params):
         return derivative(state, cmd, wind, params, attitude_mode)
 
+    def dynamics_ev(state, cmd, wind, params, ex):
+        """Under scenario events: rotor thrust efficiencies ex.gain (6,) (the mixer is not
+        told) and a point payload ex.payload_mass at ex.payload_pos (body frame, from O)."""
+        return derivative(state, cmd, wind, params, attitude_mode, rotor_gain=ex.gain,
+                          payload=(ex.payload_mass, ex.payload_pos))
+
     def outputs(state, params):
         rp = quat_to_euler(state.quat)[:2] * ang
         rp_dot = euler_rates(state.quat, state.omega)[:2] * ang
@@ -123,4 +129,4 @@ def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "d
         return y, ydot
 
     return Plant("hexacopter", CHANNELS, make_params, init_state, dynamics, actuator,
-                 outputs, normalize_quat, float(dt))
+                 outputs, normalize_quat, float(dt), dynamics_ev)

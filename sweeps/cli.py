@@ -17,6 +17,8 @@ COMMANDS = {
     "tune-pid": ("sweeps.tune", "find the PID baseline's gains offline (vmapped grid)"),
     "grid": ("sweeps.grid", "hyperparameter sweep over a grid, one compile"),
     "montecarlo": ("sweeps.montecarlo", "Monte Carlo wind robustness over N keys"),
+    "scenarios": ("sweeps.scenarios", "robustness suite: randomised plants, payload changes, "
+                  "faults, latency and dropouts"),
     "grad": ("sweeps.grad", "gradients of a tracking cost w.r.t. the sliding gains, and tuning"),
     "ablation": ("sweeps.ablation", "what each learning part is worth: variants, tuned "
                  "baselines, held-out references"),

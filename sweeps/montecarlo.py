@@ -158,28 +158,26 @@ def statistics(values, failed):
             "q50": float(q50), "q95": float(q95), "worst": float(v.max())}
 
 
-def prepare(cfg):
-    """Everything the study needs from its config, checked on the host before anything is
-    trained or compiled: controllers, keys, references (the TS training ones too), the
-    setups, segments, the drawn winds and the TS table."""
-    mc = cfg["montecarlo"]
-    names = mc["controllers"]
+def check_controllers(names, section):
+    """A list of distinct controller names."""
     if (not isinstance(names, list) or not names or any(c not in CONTROLLERS for c in names)
             or len(set(names)) != len(names)):
-        raise ConfigError(f"config key montecarlo.controllers = {names!r}: must be a list of "
+        raise ConfigError(f"config key {section}.controllers = {names!r}: must be a list of "
                           f"distinct names from {', '.join(CONTROLLERS)}")
-    n_keys = mc["seeds"]
-    if not isinstance(n_keys, int) or n_keys < 1:
-        raise ConfigError(f"config key montecarlo.seeds = {n_keys!r}: must be an integer >= 1")
-    band_every = mc["band_every"]
-    if not isinstance(band_every, int) or band_every < 1:
-        raise ConfigError(f"config key montecarlo.band_every = {band_every!r}: must be an "
-                          f"integer >= 1")
-    if mc["altitude"] <= 0 or mc["airspeed"] < 0:
-        bad = "altitude" if mc["altitude"] <= 0 else "airspeed"
-        raise ConfigError(f"config key montecarlo.{bad} = {mc[bad]!r}: must be "
+    return names
+
+
+def check_turbulence_scales(table, section):
+    """The Dryden scales' altitude (> 0) and airspeed (>= 0) of a study's table."""
+    if table["altitude"] <= 0 or table["airspeed"] < 0:
+        bad = "altitude" if table["altitude"] <= 0 else "airspeed"
+        raise ConfigError(f"config key {section}.{bad} = {table[bad]!r}: must be "
                           f"{'> 0' if bad == 'altitude' else '>= 0 (0 = W20)'}")
-    refs = studies.check_references(mc["references"], "montecarlo.references")
+
+
+def controller_setups(cfg, names):
+    """{g, pid: Setup} the named controllers need (the TS baseline runs on the PID's), its
+    TS table and training references checked."""
     setups = {}
     if "g" in names:
         setups["g"] = studies.build_setup(cfg, "g")
@@ -188,6 +186,25 @@ def prepare(cfg):
     if "ts" in names:
         build.check_ts(cfg["ts"], need_train=True)
         studies.check_references(cfg["ts"]["train_references"], "ts.train_references")
+    return setups
+
+
+def prepare(cfg):
+    """Everything the study needs from its config, checked on the host before anything is
+    trained or compiled: controllers, keys, references (the TS training ones too), the
+    setups, segments, the drawn winds and the TS table."""
+    mc = cfg["montecarlo"]
+    names = check_controllers(mc["controllers"], "montecarlo")
+    n_keys = mc["seeds"]
+    if not isinstance(n_keys, int) or n_keys < 1:
+        raise ConfigError(f"config key montecarlo.seeds = {n_keys!r}: must be an integer >= 1")
+    band_every = mc["band_every"]
+    if not isinstance(band_every, int) or band_every < 1:
+        raise ConfigError(f"config key montecarlo.band_every = {band_every!r}: must be an "
+                          f"integer >= 1")
+    check_turbulence_scales(mc, "montecarlo")
+    refs = studies.check_references(mc["references"], "montecarlo.references")
+    setups = controller_setups(cfg, names)
     base = next(iter(setups.values()))
     segments = studies.time_segments(cfg, base)
     winds, draws = draw_winds(mc, n_keys, cfg["experiment"]["seed"])

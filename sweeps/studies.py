@@ -174,11 +174,12 @@ def build_setup(cfg, kind="g", horizon=None, record_every=None) -> Setup:
                  cp, spec, tuple(plant.channels))
 
 
-def simulator(setup: Setup, controller=None, checkpoint=False, record_every=None, steps=None):
+def simulator(setup: Setup, controller=None, checkpoint=False, record_every=None, steps=None,
+              max_latency=0):
     return loop.build_simulate(setup.plant, controller or setup.controller,
                                horizon_steps=steps or setup.horizon_steps, dt=setup.dt,
                                n_sub=setup.n_sub, record_every=record_every or setup.record_every,
-                               checkpoint=checkpoint)
+                               checkpoint=checkpoint, max_latency=max_latency)
 
 
 def params_of(setup: Setup, section):
