@@ -84,6 +84,25 @@ def test_vigilance_tie_at_rho_a_agrees(mode):
 
 
 @pytest.mark.parametrize("mode", ("global", "local"))
+def test_flat_error_trend_is_not_rising(mode):
+    """u_ARC held at its clip for the whole run: ε = |u_ARC| is constant, so the level
+    μ + σ² ties with the last one at every step and is never rising; no rule grows.
+    (rho_b near 1: the lone rule's case-III shrinks stay far from overflowing Σ⁻¹.)"""
+    x = _inputs()
+    t = np.arange(T) * DT
+    x.update(e=6.0 + 3.0 * np.sign(np.sin(0.7 * t)) + np.sin(3.1 * t),
+             edot=0.8 * np.cos(1.3 * t), saturated=np.zeros(T, bool))
+    pkw = {**BASE, "alpha_init": (1.0, 0.5, 0.1), "rho_b": 0.9}
+    _agree("flat_trend", mode, dict(), pkw, x, expect_cases=(2, 3))
+    ref = RefController(capacity=6, features=("e", "edot"), **{**DEFAULTS, **pkw})
+    _, info = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+    finite = np.isfinite(x["e"]) & np.isfinite(x["edot"]) & np.isfinite(x["rdot"]) & \
+        np.isfinite(x["rddot"])
+    assert np.all(np.abs(info["u_arc"][finite]) == BASE["u_arc_max"])
+    assert info["n_rules"].max() == 1 and info["rising"].sum() == 1   # the first step only
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
 def test_vigilance_tie_at_rho_b_agrees(mode):
     """Two rules of unit volume and rho_b = 1/2: V_win = rho_b · ΣV exactly, a tie that
     `V_win <= V_max` counts as small (case I; with `<` it would be case III)."""
