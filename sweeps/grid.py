@@ -11,6 +11,7 @@ import math
 import os
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -102,20 +103,24 @@ def plan(cfg, setup):
     return paths, np.asarray(points, float), values
 
 
-def make_chunk_fn(setup, paths, wind_params) -> execution.TimeSplit:
-    """Each row: its point's values written at their paths, one run, its metrics."""
+def make_chunk_fn(setup, paths, wind_params, events=None, max_latency=0) -> execution.TimeSplit:
+    """Each row: its point's values written at their paths, one run, its metrics.
+    events: the neutral loop.ScenarioEvents every run starts from (events.* / sensing.*
+    paths), else None."""
     counters = setup.kind == "g"
 
     def inputs(row, shared):
         pp, cp, noise = shared
-        sc = loop.Scenario(row["ref"], wind_params, row["key"], noise)
+        ev = None if events is None else jax.tree_util.tree_map(jnp.asarray, events)
+        sc = loop.Scenario(row["ref"], wind_params, row["key"], noise, ev)
         pp, cp, sc = studies.apply_paths(paths, row["values"], pp, cp, sc)
         return pp, {"run": cp}, sc
 
     def finish(row, shared, traces):
         return studies.run_metrics(traces["run"], row["ref"], setup.dt, counters)
 
-    return studies.time_split({"run": studies.simulator(setup)}, inputs, finish)
+    sim = studies.simulator(setup, max_latency=max_latency)
+    return studies.time_split({"run": sim}, inputs, finish)
 
 
 def prepare(cfg):
@@ -133,9 +138,12 @@ def prepare(cfg):
         raise ConfigError(f"config key grid.seeds = {seeds!r}: must be an integer >= 1")
     ref_params = [studies.reference_params(setup, r, f"grid.references ({r})") for r in refs]
     wind_params = studies.scenario_wind(cfg)
+    events = (studies.neutral_events(setup)
+              if any(p.section in studies.EVENT_SECTIONS for p in paths) else None)
     return {"setup": setup, "paths": paths, "points": points, "axis_vals": axis_vals,
             "segments": segments, "refs": refs, "seeds": seeds, "ref_params": ref_params,
-            "wind_params": wind_params}
+            "wind_params": wind_params, "events": events,
+            "max_latency": studies.max_latency(paths, points)}
 
 
 def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
@@ -158,7 +166,8 @@ def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((n_ch,), dtype))
     t_setup = time.perf_counter() - t0
 
-    res, info = studies.run_chunks(study, make_chunk_fn(setup, paths, wind_params), batch, shared, segments, "grid",
+    fn = make_chunk_fn(setup, paths, wind_params, pl["events"], pl["max_latency"])
+    res, info = studies.run_chunks(study, fn, batch, shared, segments, "grid",
                                    quiet=quiet, chunk_delay=chunk_delay,
                                    segment_delay=segment_delay)
     t1 = time.perf_counter()

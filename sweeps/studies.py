@@ -8,6 +8,10 @@ A parameter path names a float parameter of one run by a dotted path:
     pid.kp             PID field (pid.params.kp)
     plant.mass         plant parameter
     wind.gust_amplitude  wind parameter of the scenario
+    events.fault_gain[2] scenario event (plants_jax.events.PlantEvents: payload_t,
+                       payload_mass, payload_pos, fault_t, fault_gain; docs/scenarios.md)
+    sensing.latency    scenario sensing (gcjax.sensing.SensingParams: t_on, latency,
+                       noise_std, drop_start, drop_stop, rate_limit)
 
 Paths are applied INSIDE the traced function (`apply_paths`), so swept values are
 traced batch inputs and a sweep compiles once. Values are checked on the host first,
@@ -16,6 +20,7 @@ by the component's own `make_params`, so a bad value fails before anything runs.
 import argparse
 import csv
 import io
+import math
 import os
 import re
 from typing import Any, NamedTuple
@@ -25,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import gcjax
-from gcjax import loop, metrics, pid
+from gcjax import loop, metrics, pid, sensing
+from plants_jax import events as plant_events
 from plants_jax import wind as wind_model
 from sweeps import build, config, execution
 from sweeps.config import FREE, ConfigError
@@ -41,7 +47,11 @@ WIND_SCHEMA = {"gust": False,          # the [gust] table's discrete 1-cosine gu
                "airspeed": 0.0}        # m/s the turbulence sweeps past; 0 = W20
 TURBULENCE = ("none", "light", "moderate", "severe")
 
-_PATH_RE = re.compile(r"^(g|pid|plant|wind)(?:\.params)?\.([A-Za-z_]\w*)(?:\[(\d+)\])?$")
+_PATH_RE = re.compile(
+    r"^(g|pid|plant|wind|events|sensing)(?:\.params)?\.([A-Za-z_]\w*)(?:\[(\d+)\])?$")
+#: the scenario sections of a path (the runs then carry loop.ScenarioEvents)
+EVENT_SECTIONS = ("events", "sensing")
+LATENCY_MAX = 1000
 
 
 def base_schema(*extra_sections):
@@ -122,7 +132,7 @@ def time_split(sims, inputs, finish) -> execution.TimeSplit:
 
 class ParamPath(NamedTuple):
     text: str
-    section: str        # g | pid | plant | wind
+    section: str        # g | pid | plant | wind | events | sensing
     field: str
     index: int | None   # entry of a vector field; None = the whole field
 
@@ -134,7 +144,8 @@ def parse_path(text, where) -> ParamPath:
     m = _PATH_RE.match(text.strip())
     if not m:
         raise ConfigError(f"config key {where} = {text!r}: must be a dotted path like "
-                          f"g.rho_b, g.alpha_init[0], pid.kp, plant.mass or wind.gust_amplitude")
+                          f"g.rho_b, g.alpha_init[0], pid.kp, plant.mass, wind.gust_amplitude, "
+                          f"events.fault_gain[0] or sensing.latency")
     sec, field, idx = m.groups()
     return ParamPath(text.strip(), sec, field, None if idx is None else int(idx))
 
@@ -188,7 +199,28 @@ def params_of(setup: Setup, section):
         return setup.ctrl_params
     if section == "plant":
         return setup.plant_params
+    if section in EVENT_SECTIONS:
+        ev = neutral_events(setup)
+        return ev.plant if section == "events" else ev.sensing
     return wind_model.none()
+
+
+def neutral_events(setup: Setup):
+    """loop.ScenarioEvents that change nothing (host arrays): what a grid with events.* or
+    sensing.* paths starts every run from."""
+    if setup.plant.name not in plant_events.N_ACTUATORS:
+        raise ConfigError(f"config key experiment.plant = {setup.plant.name!r}: scenario "
+                          f"paths need a plant with payload and fault models "
+                          f"({', '.join(plant_events.N_ACTUATORS)})")
+    dtype = np.asarray(jax.tree_util.tree_leaves(setup.plant_params)[0]).dtype
+    se = jax.tree_util.tree_map(np.asarray, sensing.neutral(len(setup.channels), dtype))
+    return loop.ScenarioEvents(plant_events.neutral(setup.plant, setup.plant_params), se)
+
+
+def max_latency(paths, points):
+    """The latency buffer a grid needs: the largest swept sensing.latency (0 if none)."""
+    cols = [j for j, p in enumerate(paths) if (p.section, p.field) == ("sensing", "latency")]
+    return int(max((np.max(np.asarray(points)[:, j]) for j in cols), default=0))
 
 
 def check_path(setup: Setup, path: ParamPath, where) -> int:
@@ -198,7 +230,10 @@ def check_path(setup: Setup, path: ParamPath, where) -> int:
                           f"{setup.kind} controller (a {path.section}.* path needs "
                           f"controller = \"{path.section}\")")
     tmpl = params_of(setup, path.section)
-    fields = tmpl._fields
+    fields = tuple(f for f in tmpl._fields if not (path.section == "events" and f == "scale"))
+    if path.section == "events" and path.field == "scale":
+        raise ConfigError(f"config key {where} = {path.text!r}: sweep the plant's own fields "
+                          f"instead (plant.<field>): that is the randomisation")
     if path.field not in fields:
         raise ConfigError(f"config key {where} = {path.text!r}: unknown field {path.field!r} "
                           f"of {path.section} (allowed: {', '.join(fields)})")
@@ -206,7 +241,7 @@ def check_path(setup: Setup, path: ParamPath, where) -> int:
         raise ConfigError(f"config key {where} = {path.text!r}: g.dt follows the plant "
                           f"step (set experiment.dt)")
     leaf = np.asarray(getattr(tmpl, path.field))
-    if not np.issubdtype(leaf.dtype, np.floating):
+    if not (np.issubdtype(leaf.dtype, np.floating) or path.text == "sensing.latency"):
         raise ConfigError(f"config key {where} = {path.text!r}: not a float parameter")
     shape = leaf.shape[1:] if path.section in ("g", "pid") else leaf.shape
     size = int(np.prod(shape)) if shape else 1
@@ -257,11 +292,36 @@ def apply_paths(paths, values, plant_params, ctrl_params, scenario):
         elif p.section == "plant":
             plant_params = plant_params._replace(
                 **{p.field: _set_leaf(getattr(plant_params, p.field), p.index, v)})
+        elif p.section in EVENT_SECTIONS:
+            ev = scenario.events
+            part = ev.plant if p.section == "events" else ev.sensing
+            part = part._replace(**{p.field: _set_leaf(getattr(part, p.field), p.index, v)})
+            scenario = scenario._replace(events=ev._replace(
+                **{"plant" if p.section == "events" else "sensing": part}))
         else:
             w = scenario.wind
             scenario = scenario._replace(
                 wind=w._replace(**{p.field: _set_leaf(getattr(w, p.field), p.index, v)}))
     return plant_params, ctrl_params, scenario
+
+
+#: allowed values of the scenario fields a grid may sweep: (lo, hi, integer)
+SCENARIO_RANGES = {"payload_t": (0.0, math.inf, False), "payload_mass": (0.0, math.inf, False),
+                   "payload_pos": (-1.0, 1.0, False), "fault_t": (0.0, math.inf, False),
+                   "fault_gain": (0.0, 1.0, False), "t_on": (0.0, math.inf, False),
+                   "latency": (0, LATENCY_MAX, True), "noise_std": (0.0, math.inf, False),
+                   "drop_start": (0.0, 1.0, False), "drop_stop": (0.0, 1.0, False),
+                   "rate_limit": (0.0, math.inf, False)}
+
+
+def _check_scenario_value(p, v):
+    lo, hi, integer = SCENARIO_RANGES[p.field]
+    if (integer and float(v) != int(v)) or not lo <= v <= hi or (
+            p.field in ("drop_stop", "rate_limit") and not v > 0):
+        kind = "an integer" if integer else "a number"
+        rng = (f"({lo:g}, {hi:g}]" if p.field in ("drop_stop", "rate_limit")
+               else f"[{lo:g}, {hi:g}]")
+        raise ValueError(f"{p.text} = {v!r}: must be {kind} in {rng}")   # prefixed below
 
 
 def _host_fields(tree, channel=None):
@@ -300,6 +360,9 @@ def validate_point(setup: Setup, point, where):
                         gcjax.make_params(setup.spec, **fields)
                     else:
                         pid.make_pid_params(**{k: float(x) for k, x in fields.items()})
+            elif sec in EVENT_SECTIONS:
+                for p, v in items:
+                    _check_scenario_value(p, v)
             elif sec == "plant":
                 fields = _host_fields(setup.plant_params)
                 for p, v in items:
@@ -557,4 +620,5 @@ __all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_
            "base_value", "apply_paths", "validate_point", "scenario_wind", "check_references",
            "reference_params", "keys", "stack_host", "run_metrics", "failed_runs", "params_of",
            "channel_columns", "write_csv", "add_common_arguments", "Study", "load_config",
-           "open_study", "write_summary", "plots_enabled", "pyplot", "G_COUNTERS", "METRICS"]
+           "open_study", "write_summary", "plots_enabled", "pyplot", "G_COUNTERS", "METRICS",
+           "EVENT_SECTIONS", "neutral_events", "max_latency", "SCENARIO_RANGES"]

@@ -108,3 +108,61 @@ def test_suite_end_to_end_one_trace_each_and_resume(tmp_path, monkeypatch):
     again = json.load(open("o/summary.json"))
     assert again["results"]["stats"] == before and again["run"]["resumed"]
     assert again["run"]["chunks"]["chunks_run"] == 0
+
+
+GRID = """
+[experiment]
+plant = "fwmav"
+horizon = 2.0
+record_every = 5
+[pid.params]
+kp = 0.85866
+ki = 6.35479
+kd = 0.668592
+[grid]
+controller = "pid"
+references = ["const10"]
+seeds = 1
+[[grid.axes]]
+path = "events.fault_t"
+values = [1.0]
+[[grid.axes]]
+path = "events.fault_gain[0]"
+values = [0.5, 1.0]
+[[grid.axes]]
+path = "sensing.latency"
+values = [0.0, 3.0]
+[execution]
+chunk_size = 4
+[output]
+plots = false
+"""
+
+
+@pytest.mark.parametrize("value,field", [("[0.0, 1.5]", "sensing.latency"),
+                                         ("[1.2]", "events.fault_gain[0]")])
+def test_grid_scenario_path_bad_value_is_one_line(value, field, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    text = GRID.replace('values = [0.0, 3.0]', f'values = {value}') if "latency" in field \
+        else GRID.replace('values = [0.5, 1.0]', f'values = {value}')
+    (tmp_path / "g.toml").write_text(text)
+    assert cli.main(["grid", "--config", "g.toml", "--out", "o", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and field in err[0], err
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_grid_sweeps_scenario_params_in_one_compile(tmp_path, monkeypatch):
+    """events.* and sensing.* paths: the grid's runs carry scenario events; a weaker wing
+    and a later sample change the run, one trace per compiled function."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "g.toml").write_text(GRID)
+    assert cli.main(["grid", "--config", "g.toml", "--out", "o", "--quiet"]) == 0
+    s = json.load(open("o/summary.json"))
+    assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
+    import csv
+    rows = list(csv.DictReader(open("o/results.csv")))
+    assert len(rows) == 4
+    rmse = {(float(r["events.fault_gain[0]"]), float(r["sensing.latency"])): float(r["rmse"])
+            for r in rows}
+    assert rmse[(0.5, 0.0)] != rmse[(1.0, 0.0)] and rmse[(1.0, 3.0)] != rmse[(1.0, 0.0)]
