@@ -69,6 +69,10 @@ def test_gust_profile_peak_timing_and_bounds():
     assert np.all(np.diff(rise) > 0)
     ref = np.array([40.0 * _jsbsim_profile(t, 2.0, 1.0, 2.0, 0.5) for t in ts])
     np.testing.assert_allclose(z, ref, rtol=0, atol=1e-9)
+    # a ramp-up other than 1 s: the ramp is in units of its own length
+    p2 = wind.gust(amplitude=1.0, start=2.0, ramp_up=0.5, hold=1.0, ramp_down=2.0)
+    ref2 = np.array([_jsbsim_profile(t, 2.0, 0.5, 1.0, 2.0) for t in ts])
+    np.testing.assert_allclose(np.asarray(at_times(p2))[:, 0], ref2, rtol=0, atol=1e-9)
 
 
 def test_gust_defaults_are_the_papers_case():
@@ -117,7 +121,7 @@ def test_second_order_step_keeps_the_stationary_covariance(dtype, tol):
     phis, chols = (np.asarray(x, np.float64) for x in _so_matrices(jnp.asarray(_EPS, dtype)))
     for eps, phi, chol in zip(_EPS, phis, chols):
         np.testing.assert_allclose(phi @ _P @ phi.T + chol @ chol.T, _P, rtol=0, atol=tol)
-        assert np.allclose(np.triu(chol, 1), 0.0)
+        assert np.allclose(np.triu(chol, 1), 0.0) and np.all(np.diag(chol) > 0)
         # R(τ) = σ² e^(-τ V/L) (1 - τ V/(2L)), MIL-F-8785C's lateral/vertical correlation.
         r = _C @ phi @ _P @ _C
         assert abs(r - math.exp(-eps) * (1 - eps / 2)) < tol
@@ -129,6 +133,33 @@ def test_first_order_step_keeps_unit_variance():
         b = float(wind._ou_step(0.0, eps, 1.0))
         assert abs(a - math.exp(-eps)) < 1e-15
         assert abs(a * a + b * b - 1.0) < 1e-14
+        assert b > 0.0                     # the innovation enters with its own sign
+
+
+def test_defaults_are_documented():
+    """make_params() is no wind; the documented defaults of every field."""
+    p = wind.make_params()
+    want = dict(gust_amplitude=0.0, gust_start=2.0, gust_ramp_up=1.0, gust_hold=2.0,
+                gust_ramp_down=1.0, w20=0.0, altitude=10.0, airspeed=5.0, heading=0.0)
+    assert {k: float(getattr(p, k)) for k in want} == want
+    np.testing.assert_array_equal(p.mean, [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(p.gust_direction, [1.0, 0.0, 0.0])
+    assert float(wind.dryden("light").heading) == 0.0
+    assert float(wind.gust(ramp_up=0.7).gust_ramp_down) == 0.7   # ramp_down = ramp_up
+
+
+def test_step_adds_mean_gust_and_turbulence():
+    """The air velocity is mean + amplitude·factor(t)·direction + turbulence(state),
+    term by term, at the state the step starts from."""
+    p = wind.make_params(mean=(1.0, -2.0, 0.5), gust_amplitude=5.0, gust_direction=(0, 1, 0),
+                         w20=15.0, heading=0.4)
+    ws = wind.init(jax.random.PRNGKey(3), p)
+    t = 3.5                                 # inside the gust's hold
+    _, air = wind.step(ws, t, 0.01, p)
+    want = (np.asarray(p.mean) + 5.0 * float(wind.gust_factor(t, p)) * np.array([0, 1, 0])
+            + np.asarray(wind.turbulence(ws, p)))
+    assert float(wind.gust_factor(t, p)) == 1.0 and np.abs(wind.turbulence(ws, p)).min() > 0
+    np.testing.assert_allclose(air, want, rtol=1e-14, atol=1e-14)
 
 
 def test_dryden_scales_mil_f_8785c():
@@ -343,3 +374,15 @@ def test_bad_params_raise_one_line_value_errors(call, pattern):
     msg = str(err.value)
     assert "\n" not in msg
     assert re.search(pattern, msg), msg
+
+
+def test_dryden_without_airspeed_refuses_any_zero_w20_in_a_batch():
+    """A batch of W20 with one calm entry needs an airspeed (the field cannot move past)."""
+    with pytest.raises(ValueError, match="airspeed = None: must be given"):
+        wind.dryden(w20=np.array([0.0, 5.0]))
+    assert np.asarray(wind.dryden(w20=np.array([3.0, 5.0])).airspeed).tolist() == [3.0, 5.0]
+
+
+def test_scalar_gust_direction_is_refused_in_one_line():
+    with pytest.raises(ValueError, match=r"^gust_direction = 1.0: must be of shape \(3,\)"):
+        wind.make_params(gust_direction=1.0)
