@@ -118,6 +118,7 @@ def test_second_order_step_keeps_the_stationary_covariance(dtype, tol):
     assert abs(_C @ _P @ _C - 1.0) < 1e-15
     chol_p = np.asarray(wind._P_CHOL)
     np.testing.assert_allclose(chol_p @ chol_p.T, _P, atol=1e-15)
+    assert np.all(np.diag(chol_p) > 0)     # the Cholesky factor, not another square root
     phis, chols = (np.asarray(x, np.float64) for x in _so_matrices(jnp.asarray(_EPS, dtype)))
     for eps, phi, chol in zip(_EPS, phis, chols):
         np.testing.assert_allclose(phi @ _P @ phi.T + chol @ chol.T, _P, rtol=0, atol=tol)
@@ -178,9 +179,10 @@ def test_dryden_scales_mil_f_8785c():
 
 # --- Dryden: sample statistics --------------------------------------------------------------
 
-# Short scales (h = 1 m, V = 40 m/s: T_u ≈ 0.2 s, T_w = 0.025 s) so 1000 steps span many
-# correlation times at every dt; ε = V dt / L runs from 5e-3 (u, 1 ms) to 4 (w, 0.1 s).
-_STAT_PARAMS = dict(level="moderate", altitude=1.0, airspeed=40.0, heading=0.0)
+# Short scales (h = 0.5 m, V = 40 m/s: T_u ≈ 0.1 s, T_w = 0.0125 s) so 1000 steps span
+# many correlation times at every dt; ε = V dt / L runs from 1e-2 (u, 1 ms) to 8 (w, 0.1 s).
+# L_w = h != 1 m, so a scale used the wrong way round (V dt · L) shows.
+_STAT_PARAMS = dict(level="moderate", altitude=0.5, airspeed=40.0, heading=0.0)
 
 
 def sample_moments(p, dts=DTS, n_keys=N_KEYS, n_steps=N_STEPS, seed=42):
@@ -386,3 +388,8 @@ def test_dryden_without_airspeed_refuses_any_zero_w20_in_a_batch():
 def test_scalar_gust_direction_is_refused_in_one_line():
     with pytest.raises(ValueError, match=r"^gust_direction = 1.0: must be of shape \(3,\)"):
         wind.make_params(gust_direction=1.0)
+
+
+def test_a_zero_gust_direction_in_a_batch_is_refused():
+    with pytest.raises(ValueError, match="must be a non-zero vector"):
+        wind.make_params(gust_direction=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
