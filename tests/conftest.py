@@ -8,6 +8,15 @@ import os
 import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    # one XLA cache for this run, shared by the xdist workers and the subprocesses they
+    # start (they inherit the environment): a program compiled twice is compiled once
+    import atexit
+    import shutil
+    import tempfile
+    _cache = tempfile.mkdtemp(prefix="gcjax-test-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

@@ -265,12 +265,19 @@ def test_resume_with_a_garbled_index(reference, tmp_path, capsys):
     _same(reference, out)
 
 
+#: `python -m sweeps` with Python's SIGINT handler installed: a shell's background job
+#: inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
+SWEEPS_WITH_SIGINT = ("import runpy, signal, sys; "
+                      "signal.signal(signal.SIGINT, signal.default_int_handler); "
+                      "sys.argv[0] = 'sweeps'; runpy.run_module('sweeps', run_name='__main__')")
+
+
 def test_sigint_one_line_and_a_live_second_writer(reference, tmp_path, capsys):
     out = str(tmp_path / "int")
     index = os.path.join(out, "chunks", "index.json")
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-    proc = subprocess.Popen([sys.executable, "-m", "sweeps", "grid", "--config", PID_GRID,
-                             "--out", out, "--quiet", "--chunk-delay", "1.0"],
+    proc = subprocess.Popen([sys.executable, "-c", SWEEPS_WITH_SIGINT, "grid", "--config",
+                             PID_GRID, "--out", out, "--quiet", "--chunk-delay", "5.0"],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     t0 = time.time()

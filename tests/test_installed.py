@@ -76,9 +76,12 @@ def test_paper_job_quick_runs_installed(installed):
 @pytest.mark.slow
 def test_bench_quick_runs_installed(installed):
     py, work, _ = installed
-    # the groups that read the installed configs and the NumPy reference (the others add
-    # only time: the suite must stay under 10 minutes on 2 cores)
+    # the groups that read the installed NumPy reference, at tiny sizes (the others and
+    # longer runs add only time: the suite must stay under 10 minutes on 2 cores)
     _run([str(py), "-m", "sweeps", "bench", "--quick", "--repeats", "1", "--quiet",
-          "--only", "update,reference,fwmav_averaged", "--json", "bench.json"], cwd=work)
+          "--only", "update,reference", "--batches", "1", "--steps", "12",
+          "--json", "bench.json"], cwd=work)
     rows = json.loads((work / "bench.json").read_text())["rows"]
-    assert {r["group"] for r in rows} >= {"update", "reference", "fwmav_averaged"}
+    assert {r["group"] for r in rows} == {"update", "reference"}
+    assert {r.get("workload") for r in rows if r["group"] == "reference"} >= \
+        {"update", "fwmav_averaged"}                 # the NumPy controller and closed loop
