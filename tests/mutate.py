@@ -28,7 +28,9 @@ CONTROLLER_TESTS = ("tests/test_agreement_learning.py", "tests/test_agreement.py
 #: module -> the tests that should catch a bug in it (fastest first: runs stop at a failure)
 TARGETS = {
     "gcjax/_adapt.py": CONTROLLER_TESTS,
-    "gcjax/_structure.py": CONTROLLER_TESTS,
+    # the step-by-step agreement on growth, pruning and merging decides most mutants
+    "gcjax/_structure.py": ("tests/test_agreement.py", "tests/test_agreement_learning.py",
+                            "tests/test_controller_invariants.py"),
     "gcjax/_rules.py": CONTROLLER_TESTS,
     "gcjax/_linalg.py": ("tests/test_linalg.py", "tests/test_controller_invariants.py",
                          "tests/test_agreement.py"),

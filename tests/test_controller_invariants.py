@@ -14,6 +14,7 @@ from fd import assert_matches_fd
 
 import gcjax
 from gcjax._adapt import g_times
+from gcjax import _rules
 from gcjax._rules import repair, repair_G
 from gcjax._state import canonical_G
 
@@ -280,6 +281,46 @@ def repair_all(spec, state, p):
     psi = jnp.ones(state.omega.shape, state.omega.dtype)
     G, _, bad_G = repair_G(spec, state.G, g_times(spec, state.G, psi), psi, p)
     return state._replace(G=G), L, n_rep + bad_G.astype(jnp.int32), bad_G
+
+
+def test_normalised_firing_is_the_quotient_bit_for_bit():
+    """λ's value is R / ΣR exactly (its derivative comes from the shifted form, whose
+    value differs in the last bits): checked where the two forms do differ."""
+    spec = SPECS["global"]
+    p = gcjax.make_params(spec, **BUSY)
+    s, _ = runner(spec)(gcjax.g_controller(spec).init(p), obs_seq(3), p)
+    keep = np.flatnonzero(s.active)[:2]          # two rules: ΣR is the same in any order
+    assert len(keep) == 2
+    s = s._replace(active=jnp.zeros_like(s.active).at[keep].set(True))
+    infer = jax.jit(functools.partial(_rules.infer, spec))
+    stable = jax.jit(_rules._normalised_firing)
+    differs = 0
+    for z0 in np.linspace(-0.9, 0.9, 25):
+        z = jnp.asarray([z0, -0.5 * z0])
+        m, fire, lam, _, _ = infer(s, z, z, p)
+        quotient = np.where(s.active, fire / np.sum(fire), 0.0)
+        np.testing.assert_array_equal(lam, quotient)
+        differs += int(np.any(np.asarray(stable(m, s.active)) != quotient))
+    assert differs > 0
+
+
+@pytest.mark.parametrize("mode", list(SPECS))
+def test_G_is_left_unchecked_by_a_partly_non_finite_psi(mode):
+    """repair_G's contract: G is judged through G ψ only when every entry of ψ is
+    finite; one NaN in ψ (a sample the step then holds) must not reset a sound G."""
+    spec = SPECS[mode]
+    p = gcjax.make_params(spec, **BUSY)
+    G = canonical_G(spec, p.g0, jnp.float64) * 0.5
+    psi = jnp.ones((spec.capacity, spec.n), jnp.float64).at[0, 1].set(jnp.nan)
+    G2, Gpsi2, bad = repair_G(spec, G, g_times(spec, G, psi), psi, p)
+    assert not bool(bad)
+    np.testing.assert_array_equal(G2, G)
+    psi_ok = jnp.ones_like(psi)
+    G_nan = G.at[(0,) * G.ndim].set(jnp.nan)
+    G3, Gpsi3, bad3 = repair_G(spec, G_nan, g_times(spec, G_nan, psi_ok), psi_ok, p)
+    assert bool(bad3)
+    np.testing.assert_array_equal(G3, canonical_G(spec, p.g0, G.dtype))
+    np.testing.assert_array_equal(Gpsi3, p.g0 * psi_ok)
 
 
 @pytest.mark.parametrize("mode", list(SPECS))
