@@ -304,6 +304,35 @@ def test_normalised_firing_is_the_quotient_bit_for_bit():
     assert differs > 0
 
 
+def test_firing_derivative_is_softmaxs_where_the_quotient_rule_underflows():
+    """Two rules at m ≈ 490 from z: ΣR ≈ 1e-213 is a number but ΣR² underflows, so
+    λ's derivative must come from the shifted form; it equals softmax(-m)'s."""
+    spec = SPECS["global"]
+    p = gcjax.make_params(spec, **BUSY)
+    s = gcjax.g_controller(spec).init(p)
+    R = spec.capacity
+    centers = jnp.zeros((R, 2)).at[0].set(jnp.asarray([0.5, 0.5])).at[1].set(
+        jnp.asarray([0.501, 0.5]))
+    s = s._replace(active=jnp.arange(R) < 2, center=centers,
+                   prec=jnp.broadcast_to(1e3 * jnp.eye(2), (R, 2, 2)))
+    weights = jnp.arange(1.0, R + 1.0)
+
+    def ours(z):
+        return jnp.sum(_rules.infer(spec, s, z, z, p)[2] * weights)
+
+    def softmax(z):
+        d = z[None, :] - centers
+        m = jnp.einsum("ri,rij,rj->r", d, s.prec, d)
+        lam = jax.nn.softmax(jnp.where(s.active, -m, -jnp.inf))
+        return jnp.sum(jnp.where(s.active, lam, 0.0) * weights)
+    z = jnp.asarray([-0.2, 0.5])
+    fire = _rules.infer(spec, s, z, z, p)[1]
+    assert 0 < float(jnp.sum(fire)) < 1e-200 and float(jnp.sum(fire) ** 2) == 0.0
+    g, g_ref = jax.grad(ours)(z), jax.grad(softmax)(z)
+    assert np.all(np.isfinite(g)) and abs(float(g_ref[0])) > 0.1
+    np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("mode", list(SPECS))
 def test_G_is_left_unchecked_by_a_partly_non_finite_psi(mode):
     """repair_G's contract: G is judged through G ψ only when every entry of ψ is
