@@ -304,6 +304,27 @@ def test_normalised_firing_is_the_quotient_bit_for_bit():
     assert differs > 0
 
 
+@pytest.mark.parametrize("mode", list(SPECS))
+def test_safe_rules_gives_inactive_slots_the_canonical_empty_values(mode):
+    """Θ = 0, Σ⁻¹ = k_fs·I, ω = 0 on every inactive slot, whatever it held (NaN here);
+    the active slots' values untouched."""
+    spec = SPECS[mode]
+    p = gcjax.make_params(spec, **BUSY)
+    s, _ = runner(spec)(gcjax.g_controller(spec).init(p), obs_seq(3), p)
+    act = np.asarray(s.active)
+    assert act.any() and not act.all()
+    junk = s._replace(center=jnp.where(s.active[:, None], s.center, jnp.nan),
+                      prec=jnp.where(s.active[:, None, None], s.prec, jnp.nan),
+                      omega=jnp.where(s.active[:, None], s.omega, jnp.nan))
+    center, prec, omega = _rules.safe_rules(spec, junk, p)
+    np.testing.assert_array_equal(center[~act], 0.0)
+    np.testing.assert_array_equal(omega[~act], 0.0)
+    np.testing.assert_array_equal(prec[~act], np.broadcast_to(float(p.k_fs) * np.eye(2),
+                                                              prec[~act].shape))
+    for got, want in ((center, s.center), (prec, s.prec), (omega, s.omega)):
+        np.testing.assert_array_equal(got[act], np.asarray(want)[act])
+
+
 def test_firing_derivative_is_softmaxs_where_the_quotient_rule_underflows():
     """Two rules at m ≈ 490 from z: ΣR ≈ 1e-213 is a number but ΣR² underflows, so
     λ's derivative must come from the shifted form; it equals softmax(-m)'s."""
