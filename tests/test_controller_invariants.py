@@ -288,10 +288,7 @@ def test_normalised_firing_is_the_quotient_bit_for_bit():
     value differs in the last bits): checked where the two forms do differ."""
     spec = SPECS["global"]
     p = gcjax.make_params(spec, **BUSY)
-    s, _ = runner(spec)(gcjax.g_controller(spec).init(p), obs_seq(3), p)
-    keep = np.flatnonzero(s.active)[:2]          # two rules: ΣR is the same in any order
-    assert len(keep) == 2
-    s = s._replace(active=jnp.zeros_like(s.active).at[keep].set(True))
+    s = _two_rules(spec, p)                      # two rules: ΣR is the same in any order
     infer = jax.jit(functools.partial(_rules.infer, spec))
     stable = jax.jit(_rules._normalised_firing)
     differs = 0
@@ -304,15 +301,26 @@ def test_normalised_firing_is_the_quotient_bit_for_bit():
     assert differs > 0
 
 
+def _two_rules(spec, p):
+    """Slots 1 and 3 active with arbitrary SPD Σ⁻¹, centres and consequents."""
+    rng = np.random.default_rng(3)
+    R, n = spec.capacity, spec.n
+    a = rng.normal(size=(R, 2, 2))
+    return gcjax.g_controller(spec).init(p)._replace(
+        active=jnp.asarray(np.isin(np.arange(R), (1, 3))),
+        center=jnp.asarray(rng.uniform(-0.5, 0.5, (R, 2))),
+        prec=jnp.asarray(a @ np.swapaxes(a, 1, 2) + 0.5 * np.eye(2)),
+        omega=jnp.asarray(rng.normal(size=(R, n))))
+
+
 @pytest.mark.parametrize("mode", list(SPECS))
 def test_safe_rules_gives_inactive_slots_the_canonical_empty_values(mode):
     """Θ = 0, Σ⁻¹ = k_fs·I, ω = 0 on every inactive slot, whatever it held (NaN here);
     the active slots' values untouched."""
     spec = SPECS[mode]
     p = gcjax.make_params(spec, **BUSY)
-    s, _ = runner(spec)(gcjax.g_controller(spec).init(p), obs_seq(3), p)
+    s = _two_rules(spec, p)
     act = np.asarray(s.active)
-    assert act.any() and not act.all()
     junk = s._replace(center=jnp.where(s.active[:, None], s.center, jnp.nan),
                       prec=jnp.where(s.active[:, None, None], s.prec, jnp.nan),
                       omega=jnp.where(s.active[:, None], s.omega, jnp.nan))
@@ -347,9 +355,9 @@ def test_firing_derivative_is_softmaxs_where_the_quotient_rule_underflows():
         lam = jax.nn.softmax(jnp.where(s.active, -m, -jnp.inf))
         return jnp.sum(jnp.where(s.active, lam, 0.0) * weights)
     z = jnp.asarray([-0.2, 0.5])
-    fire = _rules.infer(spec, s, z, z, p)[1]
+    fire = jax.jit(functools.partial(_rules.infer, spec))(s, z, z, p)[1]
     assert 0 < float(jnp.sum(fire)) < 1e-200 and float(jnp.sum(fire) ** 2) == 0.0
-    g, g_ref = jax.grad(ours)(z), jax.grad(softmax)(z)
+    g, g_ref = jax.jit(jax.grad(ours))(z), jax.jit(jax.grad(softmax))(z)
     assert np.all(np.isfinite(g)) and abs(float(g_ref[0])) > 0.1
     np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-12)
 
