@@ -4,6 +4,7 @@ Every reference x {no gust, gust} runs as one vmapped batch per controller kind
 (one compile each, asserted). The TS baseline is trained on the PID batch's
 no-gust data before it runs. Writes table.csv, table.md, summary.json and plots.
 """
+import importlib.util
 import time
 from pathlib import Path
 
@@ -109,8 +110,11 @@ def run(args):
                         prepared=prepared)
     if not args.quiet:
         print((out / "table.md").read_text())
+        plotted = bool(summary.get("plots"))
         print(f"wrote {out}/ (table.csv, table.md, summary.json"
-              f"{', plots' if not args.no_plots else ''}) in {summary['wall_s']:.1f} s")
+              f"{', plots' if plotted else ''}) in {summary['wall_s']:.1f} s")
+        if not args.no_plots and importlib.util.find_spec("matplotlib") is None:
+            print("plots skipped: matplotlib is not installed (pip install 'gcjax[plot]')")
     return 0
 
 

@@ -1,5 +1,6 @@
 """The paper job on a tiny config: one compile per controller kind, outputs, bad configs."""
 import csv
+import importlib.util
 import json
 import os
 import subprocess
@@ -132,3 +133,22 @@ def test_unreachable_rows_are_the_fast_periodic_references():
     assert set(floors) == {"sq1_a1", "sq1_a4", "saw1", "sine1"}
     assert floors["sine1"]["peak_acc_needed"] == pytest.approx(39.5, abs=0.1)
     assert 0.3 < floors["sine1"]["rmse_floor"] < 1 / np.sqrt(2)   # below never moving
+
+
+def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypatch, capsys):
+    """Without matplotlib the job runs, says the plots were skipped and why, and does
+    not list them among what it wrote."""
+    def fake_run_paper(cfg, out, **kw):
+        (Path(out) / "table.md").write_text("| table |\n")
+        return {"wall_s": 1.0, "plots": []}
+    monkeypatch.setattr(paper, "run_paper", fake_run_paper)
+    monkeypatch.setattr(paper.execution, "claim_out_dir",
+                        lambda out, prepare: Path(out).mkdir(parents=True))
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "matplotlib" else real(name, *a))
+    from sweeps import cli
+    assert cli.main(["paper", "--plant", "fwmav", "--out", str(tmp_path / "o")]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-2].startswith(f"wrote {tmp_path / 'o'}/ (table.csv, table.md, summary.json)")
+    assert lines[-1] == "plots skipped: matplotlib is not installed (pip install 'gcjax[plot]')"
