@@ -13,8 +13,8 @@ import pytest
 from fd import assert_matches_fd
 
 import gcjax
-from gcjax._adapt import g_times
 from gcjax import _rules
+from gcjax._adapt import g_times
 from gcjax._rules import repair, repair_G
 from gcjax._state import canonical_G
 
@@ -370,7 +370,7 @@ def test_G_is_left_unchecked_by_a_partly_non_finite_psi(mode):
     p = gcjax.make_params(spec, **BUSY)
     G = canonical_G(spec, p.g0, jnp.float64) * 0.5
     psi = jnp.ones((spec.capacity, spec.n), jnp.float64).at[0, 1].set(jnp.nan)
-    G2, Gpsi2, bad = repair_G(spec, G, g_times(spec, G, psi), psi, p)
+    G2, _, bad = repair_G(spec, G, g_times(spec, G, psi), psi, p)
     assert not bool(bad)
     np.testing.assert_array_equal(G2, G)
     psi_ok = jnp.ones_like(psi)
