@@ -8,6 +8,12 @@ import os
 import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# XLA's quick CPU codegen (LLVM at -O0, the elemental IR emitters): the suite is
+# compile-bound and compiles about 2.5x faster so. Results move in the last bits; the
+# one guarantee that depends on the codegen is checked under the default one in a child
+# process (test_scenarios.py). XLA_FLAGS= (empty) runs it all at the default codegen.
+QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+os.environ.setdefault("XLA_FLAGS", QUICK_CODEGEN)
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     # one XLA cache for this run, shared by the xdist workers and the subprocesses they
     # start (they inherit the environment): a program compiled twice is compiled once

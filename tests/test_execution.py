@@ -23,7 +23,9 @@ PID_GRID = os.path.join(DATA, "grid_pid_small.toml")
 def _env(n_devices=None):
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
     if n_devices:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
+        # appended: the codegen flags stay those of the single-device run it is compared with
+        flags = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n_devices}"
+        env["XLA_FLAGS"] = flags.strip()
     return env
 
 

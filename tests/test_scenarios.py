@@ -7,6 +7,10 @@ a program differently when the plant params are shared by the rows, which change
 last bits (docs/scenarios.md). Comparisons inside one program (an event row against a
 neutral row) need no such care.
 """
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,10 +102,8 @@ def _classes(plant, pp, t_event):
     }
 
 
-@pytest.fixture(scope="module", params=["fwmav", "hexacopter"])
-def mixed(request):
-    """One vmapped run of every class, and the nominal program's run, per plant."""
-    name = request.param
+def _mixed(name):
+    """One vmapped run of every class, and the nominal program's run, for one plant."""
     plant, pp, cp, sc = _case(name)
     steps = STEPS[name]
     sim = loop.build_simulate(plant, pid.pid_controller(), horizon_steps=steps, dt=plant.dt,
@@ -120,6 +122,11 @@ def mixed(request):
                 batched=batched, nominal=nominal, counter=counter, k_event=K_EVENT[name])
 
 
+@pytest.fixture(scope="module", params=["fwmav", "hexacopter"])
+def mixed(request):
+    return _mixed(request.param)
+
+
 def _row(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
@@ -130,14 +137,37 @@ def _same(a, b, fields=loop.Records._fields + ("sum_e2", "max_abs_u", "sum_u2", 
                                       err_msg=f)
 
 
-def test_neutral_values_reproduce_the_nominal_run_bit_for_bit(mixed):
+def check_neutral_rows(name):
     """Latency 0, dropout rate 0 and severity 100 % (and all-neutral events) give the run
     without scenario events, bit for bit."""
-    for name in ("neutral", "severity_100", "latency_0_drop_0"):
-        i = mixed["names"].index(name)
+    mixed = _mixed(name)
+    for row in ("neutral", "severity_100", "latency_0_drop_0"):
+        i = mixed["names"].index(row)
         _same(_row(mixed["batched"], i), _row(mixed["nominal"], i))
         s = _row(mixed["batched"], i).sense
         assert int(s.n_dropped) == 0 and not np.any(np.asarray(s.n_limited))
+
+
+CHILD = """import sys
+sys.path.insert(0, {tests!r})
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+import test_scenarios
+test_scenarios.check_neutral_rows({name!r})
+"""
+
+
+@pytest.mark.parametrize("name", ["fwmav", "hexacopter"])
+def test_neutral_values_reproduce_the_nominal_run_bit_for_bit(name):
+    """`check_neutral_rows` under XLA's default CPU codegen, the one users run: the two
+    programs are compiled apart, and under the suite's quick codegen (conftest.py) they
+    differ in the last bits. A child process, as XLA's flags are per process."""
+    env = dict(os.environ, XLA_FLAGS="")
+    child = CHILD.format(tests=os.path.dirname(os.path.abspath(__file__)), name=name)
+    proc = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
 
 
 def test_an_event_changes_nothing_before_its_time(mixed):
