@@ -15,6 +15,8 @@ from plants_jax.validate import InputError
 COMMANDS = {
     "paper": ("sweeps.paper", "the paper's comparison: PID, TS fuzzy and the G-controller"),
     "tune-pid": ("sweeps.tune", "find the PID baseline's gains offline (vmapped grid)"),
+    "tune-gamma": ("sweeps.tune_gamma", "find the G-controller's adaptation rates offline, "
+                   "by the PID's procedure and budget"),
     "grid": ("sweeps.grid", "hyperparameter sweep over a grid, one compile"),
     "montecarlo": ("sweeps.montecarlo", "Monte Carlo wind robustness over N keys"),
     "scenarios": ("sweeps.scenarios", "robustness suite: randomised plants, payload changes, "

@@ -1,0 +1,77 @@
+"""`python -m sweeps tune-gamma`: the G-controller's adaptation rates γ, found offline by
+the PID's procedure and budget.
+
+The paper job's learner starts from the paper's initial state; what is left to choose
+per loop is γ (the α law's rates). This runs `sweeps/lawtune.py` over γ of every loop
+at once (each loop keeps its own argmin) on the config's `[tune]` references, with the
+same grid points, rounds, shrink and horizon as `tune-pid`, no gust, and prints the
+`[g.channels.*]` lines to paste into the config.
+"""
+import math
+import time
+
+import numpy as np
+
+from sweeps import build, lawtune, paper
+from sweeps.config import ConfigError, load
+from sweeps.tune import check_tune
+
+SCHEMA = paper.SCHEMA
+
+
+def add_arguments(p):
+    p.add_argument("--plant", choices=["fwmav", "hexacopter"], default="fwmav")
+    p.add_argument("--config", default=None,
+                   help="TOML config (default: configs/paper_PLANT.toml); its [g] is tuned")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--range", nargs=2, type=float, default=(1e-2, 100.0), metavar=("LO", "HI"),
+                   help="the first grid's γ range, log-spaced (default 1e-2 100)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def check_range(lo, hi):
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ConfigError(f"--range = {lo!r} {hi!r}: must be LO HI with 0 < LO < HI")
+
+
+def tune(cfg, gamma_range, say=print):
+    """({channel: γ (3,)}, {channel: mean RMSE}, evaluations) on the [tune] references."""
+    exp, tcfg = cfg["experiment"], cfg["tune"]
+    check_tune(tcfg)
+    check_range(*gamma_range)
+    plant, pp, dt = build.build_plant(exp, cfg["plant"])
+    steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"],
+                                key="tune.horizon")
+    ctrl, base = build.build_g(cfg["g"], plant, dt)
+    runs = [(paper.parse_run(r, plant.channels), False) for r in tcfg["references"]]
+    for i, (refs, _) in enumerate(runs):
+        for ref in refs.values():
+            build.check_reference_id(ref, f"tune.references[{i}]")
+    sc = build.scenarios(plant, runs, cfg["gust"], exp["seed"])
+    axes = [lawtune.Axis("gamma", j, *lawtune.log_center(*gamma_range)) for j in range(3)]
+    cost = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
+    best, best_cost, n = lawtune.tune(cost, base, axes, sc, points=int(tcfg["points"]),
+                                      rounds=int(tcfg["rounds"]), shrink=tcfg["shrink"],
+                                      say=say, name="gamma")
+    chans = plant.channels
+    return ({ch: np.asarray(best[c]) for c, ch in enumerate(chans)},
+            {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
+
+
+def run(args):
+    path = args.config or paper.default_config(args.plant)
+    cfg = load(SCHEMA, path, args.set)
+    check_range(*args.range)
+    build.check_plant_matches(cfg, args.plant)
+    say = (lambda *a: None) if args.quiet else print
+    t0 = time.perf_counter()
+    best, costs, n = tune(cfg, tuple(args.range), say)
+    t = cfg["tune"]
+    print(f"# found by: python -m sweeps tune-gamma --plant {args.plant} (sweeps/lawtune.py: "
+          f"log grid {t['points']}^3 over gamma in {list(args.range)}, {t['rounds']} rounds, "
+          f"shrink {t['shrink']}; cost = mean RMSE over {', '.join(t['references'])}, "
+          f"{t['horizon']} s, no gust; {n} evaluations, {time.perf_counter() - t0:.0f} s)")
+    for ch, g in best.items():
+        print(f"[g.channels.{ch}]  # mean RMSE {costs[ch]:.4g}")
+        print(f"gamma = [{', '.join(f'{x:.6g}' for x in g)}]")
+    return 0
