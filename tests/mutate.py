@@ -141,8 +141,11 @@ def _copy_tree(dest):
             shutil.copy2(src, dest / name)
 
 
-def _run_tests(workdir, tests, timeout):
-    env = {**os.environ, "PYTHONPATH": str(workdir), "PYTHONDONTWRITEBYTECODE": "1"}
+def _run_tests(workdir, tests, timeout, cache):
+    # one XLA cache for every run of a module: a program a mutant leaves unchanged is
+    # compiled once (a changed one has another key)
+    env = {**os.environ, "PYTHONPATH": str(workdir), "PYTHONDONTWRITEBYTECODE": "1",
+           "JAX_COMPILATION_CACHE_DIR": str(cache)}
     cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests]
     t0 = time.perf_counter()
     try:
@@ -162,7 +165,8 @@ def run_module(module, jobs, log):
         dirs = [Path(tmp) / f"w{j}" for j in range(jobs)]
         for d in dirs:
             _copy_tree(d)
-        rc, base = _run_tests(dirs[0], tests, None)
+        cache = Path(tmp) / "xla-cache"
+        rc, base = _run_tests(dirs[0], tests, None, cache)
         if rc != 0:
             raise SystemExit(f"{module}: the unmutated tests fail (rc {rc}); fix them first")
         limit = max(60.0, 4 * base)
@@ -172,7 +176,7 @@ def run_module(module, jobs, log):
             k, (line, desc, text) = job
             work = dirs[k % jobs]
             (work / module).write_text(text)
-            rc, sec = _run_tests(work, tests, limit)
+            rc, sec = _run_tests(work, tests, limit, cache)
             (work / module).write_text(source)
             log(f"  {k + 1}/{len(todo)} {module}:{line} {desc}: "
                 f"{'survived' if rc == 0 else 'killed'} ({sec:.0f} s)")
