@@ -11,6 +11,7 @@ items.
 """
 import copy
 import math
+import os
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -130,7 +131,13 @@ def load(schema, path=None, sets=(), text=None):
 
 
 def read_toml(path):
-    """The tables of a TOML file; a missing, unreadable or invalid file is one line."""
+    """The tables of a TOML file; a missing, unreadable or invalid file is one line.
+
+    A bare file name that is not in the working folder names a packaged config
+    (`--config paper_hexacopter_scratch.toml` works where the package is installed)."""
+    if not os.path.exists(path) and os.path.basename(path) == str(path) and \
+            packaged(str(path)).is_file():
+        path = packaged(str(path))
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)

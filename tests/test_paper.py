@@ -152,3 +152,15 @@ def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypat
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-2].startswith(f"wrote {tmp_path / 'o'}/ (table.csv, table.md, summary.json)")
     assert lines[-1] == "plots skipped: matplotlib is not installed (pip install 'gcjax[plot]')"
+
+
+def test_a_bare_config_name_reads_the_packaged_config(tmp_path, monkeypatch):
+    """`--config NAME.toml` from a folder without that file reads the packaged config; a
+    local file of that name wins; a bare name that is neither is still "not found"."""
+    monkeypatch.chdir(tmp_path)
+    got = config.read_toml("paper_hexacopter_scratch.toml")
+    assert got == config.read_toml(ROOT / "configs" / "paper_hexacopter_scratch.toml")
+    (tmp_path / "paper_hexacopter_scratch.toml").write_text("[experiment]\nplant = 'fwmav'\n")
+    assert config.read_toml("paper_hexacopter_scratch.toml") == {"experiment": {"plant": "fwmav"}}
+    with pytest.raises(config.ConfigError, match="--config nope.toml: not found"):
+        config.read_toml("nope.toml")
