@@ -19,7 +19,7 @@ import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
 from plants_jax import wind as wind_model
-from sweeps import ablation_report, build, execution, lawtune, report
+from sweeps import ablation_report, build, execution, lawtune, plotting, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
 CONDITIONS = ("none", "gust", "dryden")
@@ -373,6 +373,8 @@ def run(args):
     if not args.quiet:
         print((out / "ablation.md").read_text())
         print(f"wrote {out}/ in {summary['wall_s']:.1f} s")
+        if not args.no_plots:
+            plotting.available()            # one line where matplotlib is missing
     return 0
 
 

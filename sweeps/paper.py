@@ -4,7 +4,6 @@ Every reference x {no gust, gust} runs as one vmapped batch per controller kind
 (one compile each, asserted). The TS baseline is trained on the PID batch's
 no-gust data before it runs. Writes table.csv, table.md, summary.json and plots.
 """
-import importlib.util
 import time
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop, metrics, references, tracking_floor
-from sweeps import build, execution, report
+from sweeps import build, execution, plotting, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
 CONTROLLERS = ("pid", "ts_fuzzy", "g_controller")
@@ -113,8 +112,8 @@ def run(args):
         plotted = bool(summary.get("plots"))
         print(f"wrote {out}/ (table.csv, table.md, summary.json"
               f"{', plots' if plotted else ''}) in {summary['wall_s']:.1f} s")
-        if not args.no_plots and importlib.util.find_spec("matplotlib") is None:
-            print("plots skipped: matplotlib is not installed (pip install 'gcjax[plot]')")
+        if not args.no_plots:
+            plotting.available()            # one line where matplotlib is missing
     return 0
 
 

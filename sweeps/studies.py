@@ -33,7 +33,7 @@ import gcjax
 from gcjax import loop, metrics, pid, sensing
 from plants_jax import events as plant_events
 from plants_jax import wind as wind_model
-from sweeps import build, config, execution
+from sweeps import build, config, execution, plotting
 from sweeps.config import FREE, ConfigError
 
 EXECUTION_SCHEMA = {"chunk_size": 64, "x64": False}
@@ -604,14 +604,11 @@ def write_summary(study: Study, command, results, timings, traces, chunks=None):
 
 
 def plots_enabled(study: Study):
-    return bool(study.cfg["output"]["plots"]) and execution.is_writer()
+    """The config asks for plots, this process writes, and matplotlib is installed."""
+    return bool(study.cfg["output"]["plots"]) and execution.is_writer() and plotting.available()
 
 
-def pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+pyplot = plotting.pyplot
 
 
 __all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_split",

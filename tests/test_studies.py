@@ -301,3 +301,16 @@ def test_backtracking_tuning_never_raises_the_cost(tmp_path, search):
         assert losses[-1] < 0.5 * losses[0], losses
     else:                       # the same steps without the search do rise: not vacuous
         assert rises.any(), losses
+
+
+def test_a_study_without_matplotlib_says_it_skipped_the_plots(tmp_path, monkeypatch, capsys):
+    """Plots asked for, matplotlib missing: the study finishes (exit 0, results written),
+    one line says the plots were skipped, and no plots folder appears."""
+    from sweeps import plotting
+    monkeypatch.setattr(plotting, "_installed", lambda: False)
+    out = tmp_path / "g"
+    rc = cli.main(["grid", "--config", os.path.join(DATA, "grid_pid_small.toml"), "--out",
+                   str(out), "--quiet", "--set", "output.plots=true"])
+    assert rc == 0
+    assert plotting.SKIPPED in capsys.readouterr().out.splitlines()
+    assert (out / "results.csv").is_file() and not (out / "plots").exists()
