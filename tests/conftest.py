@@ -9,9 +9,9 @@ import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # XLA's quick CPU codegen (LLVM at -O0, the elemental IR emitters): the suite is
-# compile-bound and compiles about 2.5x faster so. Results move in the last bits; the
-# one guarantee that depends on the codegen is checked under the default one in a child
-# process (test_scenarios.py). XLA_FLAGS= (empty) runs it all at the default codegen.
+# compile-bound, and this codegen compiles about 2.5x faster. Results move in the last
+# bits; the one guarantee that depends on the codegen is checked under the default one
+# in a child process (test_scenarios.py). XLA_FLAGS= (empty) runs all at the default.
 QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("XLA_FLAGS", QUICK_CODEGEN)
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:

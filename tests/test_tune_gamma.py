@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sweeps import cli
+from sweeps.config import packaged
 
 
 @pytest.mark.parametrize("args, field", [
@@ -16,7 +17,7 @@ from sweeps import cli
     (["--plant", "hexacopter"], "experiment.plant"),
 ])
 def test_bad_input_is_one_line(args, field, capsys):
-    rc = cli.main(["tune-gamma", "--config", "configs/paper_fwmav.toml", *args])
+    rc = cli.main(["tune-gamma", "--config", str(packaged("paper_fwmav.toml")), *args])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and field in err[0], err
 
