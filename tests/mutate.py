@@ -36,7 +36,8 @@ TARGETS = {
                          "tests/test_agreement.py"),
     "gcjax/g_controller.py": ("tests/test_bad_samples.py",) + CONTROLLER_TESTS,
     "gcjax/pid.py": ("tests/test_baselines.py", "tests/test_bad_samples.py"),
-    "gcjax/metrics.py": ("tests/test_metrics.py",),
+    # blown_up, frozen_since and LATE_AFTER are held by the failed-run tests
+    "gcjax/metrics.py": ("tests/test_metrics.py", "tests/test_failed_runs.py"),
     "plants_jax/integrate.py": ("tests/test_integrate.py", "tests/test_loop.py"),
     "plants_jax/wind.py": ("tests/test_wind.py",),
     "sweeps/execution.py": ("tests/test_folder_faults.py", "tests/test_execution.py"),
