@@ -147,7 +147,8 @@ def summarize(t, y, r, u, n_rules, ref_params, info=None, settle_frac=0.02,
     y_init, y_final, settle_ref = step_targets(y, r, ref_params)
     si = step_info(t, y, y_init, y_final, settle_ref, settle_frac, rise_limits)
     nan = jnp.asarray(jnp.nan, y.dtype)
-    late = jnp.asarray(t) >= jnp.minimum(LATE_AFTER, jnp.asarray(t)[-1])
+    t = jnp.asarray(t)
+    late = t >= jnp.where(t[-1] >= LATE_AFTER, LATE_AFTER, t[0])   # a shorter run: all of it
     out = {"rmse": rmse(r, y), "rmse_late": rmse(r, y, late)}
     out.update({k: jnp.where(nonfinite, nan, v) for k, v in si.items()})
     n_rules = jnp.asarray(n_rules)

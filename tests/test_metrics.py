@@ -151,6 +151,23 @@ def test_summarize_fields_and_nonfinite():
     assert np.isnan(s_bad["settling_time"])
 
 
+def test_rmse_late_is_after_late_after_or_the_whole_of_a_shorter_run():
+    """An error of 1 before `LATE_AFTER` = 20 s and 0 from it: rmse_late 0 on a 40 s run
+    (rmse sqrt(1/2)); a 10 s run's rmse_late is its whole-run RMSE (the docstring's rule)."""
+    assert M.LATE_AFTER == 20.0
+    t = jnp.arange(2000) * 0.02                       # 0 .. 39.98 s
+    r = jnp.where(t < 20.0, 1.0, 0.0)
+    y, u, nr = jnp.zeros_like(t), jnp.zeros_like(t), jnp.ones(t.shape, jnp.int32)
+    step = R.make_reference("step", a1=0.0)
+    s = SUMMARIZE(t, y, r, u, nr, step)
+    assert float(s["rmse_late"]) == 0.0
+    assert float(s["rmse"]) == pytest.approx(math.sqrt(0.5))
+    short = t[:500]                                     # 0 .. 9.98 s
+    e = jnp.sin(short)
+    s = SUMMARIZE(short, jnp.zeros_like(short), e, jnp.zeros_like(short), nr[:500], step)
+    assert float(s["rmse_late"]) == pytest.approx(float(jnp.sqrt(jnp.mean(e ** 2))), rel=1e-12)
+
+
 def test_summarize_vmaps_over_mixed_references():
     t = T_GRID
     names = ("step_5_10", "sq01_a4", "sine1", "custom", "saw1")
