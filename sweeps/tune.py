@@ -52,19 +52,26 @@ def check_tune(tcfg):
                           f"log-span is divided by it each round)")
 
 
-def tune(cfg, say=print):
-    """Tuned {channel: (kp, ki, kd)} and the cost at the optimum."""
+def tune_setup(cfg):
+    """(plant, params, dt, steps, scenarios) of the checked [tune] table: its references
+    without gust over its horizon (shared by tune-pid and tune-gamma)."""
     exp, tcfg = cfg["experiment"], cfg["tune"]
     check_tune(tcfg)
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
     steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"],
                                 key="tune.horizon")
-    ctrl, base = build.build_pid(cfg["pid"], plant, dt)
     runs = [(paper.parse_run(r, plant.channels), False) for r in tcfg["references"]]
     for i, (refs, _) in enumerate(runs):
         for ref in refs.values():
             build.check_reference_id(ref, f"tune.references[{i}]")
-    sc = build.scenarios(plant, runs, cfg["gust"], exp["seed"])
+    return plant, pp, dt, steps, build.scenarios(plant, runs, cfg["gust"], exp["seed"])
+
+
+def tune(cfg, say=print):
+    """Tuned {channel: (kp, ki, kd)} and the cost at the optimum."""
+    tcfg = cfg["tune"]
+    plant, pp, dt, steps, sc = tune_setup(cfg)
+    ctrl, base = build.build_pid(cfg["pid"], plant, dt)
     sim = loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=dt)
 
     def cost(cp):

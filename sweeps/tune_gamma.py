@@ -14,7 +14,7 @@ import numpy as np
 
 from sweeps import build, lawtune, paper
 from sweeps.config import ConfigError, load
-from sweeps.tune import check_tune
+from sweeps.tune import tune_setup
 
 SCHEMA = paper.SCHEMA
 
@@ -36,18 +36,10 @@ def check_range(lo, hi):
 
 def tune(cfg, gamma_range, say=print):
     """({channel: γ (3,)}, {channel: mean RMSE}, evaluations) on the [tune] references."""
-    exp, tcfg = cfg["experiment"], cfg["tune"]
-    check_tune(tcfg)
+    tcfg = cfg["tune"]
     check_range(*gamma_range)
-    plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"],
-                                key="tune.horizon")
+    plant, pp, dt, steps, sc = tune_setup(cfg)
     ctrl, base = build.build_g(cfg["g"], plant, dt)
-    runs = [(paper.parse_run(r, plant.channels), False) for r in tcfg["references"]]
-    for i, (refs, _) in enumerate(runs):
-        for ref in refs.values():
-            build.check_reference_id(ref, f"tune.references[{i}]")
-    sc = build.scenarios(plant, runs, cfg["gust"], exp["seed"])
     axes = [lawtune.Axis("gamma", j, *lawtune.log_center(*gamma_range)) for j in range(3)]
     cost = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
     best, best_cost, n = lawtune.tune(cost, base, axes, sc, points=int(tcfg["points"]),
