@@ -59,19 +59,23 @@ def leak_G(spec, G, params):
 
 
 def alpha_step(spec, alpha, u_arc, x_arc, params):
-    """Step 6: α <- clip(α + dt·γ·(drive - ν·α), α_min, α_max).
+    """Step 6: α <- clip(α + dt·γ·(drive - leak), α_min, α_max).
 
     alpha_law="paper": drive = |u_ARC| (Kayacan's leaky law; every gain only rises
     while ν = 0). "gradient": drive_j = s·x_j, x = (e, ė, ∫e), s = u_ARC/α1 the
     sliding variable s_H (α1 >= α_min_1 > 0): the descent direction of ½ s² for a
     plant of positive input gain, so a gain falls when its term works against s
-    (the adaptive-PID law on a sliding surface).
+    (the adaptive-PID law on a sliding surface). alpha_leak="sigma": leak = ν·α;
+    "emod": leak = ν·|u_ARC|·α (e-modification: no leak while the loop tracks).
     """
     if spec.alpha_law == "paper":
         drive = jnp.abs(u_arc)
     else:
         drive = (u_arc / alpha[0]) * x_arc
-    a = alpha + params.dt * params.gamma * (drive - params.nu * alpha)
+    leak = params.nu * alpha
+    if spec.alpha_leak == "emod":
+        leak = leak * jnp.abs(u_arc)
+    a = alpha + params.dt * params.gamma * (drive - leak)
     return jnp.clip(a, params.alpha_min, params.alpha_max)
 
 

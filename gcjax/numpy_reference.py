@@ -83,7 +83,7 @@ class RefController:
 
     def __init__(self, capacity, features=("e", "edot"), g_mode="global",
                  prune=False, merge=False, width_init="kfs", consequent_inputs=None,
-                 g_law="paper", alpha_law="paper",
+                 g_law="paper", alpha_law="paper", alpha_leak="sigma",
                  learn=("consequents", "alpha", "structure"), **params):
         if int(capacity) < 1:
             raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
@@ -104,6 +104,8 @@ class RefController:
             raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
         if alpha_law not in ("paper", "gradient"):
             raise ValueError(f"alpha_law={alpha_law!r}: must be 'paper' or 'gradient'")
+        if alpha_leak not in ("sigma", "emod"):
+            raise ValueError(f"alpha_leak={alpha_leak!r}: must be 'sigma' or 'emod'")
         learn = tuple(learn)
         if any(part not in ("consequents", "alpha", "structure") for part in learn):
             raise ValueError(f"learn={learn!r}: names from consequents, alpha, structure")
@@ -119,6 +121,7 @@ class RefController:
         self.consequent_inputs = consequent_inputs
         self.g_law = g_law
         self.alpha_law = alpha_law
+        self.alpha_leak = alpha_leak
         self.learn = set(learn)
         self.k = len(features)
         self.n = 1 + (self.k if consequent_inputs is None else len(consequent_inputs))
@@ -422,8 +425,10 @@ class RefController:
                     drive = abs(u_arc)
                 else:   # sliding variable s = u_ARC / α1 times each gain's own signal
                     drive = (u_arc / a1) * np.array([e, edot, self.int_e])
-                self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"]
-                                     * (drive - p["nu"] * self.alpha),
+                leak = p["nu"] * self.alpha       # sigma-modification
+                if self.alpha_leak == "emod":     # e-modification: scaled by |u_ARC|
+                    leak = leak * abs(u_arc)
+                self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"] * (drive - leak),
                                      p["alpha_min"], p["alpha_max"])
         rising = self._error_trend(u_arc)                               # 7
         pruned = merged = False

@@ -29,7 +29,7 @@ G_SCHEMA = {
     "spec": {"capacity": 16, "features": ["e", "edot"], "g_mode": "global", "prune": False,
              "merge": False, "width_init": "kfs",
              "consequent_inputs": [],   # [] = the premise features (the paper)
-             "g_law": "paper", "alpha_law": "paper",
+             "g_law": "paper", "alpha_law": "paper", "alpha_leak": "sigma",
              "learn": ["consequents", "alpha", "structure"]},
     "params": FREE,          # gcjax.make_params overrides shared by every channel
     "channels": FREE,        # channel name -> overrides for that channel only
@@ -177,7 +177,8 @@ def g_spec(gcfg):
                      g_mode=s["g_mode"], prune=s["prune"], merge=s["merge"],
                      width_init=s["width_init"],
                      consequent_inputs=tuple(s["consequent_inputs"]) or None,
-                     g_law=s["g_law"], alpha_law=s["alpha_law"], learn=tuple(s["learn"]))
+                     g_law=s["g_law"], alpha_law=s["alpha_law"], alpha_leak=s["alpha_leak"],
+                     learn=tuple(s["learn"]))
 
 
 def build_g(gcfg, plant, dt):

@@ -1,7 +1,8 @@
 """Step-by-step agreement with the NumPy reference for the learning options.
 
 Each case turns on one option the learning study uses (consequent inputs with the
-reference's derivatives, the G leak, the sign-carrying α law with a leak, every
+reference's derivatives, the G leak, the sign-carrying α law with a leak,
+the e-modification leak of either α law, every
 `learn` subset, non-finite samples held) on scripted inputs whose ṙ and r̈ vary.
 Every step must give the same u, u_ARC, u_g, case and rule count; at the end α,
 ∫e, the rules' ω and G and the counters must agree.
@@ -30,6 +31,12 @@ CASES = {
                                  alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),
     "alpha_paper_leak_floor": (dict(), dict(nu=(40.0, 40.0, 40.0), alpha_min=(0.5, 0.1, 0.0),
                                             alpha_init=(1.0, 0.3, 0.1))),
+    "alpha_emod": (dict(FF, alpha_leak="emod"),
+                   dict(x_scale=(2.0, 4.0), nu=(2.0, 2.0, 2.0), alpha_min=(0.1, 0.0, 0.0),
+                        alpha_init=(1.0, 0.3, 0.1))),
+    "alpha_gradient_emod": (dict(alpha_law="gradient", alpha_leak="emod"),
+                            dict(nu=(3.0, 3.0, 3.0), gamma=(3.0, 1.0, 0.5),
+                                 alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),
     "frozen_consequents": (dict(FF, learn=("alpha", "structure")), dict(x_scale=(2.0, 4.0))),
     "frozen_alpha": (dict(learn=("consequents", "structure")), dict()),
     "frozen_structure": (dict(learn=("consequents", "alpha"), prune=True), dict()),
@@ -176,6 +183,12 @@ def test_options_reach_their_branches():
     ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
     ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
     np.testing.assert_array_equal(ref.alpha[:2], extra["alpha_min"][:2])
+    # e-modification with the |u_ARC| drive: α̇ = γ|u_ARC|(1 - ν α), so every gain moves
+    # toward 1/ν = 0.5 from its side and never crosses it (α1 from 1.0, α2 from 0.3)
+    spec_kw, extra = CASES["alpha_emod"]
+    ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
+    ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+    assert 0.5 < ref.alpha[0] < 0.6 and 0.35 < ref.alpha[1] < 0.5, ref.alpha
     spec_kw, extra = CASES["frozen_structure"]
     ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
     _, info = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])

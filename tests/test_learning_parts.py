@@ -87,6 +87,7 @@ OPTIONS = {
     "feedforward_leak": dict(consequent_inputs=("rdot", "rddot"), g_law="leak"),
     "e_rdot_local": dict(consequent_inputs=("e", "rdot"), g_mode="local", g_law="leak"),
     "gradient_alpha": dict(alpha_law="gradient"),
+    "emod_alpha": dict(consequent_inputs=("rdot", "rddot"), g_law="leak", alpha_leak="emod"),
     "everything_pruned": dict(consequent_inputs=("edot", "rddot"), g_law="leak",
                               alpha_law="gradient", prune=True, merge=True),
 }
