@@ -130,7 +130,8 @@ def prepare(cfg, quick=False):
     g_ctrl, g_params = build.build_g(cfg["g"], plant, dt)
     variants_g = {"g_full": (g_ctrl, g_params)}
     paper_cfg = {**cfg["g"], "spec": {**cfg["g"]["spec"], "consequent_inputs": [],
-                                      "g_law": "paper", "alpha_law": "paper", "prune": False},
+                                      "g_law": "paper", "alpha_law": "paper", "alpha_leak": "sigma",
+                                      "prune": False},
                  "params": {k: v for k, v in cfg["g"]["params"].items() if k not in PAPER_DROP}}
     variants_g["g_paper_laws"] = build.build_g(paper_cfg, plant, dt)
     for name, learn in LEARN.items():
