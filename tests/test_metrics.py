@@ -373,3 +373,109 @@ def test_step_info_gradient_finite():
 
     g = jax.jit(jax.grad(rise))(0.5)
     assert float(g) == pytest.approx(math.log(9), rel=5e-3)
+
+
+def test_frozen_since_is_the_first_sample_of_the_final_value_on_every_channel():
+    """Channel 0 is constant; channel 1 last differs from its final value at sample 4: the
+    plant froze at t[5] (every channel must have reached its final value)."""
+    t = jnp.arange(8) * 0.5 + 1.0
+    y = jnp.stack([jnp.ones(8), jnp.asarray([0.0, 1, 2, 3, 4, 5, 5, 5])], axis=1)
+    fs = jax.jit(M.frozen_since)
+    assert float(fs(t, y)) == 3.5
+    assert float(fs(t, y[:, :1])) == 1.0                 # never changed: the first sample
+    last_moves = y.at[-1, 1].set(9.0)
+    assert float(fs(t, last_moves)) == 4.5               # changed at the last sample
+    first_only = jnp.ones((8, 2)).at[0, 0].set(0.0)
+    assert float(fs(t, first_only)) == 1.5
+
+
+def test_blown_up_scale_is_the_range_or_the_largest_magnitude():
+    """r in [8, 10] (or [-10, -8]): range 2, largest |r| 10, so the scale is 10 (not the
+    smallest |r|, 8, nor max + min, 18)."""
+    f = M.BLOWUP_FACTOR
+    for sign in (1.0, -1.0):
+        r = sign * jnp.linspace(8.0, 10.0, 21)[:, None]
+        assert not bool(M.blown_up(jnp.asarray([f * 9.5]), r)[0])
+        assert bool(M.blown_up(jnp.asarray([f * 10.5]), r)[0])
+
+
+@pytest.mark.parametrize("direction", (1.0, -1.0))
+def test_crossing_on_a_plateau_at_the_level_is_its_first_sample(direction):
+    """A response that reaches the level exactly and stays there for a sample: the
+    crossing is the first sample at the level (stepinfo's "reaches"), rising or falling."""
+    t = jnp.arange(4) * 0.5 + 2.0
+    y = direction * jnp.asarray([0.0, 0.5, 0.5, 1.0])
+    got = jax.jit(M._first_crossing)(t, y, direction * 0.5, direction)
+    assert float(got) == 2.5
+    assert ref_crossing(np.asarray(t), np.asarray(y), direction * 0.5, direction) == 2.5
+
+
+def test_settling_entry_after_an_infinite_error_is_the_next_sample():
+    """An infinite error is outside the band and gives no slope to interpolate: the entry
+    is the next (inside) sample."""
+    t = jnp.asarray([1.0, 2.0, 3.0, 4.0])
+    got = jax.jit(M.settling_time)(t, jnp.asarray([0.3, np.inf, 0.1, 0.0]), 0.2)
+    assert float(got) == 2.0
+
+
+def test_rules_at_before_the_first_and_between_samples():
+    t = jnp.asarray([0.0, 1.0, 2.0, 3.0])
+    nr = jnp.asarray([1, 2, 3, 4])
+    got = jax.jit(M.rules_at)(t, nr, jnp.asarray([-0.5, 0.0, 0.5, 1.0, 2.9, 3.0, 10.0]))
+    np.testing.assert_array_equal(got, [1, 1, 1, 2, 3, 4, 4])
+
+
+@pytest.mark.parametrize("field", ("y", "u", "r"))
+def test_one_non_finite_sample_of_any_trace_marks_the_run(field):
+    """One NaN in y, u or r (nothing else wrong): nonfinite, and no rise or settling time."""
+    t = jnp.arange(0.0, 8.0, 1.0)
+    p = R.make_reference("step", t1=1.0, a1=2.0, t2=1.0, a2=0.0)
+    r, _ = jax.jit(R.reference)(t, p)
+    y = jnp.asarray([0.0, 0.0, 1.0, 2.0, 2.1, 2.05, 2.0, 2.0])
+    traces = dict(y=y, u=y - r, r=r)
+    clean = SUMMARIZE(t, traces["y"], traces["r"], traces["u"], jnp.zeros(8, jnp.int32), p)
+    assert not bool(clean["nonfinite"]) and np.isfinite(clean["rise_time"])
+    traces[field] = traces[field].at[6].set(jnp.nan)
+    s = SUMMARIZE(t, traces["y"], traces["r"], traces["u"], jnp.zeros(8, jnp.int32), p)
+    assert bool(s["nonfinite"])
+    for k in ("rise_time", "settling_time", "t10", "t90"):
+        assert np.isnan(s[k]), k
+
+
+def test_rmse_late_window_starts_at_late_after_inclusive():
+    """Samples every 0.5 s: the sample at exactly 20 s is late. A 20 s run (its last
+    sample at 20 s) is not shorter than LATE_AFTER: its late window is that one sample."""
+    step = R.make_reference("step", a1=0.0)
+    t = jnp.arange(81) * 0.5                                  # 0 .. 40 s
+    r = jnp.where(t == 20.0, 1.0, 0.0)
+    z, nr = jnp.zeros_like(t), jnp.zeros(t.shape, jnp.int32)
+    s = SUMMARIZE(t, z, r, z, nr, step)
+    assert float(s["rmse_late"]) == pytest.approx(math.sqrt(1 / 41), rel=1e-12)
+    t20 = t[:41]                                              # 0 .. 20 s
+    r20 = jnp.where(t20 == 20.0, 1.0, 0.0)
+    s = SUMMARIZE(t20, z[:41], r20, z[:41], nr[:41], step)
+    assert float(s["rmse_late"]) == 1.0
+
+
+class _Trace(NamedTuple):
+    t: jax.Array
+    y: jax.Array
+    r: jax.Array
+    u: jax.Array
+    n_rules: jax.Array
+    sum_e2: jax.Array | None = None
+    n_steps: jax.Array | None = None
+
+
+def test_summarize_trace_exact_rmse_needs_both_accumulators():
+    """sum_e2 and n_steps give the exact whole-run RMSE sqrt(sum_e2 / n_steps); with only
+    one of them the recorded samples decide."""
+    t = jnp.arange(4.0)
+    y = jnp.zeros((4, 1))
+    r = jnp.ones((4, 1))
+    nr = jnp.zeros((4, 1), jnp.int32)
+    p = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], R.make_reference("step", a1=1.0))
+    exact = M.summarize_trace(_Trace(t, y, r, y, nr, jnp.asarray([8.0]), jnp.asarray(2)), p)
+    assert float(exact["rmse"][0]) == 2.0
+    half = M.summarize_trace(_Trace(t, y, r, y, nr, jnp.asarray([8.0]), None), p)
+    assert float(half["rmse"][0]) == 1.0
