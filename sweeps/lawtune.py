@@ -6,6 +6,15 @@ as one vmapped batch; the cost is each channel's mean RMSE over the runs (a dive
 or non-finite run costs +inf); `rounds` refinements around the best point, the
 log-span divided by `shrink` each time. The budget is the same for every law: about
 `points**3` runs per round (per-axis points = round(points**(3/d)), at least 2).
+
+With several channels (the hexacopter's loops) the loops are tuned jointly, by block
+coordinate descent: each round visits the channels in turn and flies that channel's
+grid with every other channel at its current best values, plus the incumbent itself,
+so a loop's gains are chosen against its neighbours' chosen gains (a loop's RMSE
+depends on the other loops: roll and pitch couple through the moving masses and the
+thrust). Each channel keeps the point of lowest own cost; the reported costs are
+those of the combination returned. One channel: one grid a
+round, as the PID's procedure always did.
 """
 import itertools
 import math
@@ -61,29 +70,42 @@ def make_cost(plant, controller, pp, steps, dt, n_sub=1):
 
 
 def tune(cost_fn, base, axes, scenarios, points, rounds, shrink, say=None, name=""):
-    """Best values [n_ch, d] and their cost [n_ch] (see the module docstring)."""
+    """Best values [n_ch, d], their cost [n_ch] and the number of grid rows flown (see
+    the module docstring)."""
     n_ch = np.asarray(getattr(base, axes[0].field)).shape[0]
     d = len(axes)
     n = axis_points(points, d)
-    center = np.tile(np.array([a.center for a in axes], float), (n_ch, 1))
     span = np.array([a.span for a in axes], float)
-    best, best_cost = center.copy(), np.full((n_ch,), np.inf)
+    best = np.tile(np.array([a.center for a in axes], float), (n_ch, 1))   # grid centres
+    best_cost = np.full((n_ch,), np.inf)
     evaluated = 0
+
+    def fly(grid):
+        nonlocal evaluated
+        evaluated += len(grid)
+        return np.asarray(cost_fn(base, jnp.asarray(grid), scenarios))   # [G, n_ch]
+
     for rnd in range(rounds):
         steps = np.stack([np.logspace(-s, s, n) for s in span])          # [d, n]
         mult = np.array(list(itertools.product(*steps)))                  # [G, d]
-        grid = center[None] * mult[:, None, :]                            # [G, n_ch, d]
-        costs = np.asarray(cost_fn(base, jnp.asarray(grid), scenarios))  # [G, n_ch]
-        evaluated += len(grid)
-        for c in range(n_ch):
-            i = int(np.argmin(costs[:, c]))
-            if costs[i, c] < best_cost[c]:
-                best_cost[c], best[c] = costs[i, c], grid[i, c]
-        center = best.copy()
+        if n_ch == 1:
+            grid = best[None] * mult[:, None, :]                          # [G, 1, d]
+            costs = fly(grid)
+            i = int(np.argmin(costs[:, 0]))
+            if costs[i, 0] < best_cost[0]:
+                best_cost[0], best[0] = costs[i, 0], grid[i, 0]
+        else:
+            for c in range(n_ch):
+                grid = np.repeat(best[None], len(mult) + 1, axis=0)      # [G + 1, n_ch, d]
+                grid[:-1, c] = best[c][None] * mult                      # the last: incumbent
+                costs = fly(grid)
+                i = int(np.argmin(costs[:, c]))
+                best[c] = grid[i, c]
+                best_cost = costs[i]       # every channel's cost at the new combination
         span = span / shrink
         if say:
-            say(f"  tune {name}: round {rnd + 1}, {len(grid)} points, best mean RMSE "
-                f"{np.round(best_cost, 4).tolist()}")
+            say(f"  tune {name}: round {rnd + 1}, {evaluated} points so far, best mean "
+                f"RMSE {np.round(np.asarray(best_cost, float), 4).tolist()}")
     return best, best_cost, evaluated
 
 

@@ -3,7 +3,7 @@ the PID's procedure and budget.
 
 The paper job's learner starts from the paper's initial state; what is left to choose
 per loop is γ (the α law's rates). This runs `sweeps/lawtune.py` over γ of every loop
-at once (each loop keeps its own argmin) on the config's `[tune]` references, with the
+(several loops jointly, as the PID's) on the config's `[tune]` references, with the
 same grid points, rounds, shrink and horizon as `tune-pid`, no gust, and prints the
 `[g.channels.*]` lines to paste into the config.
 """
@@ -61,7 +61,8 @@ def run(args):
     t = cfg["tune"]
     print(f"# found by: python -m sweeps tune-gamma --plant {args.plant} (sweeps/lawtune.py: "
           f"log grid {t['points']}^3 over gamma in {list(args.range)}, {t['rounds']} rounds, "
-          f"shrink {t['shrink']}; cost = mean RMSE over {', '.join(t['references'])}, "
+          f"shrink {t['shrink']}{', loops tuned jointly' if len(best) > 1 else ''}; "
+          f"cost = mean RMSE over {', '.join(t['references'])}, "
           f"{t['horizon']} s, no gust; {n} evaluations, {time.perf_counter() - t0:.0f} s)")
     for ch, g in best.items():
         print(f"[g.channels.{ch}]  # mean RMSE {costs[ch]:.4g}")

@@ -53,6 +53,24 @@ def test_tuner_finds_the_optimum_of_a_known_cost():
     assert lawtune.axis_points(5, 5) ** 5 <= 2 * 5 ** 3
 
 
+def test_several_channels_are_tuned_jointly():
+    """Channel 0's cost is lowest where its value equals channel 1's; channel 1's optimum
+    is 2. Tuned one grid point for all channels at once, channel 0 would see a cost of 0
+    everywhere; tuned jointly it follows channel 1 to 2, and the reported costs are those
+    of the returned combination."""
+    def cost(base, values, scenarios):   # [G, 2, 1] -> [G, 2]
+        lv = jnp.log(values[..., 0])
+        return jnp.stack([(lv[:, 0] - lv[:, 1]) ** 2, (lv[:, 1] - jnp.log(2.0)) ** 2], axis=1)
+    axes = [lawtune.Axis("x", 0, 0.3, 1.0)]
+    best, c, n = lawtune.tune(cost, _Params(jnp.zeros((2, 1))), axes, None, points=2,
+                              rounds=8, shrink=1.5)
+    np.testing.assert_allclose(best[:, 0], [2.0, 2.0], rtol=0.05)
+    np.testing.assert_allclose(c, np.asarray(cost(None, jnp.asarray(best[None]), None))[0],
+                               rtol=1e-6)
+    g = lawtune.axis_points(2, 1)
+    assert n == 8 * 2 * (g + 1)      # per round, per channel: its grid and the incumbent
+
+
 def _rows(values):
     return [dict(variant=v, reference=f"r{i}", set="heldout", condition="none", rmse=x,
                  rmse_late=x) for v, xs in values.items() for i, x in enumerate(xs)]

@@ -96,21 +96,26 @@ def test_bad_config_exits_2_with_one_line(args, needle):
 
 
 def test_pid_tuning_procedure_improves_on_its_start():
-    from sweeps import tune
+    import jax.numpy as jnp
+
+    from sweeps import build, lawtune, tune
     cfg = config.load(paper.SCHEMA, DATA / "paper_small.toml",
                       ["tune.references=[\"sq01_a1\", \"sine1\"]", "tune.horizon=4.0",
                        "tune.points=3", "tune.rounds=2", "tune.span=[0.01, 3.0]"])
     logs = []
-    best, cost = tune.tune(cfg, say=logs.append)
-    assert len(logs) == 2 and set(best) == {"z"}
+    best, cost, n = tune.tune(cfg, say=logs.append)
+    assert len(logs) == 2 and set(best) == {"z"} and n == 2 * 27
     kp, ki, kd = best["z"]
     assert all(0.01 / 3 <= g <= 3.0 * 3 for g in (kp, ki, kd))
     # the tuned gains beat the grid's centre point on the same cost
-    centre = config.load(paper.SCHEMA, DATA / "paper_small.toml",
-                         ["tune.references=[\"sq01_a1\", \"sine1\"]", "tune.horizon=4.0",
-                          "tune.points=1", "tune.rounds=1", "tune.span=[0.01, 3.0]"])
-    _, cost_centre = tune.tune(centre, say=lambda *a: None)
-    assert cost["z"] < cost_centre["z"]
+    plant, pp, dt, steps, sc = tune.tune_setup(cfg)
+    ctrl, base = build.build_pid(cfg["pid"], plant, dt)
+    axes = tune.pid_axes(cfg["tune"])
+    fn = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
+    centre = fn(base, jnp.asarray([[[a.center for a in axes]]]), sc)
+    tuned = fn(base, jnp.asarray([[best["z"]]]), sc)
+    assert float(tuned[0, 0]) == pytest.approx(cost["z"], rel=1e-6)
+    assert cost["z"] < float(centre[0, 0])
 
 
 @pytest.mark.parametrize("name", ["paper_fwmav.toml", "paper_fwmav_pid_seeded.toml",
