@@ -78,7 +78,7 @@ DEFAULTS = dict(
     k_u=1.0,
     amp_min=30.0 * _DEG,
     amp_max=90.0 * _DEG,         # paper's Table I take-off value
-    # gains from the hover derivatives (docs/plants.md): roll and pitch placed at
+    # gains from the hover derivatives (docs/plant_fwmav.md): roll and pitch placed at
     # w_n = 25 rad/s, zeta = 0.7; yaw at w_n = 10 rad/s, zeta = 0.7
     kp_roll=0.52, kd_roll=0.026,
     kp_pitch=2.0, kd_pitch=0.108,

@@ -4,7 +4,7 @@ Airframe, rotor and motor figures are RotorS's Firefly (ethz-asl/rotors_simulato
 rotors_description/urdf/firefly.xacro). Moving-mass figures follow the spec (about
 0.2 kg, rails of about ±0.1 m) and LARICS's MMC-UAV (larics/mmuav_gazebo,
 mmcuav.base.urdf.xacro: mm_mass 0.208 kg, mm_ver_offset 0). Everything marked
-"ours" is an engineering choice documented in docs/plants.md.
+"ours" is an engineering choice documented in docs/plant_hexacopter.md.
 """
 from typing import NamedTuple
 

@@ -38,7 +38,7 @@ WING_DIAG = (1.0, -1.0, -1.0, 1.0)    # +1 for wings 1 and 4 (Table I's yaw pair
 DT_RESOLVED = 8.0e-4   # s, <= 1/(50 f) at f = 23 Hz
 DT_AVERAGED = 2.0e-2   # s, 25x larger; the averaged roll damping (~40 1/s) limits RK4 here
 # Sign of the yaw moment per unit of differential phase (wings 1,4 up, wings 2,3 down),
-# measured from hover with the default kinematics (see docs/plants.md).
+# measured from hover with the default kinematics (see docs/plant_fwmav.md).
 _YAW_SIGN = 1.0
 
 

@@ -8,7 +8,7 @@ two servo-driven point masses on body-x and body-y rails that shift the CG.
 Outer loop channels ("z", "roll", "pitch", "cg_x", "cg_y"): u[0] collective thrust,
 u[1:3] roll/pitch commands to the inner loop, u[3:5] mass position commands. Every
 channel's sign is chosen so that a larger u raises that channel's output y. Physics
-and choices: docs/plants.md; equations: plants_jax/_hexa_model.py.
+and choices: docs/plant_hexacopter.md; equations: plants_jax/_hexa_model.py.
 """
 import math
 from typing import NamedTuple

@@ -11,7 +11,7 @@ nothing branches on a traced value.
 
 `step` returns the wind at time `t` (to be held over `[t, t + dt)`) and advances the
 turbulence filters to `t + dt` with an exact discretisation, so the turbulence
-statistics do not depend on `dt`. Derivation and parameters: docs/plants.md.
+statistics do not depend on `dt`. Derivation and parameters: docs/wind.md.
 """
 import math
 from typing import NamedTuple

@@ -13,8 +13,7 @@ grid with every other channel at its current best values, plus the incumbent its
 so a loop's gains are chosen against its neighbours' chosen gains (a loop's RMSE
 depends on the other loops: roll and pitch couple through the moving masses and the
 thrust). Each channel keeps the point of lowest own cost; the reported costs are
-those of the combination returned. One channel: one grid a
-round, as the PID's procedure always did.
+those of the combination returned. One channel: one grid a round.
 """
 import itertools
 import math
