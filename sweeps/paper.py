@@ -70,27 +70,17 @@ def parse_run(name, channels):
     return out
 
 
-class _Counted:
-    """Counts how often a function is traced (one trace = one compile here)."""
-
-    def __init__(self, fn):
-        self.fn, self.traces = fn, 0
-
-    def __call__(self, *a):
-        self.traces += 1
-        return self.fn(*a)
-
-
 def run_batch(sim, pp, cp, sc):
     """jit(vmap(sim)) over the scenario axis: (traces, metrics, compile_s, run_s, n_traces)."""
-    counted = _Counted(lambda c, s: _with_metrics(sim, pp, c, s))
-    fn = jax.jit(jax.vmap(counted, in_axes=(None, 0)))
+    counter = execution.TraceCounter()
+    fn = jax.jit(jax.vmap(counter.wrap(lambda c, s: _with_metrics(sim, pp, c, s)),
+                          in_axes=(None, 0)))
     t0 = time.perf_counter()
     compiled = fn.lower(cp, sc).compile()
     t1 = time.perf_counter()
     trace, mets = jax.block_until_ready(compiled(cp, sc))
     t2 = time.perf_counter()
-    return trace, mets, t1 - t0, t2 - t1, counted.traces
+    return trace, mets, t1 - t0, t2 - t1, counter.count
 
 
 def _with_metrics(sim, pp, cp, sc):
