@@ -220,3 +220,18 @@ def test_batch_mesh_spans_every_device():
     x = execution.to_global(np.arange(4.0), jax.sharding.NamedSharding(
         mesh, jax.sharding.PartitionSpec("batch")))
     np.testing.assert_array_equal(execution.to_host(jnp.sum(x)), 6.0)
+
+
+def test_distributed_settings_from_the_environment(monkeypatch):
+    """An unset or empty variable is left to JAX's auto-detection (None); a non-integer is
+    one line naming the variable."""
+    from sweeps.config import ConfigError
+    monkeypatch.delenv("JAX_NUM_PROCESSES", raising=False)
+    assert execution._env_int("JAX_NUM_PROCESSES") is None
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "")
+    assert execution._env_int("JAX_NUM_PROCESSES") is None
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "4")
+    assert execution._env_int("JAX_NUM_PROCESSES") == 4
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "four")
+    with pytest.raises(ConfigError, match="JAX_NUM_PROCESSES = 'four'"):
+        execution._env_int("JAX_NUM_PROCESSES")
