@@ -137,6 +137,32 @@ def test_vigilance_tie_at_rho_b_agrees(mode):
     np.testing.assert_allclose(float(u_j), u_r, **TOL)
 
 
+@pytest.mark.parametrize("mode", ("global", "local"))
+def test_case_three_shrink_is_capped_at_64_stages(mode):
+    """One rule and rho_b = 1e-3: a sample at its centre fires and is never small, case
+    III, whose shrink would take m = ceil(-log rho_b / (k log k_win)) = 348 stages at
+    k_win = 1.01; the cap of 64 (docs/controller.md, eq. 19) multiplies Σ⁻¹ by
+    k_win^64 a step."""
+    spec_kw = dict(capacity=3, features=("e", "edot"), g_mode=mode)
+    pkw = {**BASE, "rho_a": 0.5, "rho_b": 1e-3, "k_win": 1.01}
+    spec = gcjax.GSpec(**spec_kw)
+    params = gcjax.make_params(spec, **pkw)
+    ctrl = gcjax.g_controller(spec)
+    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
+    state = ctrl.init(params)
+    obs = gcjax.make_obs(0.2, 0.1, 0.0, 0.0, False)
+    precs = []
+    for _ in range(3):
+        state, u_j, info_j = ctrl.update(state, obs, params)
+        u_r, info_r = ref.step(0.2, 0.1)
+        np.testing.assert_allclose(float(u_j), u_r, **TOL)
+        precs.append(ref.rules[0].prec.copy())
+    assert info_r["case"] == int(info_j["case"]) == 3 and len(ref.rules) == 1
+    slot = int(np.flatnonzero(np.asarray(state.active))[0])
+    np.testing.assert_allclose(state.prec[slot], ref.rules[0].prec, **TOL)
+    np.testing.assert_allclose(precs[2], precs[1] * 1.01 ** 64, rtol=1e-12)
+
+
 def _agree(name, mode, spec_kw, pkw, x, expect_cases=()):
     spec_kw = dict(capacity=6, features=("e", "edot"), g_mode=mode, **spec_kw)
     spec = gcjax.GSpec(**spec_kw)
