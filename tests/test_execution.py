@@ -235,3 +235,29 @@ def test_distributed_settings_from_the_environment(monkeypatch):
     monkeypatch.setenv("JAX_NUM_PROCESSES", "four")
     with pytest.raises(ConfigError, match="JAX_NUM_PROCESSES = 'four'"):
         execution._env_int("JAX_NUM_PROCESSES")
+
+
+def test_compile_once_times_the_compile_and_counts_one_trace():
+    t0 = time.perf_counter()
+    compiled, counter, seconds = execution.compile_once(
+        lambda x: x * 2.0, (jnp.ones(3),), None, None, name="double")
+    elapsed = time.perf_counter() - t0
+    assert counter.count == 1 and 0.0 <= seconds <= elapsed
+    np.testing.assert_array_equal(compiled(jnp.ones(3)), 2.0 * np.ones(3))
+
+
+def test_time_segments_and_chunk_size_bounds():
+    """Segments: a whole divisor of the recorded blocks (not a bool, not 0, not 3 of 8);
+    chunk size: at least 1 (1 itself allowed)."""
+    from sweeps.config import ConfigError
+    split = execution.TimeSplit(None, None, None, 8)
+    for good in (1, 2, 8):
+        assert execution.check_segments(split, good) == good
+    for bad in (True, 0, 3, 2.0, 16):
+        with pytest.raises(ConfigError, match="time segments"):
+            execution.check_segments(split, bad)
+    batch = {"x": np.zeros((5, 2))}
+    n, n_dev, per_device, rows, chunks = execution._layout(batch, 1)
+    assert (n, per_device, rows, chunks) == (5, 1, n_dev, -(-5 // n_dev))
+    with pytest.raises(ConfigError, match="chunk_size"):
+        execution._layout(batch, 0)
