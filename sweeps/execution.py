@@ -245,8 +245,9 @@ def to_host(tree):
 # --------------------------------------------------------------------------- run info
 
 
-def _git_revision():
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+def _git_revision(here=None):
+    """{commit, dirty} of the checkout at `here` (default: this package's), None outside one."""
+    here = here or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
                              text=True, timeout=10)

@@ -73,6 +73,7 @@ def test_run_chunks_pads_last_chunk_and_traces_once(tmp_path):
     res2, info2 = execution.run_chunks(fn, batch, out_dir=str(tmp_path), chunk_size=3,
                                        study_id="t", shared=np.asarray(2.0), quiet=True)
     assert info2["chunks_run"] == 0 and info2["traces"] == 0
+    assert info2["chunks_done_before"] == 3 and info2["compile_s"] == info2["run_s"] == 0.0
     np.testing.assert_array_equal(res2["y"], res["y"])
     with pytest.raises(execution.ConfigError, match="study_id"):
         execution.run_chunks(fn, batch, out_dir=str(tmp_path), chunk_size=3, study_id="other",
@@ -261,3 +262,40 @@ def test_time_segments_and_chunk_size_bounds():
     assert (n, per_device, rows, chunks) == (5, 1, n_dev, -(-5 // n_dev))
     with pytest.raises(ConfigError, match="chunk_size"):
         execution._layout(batch, 0)
+
+
+def test_release_locks_removes_only_this_process_locks(tmp_path, monkeypatch):
+    """At exit a process removes the locks it holds; a lock file another process has
+    since taken over (other pid) stays, and a vanished or unreadable one is skipped."""
+    mine, taken, gone = (str(tmp_path / n) for n in ("mine.lock", "taken.lock", "gone.lock"))
+    for path, pid in ((mine, os.getpid()), (taken, os.getpid() + 1)):
+        with open(path, "w") as f:
+            json.dump({"pid": pid, "host": "h", "start": 0.0}, f)
+    monkeypatch.setattr(execution, "_held_locks", [mine, taken, gone])
+    execution.release_locks()
+    assert not os.path.exists(mine) and os.path.exists(taken) and not os.path.exists(gone)
+    assert execution._held_locks == []
+
+
+def test_git_revision_of_a_checkout(tmp_path):
+    """A fresh repository: its commit and a clean tree, then dirty; no repository: None."""
+    repo = str(tmp_path / "repo")
+    os.makedirs(repo)
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", repo]
+    try:
+        subprocess.run(git[:-2] + ["init", "-q", repo], check=True)
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("git is not available")
+    with open(os.path.join(repo, "f"), "w") as f:
+        f.write("a")
+    subprocess.run(git + ["add", "f"], check=True)
+    subprocess.run(git + ["commit", "-q", "-m", "c"], check=True)
+    head = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    assert execution._git_revision(repo) == {"commit": head, "dirty": False}
+    with open(os.path.join(repo, "f"), "w") as f:
+        f.write("b")
+    assert execution._git_revision(repo) == {"commit": head, "dirty": True}
+    outside = str(tmp_path / "plain")
+    os.makedirs(outside)
+    assert execution._git_revision(outside) is None
