@@ -299,3 +299,42 @@ def test_git_revision_of_a_checkout(tmp_path):
     outside = str(tmp_path / "plain")
     os.makedirs(outside)
     assert execution._git_revision(outside) is None
+
+
+def test_lock_owner_and_a_lock_being_written(tmp_path):
+    """A lock's owner is a dict with an integer pid, else None (unreadable). An unreadable
+    lock younger than 5 s is taken as one being written (held); an older one is stale."""
+    path = str(tmp_path / "x.lock")
+    for text, want in (("[1]", None), ('{"host": "h"}', None), ('{"pid": "7"}', None),
+                       ("garbage", None), ('{"pid": 7, "host": "h"}', {"pid": 7, "host": "h"})):
+        with open(path, "w") as f:
+            f.write(text)
+        assert execution._owner(path) == want, text
+    with open(path, "w") as f:
+        f.write("garbage")
+    assert execution._live_owner(path) == {"pid": "?", "host": "?"}
+    old = time.time() - 10.0
+    os.utime(path, (old, old))
+    assert execution._live_owner(path) is None
+
+
+def test_an_index_from_before_time_segments_resumes(tmp_path):
+    """An index without `n_segments` was written by whole-horizon runs: it resumes as
+    n_segments = 1 (nothing recomputed)."""
+    def fn(batch, shared):
+        return {"y": batch["x"] + shared}
+    batch = {"x": np.arange(4.0)}
+    kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(1.0),
+              quiet=True)
+    t0 = time.perf_counter()
+    _, info = execution.run_chunks(fn, batch, **kw)
+    assert 0.0 < info["run_s"] <= time.perf_counter() - t0
+    path = os.path.join(str(tmp_path), execution.CHUNK_DIR, execution.INDEX)
+    with open(path) as f:
+        index = json.load(f)
+    assert index.pop("n_segments") == 1
+    with open(path, "w") as f:
+        json.dump(index, f)
+    res, info = execution.run_chunks(fn, batch, **kw)
+    assert info["chunks_run"] == 0 and info["chunks_done_before"] == 2
+    np.testing.assert_array_equal(res["y"], np.arange(4.0) + 1.0)
