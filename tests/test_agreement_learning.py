@@ -138,6 +138,51 @@ def test_vigilance_tie_at_rho_b_agrees(mode):
 
 
 @pytest.mark.parametrize("mode", ("global", "local"))
+def test_merge_on_a_tie_of_counts_stays_in_the_winners_slot(mode):
+    """Two rules of unit width, the partner's count set so that the winner's, after its
+    case-I update, ties with it: the merged rule stays in the winner's slot with the
+    winner's G, as the reference keeps it."""
+    spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode, merge=True)
+    pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "g": 1e-3, "z_scale": (1.0, 1.0),
+           "merge_threshold": 0.1}
+    spec = gcjax.GSpec(**spec_kw)
+    params = gcjax.make_params(spec, **pkw)
+    ctrl = gcjax.g_controller(spec)
+    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
+    samples = ((0.1, 0.0), (1.5, 1.0))      # the second grows a rule far from the first
+    obs = [gcjax.make_obs(e, de, 0.0, 0.0, False) for e, de in samples]
+    state = ctrl.init(params)
+    for o, (e, de) in zip(obs, samples):
+        state, _, _ = ctrl.update(state, o, params)
+        ref.step(e, de)
+    assert len(ref.rules) == 2
+    eye = np.eye(2)
+    for rule, count in zip(ref.rules, (1.0, 2.0)):
+        rule.prec, rule.count = eye.copy(), count
+    act = state.active
+    first_slot = np.asarray(state.born) == np.asarray(state.born)[np.asarray(act)].min()
+    state = state._replace(prec=jnp.where(act[:, None, None], jnp.asarray(eye), state.prec),
+                           count=jnp.where(act, jnp.where(jnp.asarray(first_slot), 1.0, 2.0),
+                                           state.count))
+    state, u_j, info_j = ctrl.update(state, obs[0], params)
+    u_r, info_r = ref.step(*samples[0])
+    assert info_r["case"] == int(info_j["case"]) == 1 and info_r["merged"] and bool(info_j["merged"])
+    assert ref.n_merge_into_partner == 0 and len(ref.rules) == 1
+    np.testing.assert_allclose(float(u_j), u_r, **TOL)
+    # the merged rule carries the winner's G (it learned on every step, the partner's on
+    # one), which decides the next steps' u_g
+    slot = int(np.flatnonzero(np.asarray(state.active))[0])
+    n = spec.n
+    G = state.G[slot] if mode == "local" else state.G[slot * n:(slot + 1) * n,
+                                                       slot * n:(slot + 1) * n]
+    np.testing.assert_allclose(G, ref.rules[0].G if mode == "local" else ref.G, **TOL)
+    for e, de in ((0.3, 0.2), (0.2, -0.1)):
+        state, u_j, _ = ctrl.update(state, gcjax.make_obs(e, de, 0.0, 0.0, False), params)
+        u_r, _ = ref.step(e, de)
+        np.testing.assert_allclose(float(u_j), u_r, **TOL)
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
 def test_case_three_shrink_is_capped_at_64_stages(mode):
     """One rule and rho_b = 1e-3: a sample at its centre fires and is never small, case
     III, whose shrink would take m = ceil(-log rho_b / (k log k_win)) = 348 stages at
