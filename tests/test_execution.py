@@ -338,3 +338,19 @@ def test_an_index_from_before_time_segments_resumes(tmp_path):
     res, info = execution.run_chunks(fn, batch, **kw)
     assert info["chunks_run"] == 0 and info["chunks_done_before"] == 2
     np.testing.assert_array_equal(res["y"], np.arange(4.0) + 1.0)
+
+
+def test_a_stale_lock_is_replaced_with_a_note_naming_its_process(tmp_path, capsys,
+                                                                 monkeypatch):
+    import platform
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    with open(tmp_path / execution.LOCK, "w") as f:
+        json.dump({"pid": dead.pid, "host": platform.node(), "start": 1.0}, f)
+    monkeypatch.setattr(execution, "_held_locks", [])
+    path = execution.acquire_lock(str(tmp_path))
+    assert f"stale lock of process {dead.pid} (no longer running) replaced" in \
+        capsys.readouterr().err
+    assert execution._owner(path)["pid"] == os.getpid()
+    execution.release_locks()
+    assert not os.path.exists(path)
