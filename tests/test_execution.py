@@ -354,3 +354,14 @@ def test_a_stale_lock_is_replaced_with_a_note_naming_its_process(tmp_path, capsy
     assert execution._owner(path)["pid"] == os.getpid()
     execution.release_locks()
     assert not os.path.exists(path)
+
+
+def test_progress_bar_only_when_not_quiet(tmp_path, capsys):
+    def fn(batch, shared):
+        return {"y": batch["x"] * shared}
+    batch = {"x": np.arange(4.0)}
+    for quiet, out in ((True, "q"), (False, "loud")):
+        execution.run_chunks(fn, batch, out_dir=str(tmp_path / out), chunk_size=2,
+                             study_id="t", shared=np.asarray(1.0), quiet=quiet, desc="bar")
+        err = capsys.readouterr().err
+        assert ("bar" in err and "chunk" in err) == (not quiet), (quiet, err)
