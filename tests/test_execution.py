@@ -365,3 +365,21 @@ def test_progress_bar_only_when_not_quiet(tmp_path, capsys):
                              study_id="t", shared=np.asarray(1.0), quiet=quiet, desc="bar")
         err = capsys.readouterr().err
         assert ("bar" in err and "chunk" in err) == (not quiet), (quiet, err)
+
+
+def test_stop_on_exists(tmp_path):
+    """--resume needs an existing folder; --out refuses a folder that holds a study."""
+    from sweeps.config import ConfigError
+    missing, afile, study = tmp_path / "missing", tmp_path / "afile", tmp_path / "study"
+    afile.write_text("x")
+    os.makedirs(study)
+    with pytest.raises(ConfigError, match="no such folder"):
+        execution.stop_on_exists(str(missing), resume=True)
+    with pytest.raises(ConfigError, match="not a folder"):
+        execution.stop_on_exists(str(afile), resume=True)
+    execution.stop_on_exists(str(study), resume=True)
+    execution.stop_on_exists(str(study), resume=False)        # empty: nothing to overwrite
+    (study / "summary.json").write_text("{}")
+    with pytest.raises(ConfigError, match="already holds a study"):
+        execution.stop_on_exists(str(study), resume=False)
+    execution.stop_on_exists(str(study), resume=True)
