@@ -328,7 +328,8 @@ def test_an_index_from_before_time_segments_resumes(tmp_path):
               quiet=True)
     t0 = time.perf_counter()
     _, info = execution.run_chunks(fn, batch, **kw)
-    assert 0.0 < info["run_s"] <= time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0
+    assert 0.0 < info["run_s"] <= info["wall_s"] <= elapsed
     path = os.path.join(str(tmp_path), execution.CHUNK_DIR, execution.INDEX)
     with open(path) as f:
         index = json.load(f)
