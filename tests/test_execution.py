@@ -384,3 +384,21 @@ def test_stop_on_exists(tmp_path):
     with pytest.raises(ConfigError, match="already holds a study"):
         execution.stop_on_exists(str(study), resume=False)
     execution.stop_on_exists(str(study), resume=True)
+
+
+def test_a_resume_keeps_the_checksums_of_the_chunks_done_before(tmp_path):
+    """Chunk 1's file lost: the resume recomputes it, and the index it writes still holds
+    every chunk's SHA-256 (those done before included), equal to the files'."""
+    def fn(batch, shared):
+        return {"y": batch["x"] * shared}
+    batch = {"x": np.arange(6.0)}
+    kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(3.0),
+              quiet=True)
+    execution.run_chunks(fn, batch, **kw)
+    os.remove(execution._chunk_path(str(tmp_path), 1))
+    _, info = execution.run_chunks(fn, batch, **kw)
+    assert info["chunks_run"] == 1 and info["chunks_done_before"] == 2
+    with open(os.path.join(str(tmp_path), execution.CHUNK_DIR, execution.INDEX)) as f:
+        sums = json.load(f)["sha256"]
+    assert sums == {execution._chunk_name(i): execution.sha256_file(
+        execution._chunk_path(str(tmp_path), i)) for i in range(3)}
