@@ -40,7 +40,9 @@ TARGETS = {
     "gcjax/metrics.py": ("tests/test_metrics.py", "tests/test_failed_runs.py"),
     "plants_jax/integrate.py": ("tests/test_integrate.py", "tests/test_loop.py"),
     "plants_jax/wind.py": ("tests/test_wind.py",),
-    "sweeps/execution.py": ("tests/test_folder_faults.py", "tests/test_execution.py"),
+    # the time-segmented chunk loop is held by test_time_chunks.py
+    "sweeps/execution.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
+                            "tests/test_time_chunks.py"),
 }
 SWAP_OPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
             ast.Eq: ast.NotEq, ast.NotEq: ast.Eq, ast.Add: ast.Sub, ast.Sub: ast.Add,
