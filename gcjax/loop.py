@@ -113,10 +113,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     """Build `simulate(plant_params, ctrl_params, scenario) -> Trace` (static structure fixed here).
 
     horizon_steps: number of control steps; must be a multiple of `record_every`.
-    dt: control (and plant) step, s; `n_sub` RK4 sub-steps per control step. It is also
-      every controller's step: a `dt` field of the controller's params (GParams, PID,
-      sliding law, TS fuzzy) is set to it, so params made for another step (the
-      default 1e-3 s of `make_params`) cannot run a 20 ms loop with a 1 ms integrator.
+    dt: control (and plant) step, s; `n_sub` RK4 sub-steps per control step.
     record_every: stride of the recorded samples; accumulators see every step.
     checkpoint: rematerialise each recorded block under reverse mode
       (`jax.checkpoint` on the inner scan) so gradient memory grows with the number
@@ -222,14 +219,8 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     if checkpoint:
         block = jax.checkpoint(block)
 
-    def at_loop_dt(cp):
-        if getattr(cp, "dt", None) is None or not hasattr(cp, "_replace"):
-            return cp
-        return cp._replace(dt=jnp.full_like(cp.dt, dt))
-
     def start(plant_params, ctrl_params, scenario: Scenario) -> Carry:
         """The carry at t = 0 (step k = 0)."""
-        ctrl_params = at_loop_dt(ctrl_params)
         sev = _parts(scenario)[1]
         pp0 = _run_params(plant_params, scenario)
         pstate = plant.init_state(pp0)
@@ -250,7 +241,6 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         """Run `n_blocks` (static) recorded blocks of `record_every` steps from `carry`."""
         n_blocks = integer("n_blocks", n_blocks, lo=1)
         plant_params = _run_params(plant_params, scenario)
-        ctrl_params = at_loop_dt(ctrl_params)
         carry, rec = jax.lax.scan(lambda c, _: block(c, plant_params, ctrl_params, scenario),
                                   carry, None, length=n_blocks)
         return carry, Records(*rec)

@@ -113,35 +113,6 @@ def test_pid_tracks_small_plant():
     assert np.isfinite(m["settling_time"][0]) and m["settling_time"][0] < 15.0
 
 
-def test_the_loop_step_is_the_controllers_step():
-    """PID and G-controller params made for 1 ms run a 10 ms loop exactly as params made
-    for 10 ms (the loop's dt replaces theirs); a different integrator step would not."""
-    plant = small.vertical_mass()
-    pp = plant.make_params()
-    dt = 0.01
-    sc = loop.Scenario(loop.stack([references.make_reference("sine1")]), wind.none(),
-                       jax.random.PRNGKey(0), jnp.zeros((1,)))
-    spec = gcjax.GSpec(capacity=3)
-    g_kw = dict(z_scale=(10.0, 10.0), u_arc_max=2.0, alpha_init=(0.3, 0.3, 0.1),
-                alpha_max=(2.0, 2.0, 2.0), gamma=(0.5, 0.1, 0.1))
-    cases = ((pid.pid_controller(), lambda d: pid.make_pid_params(kp=0.3, ki=0.4, kd=0.3, dt=d)),
-             (gcjax.g_controller(spec), lambda d: gcjax.make_params(spec, dt=d, **g_kw)))
-    for ctrl, make in cases:
-        sim = jax.jit(loop.build_simulate(plant, ctrl, horizon_steps=300, dt=dt))
-        want = sim(pp, loop.stack([make(dt)]), sc)
-        got = sim(pp, loop.stack([make(1e-3)]), sc)
-        np.testing.assert_array_equal(np.asarray(got.y), np.asarray(want.y))
-        np.testing.assert_array_equal(np.asarray(got.u), np.asarray(want.u))
-        # the step matters: the controller's own update with the two dts differs
-        p1, p10 = make(1e-3), make(dt)
-        obs = gcjax.make_obs(e=0.5, edot=0.1)
-        s1, s10 = ctrl.init(p1), ctrl.init(p10)
-        for _ in range(3):
-            s1, u1, _ = ctrl.update(s1, obs, p1)
-            s10, u10, _ = ctrl.update(s10, obs, p10)
-        assert float(u1) != float(u10)
-
-
 def test_diverged_run_is_flagged_and_frozen():
     plant = small.vertical_mass()
     pp = plant.make_params(a_min=-1.0)
