@@ -197,6 +197,13 @@ def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch):
     assert info["segments_done_before"] + info["segments_run"] == 12
     for k in ref:
         np.testing.assert_array_equal(ref[k], res[k], err_msg=k)
+    # the index keeps every chunk's checksum, the one done before the crash included
+    sums = json.load(open(out / "chunks" / "index.json"))["sha256"]
+    assert sums == {execution._chunk_name(i): execution.sha256_file(
+        execution._chunk_path(str(out), i)) for i in range(3)}
+    # finished: a resume runs and compiles nothing
+    _, info = _toy(out, 4)
+    assert info["segments_run"] == 0 and info["compile_s"] == info["run_s"] == 0.0
     with pytest.raises(execution.ConfigError, match="n_segments") as exc:
         _toy(out, 2)
     assert len(str(exc.value).splitlines()) == 1
