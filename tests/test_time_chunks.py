@@ -289,3 +289,12 @@ def test_gradient_study_has_no_time_chunk(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "time_chunk" in err[0], err
+
+
+def test_segmented_progress_bar_only_when_not_quiet(tmp_path, capsys):
+    for quiet in (True, False):
+        execution.run_chunks(_toy_split(), _BATCH, out_dir=str(tmp_path / str(quiet)),
+                             chunk_size=3, study_id="toy", shared=np.asarray(2.0),
+                             quiet=quiet, time_segments=4, desc="segbar")
+        err = capsys.readouterr().err
+        assert ("segbar" in err and "seg" in err) == (not quiet), (quiet, err)
