@@ -166,6 +166,7 @@ def test_run_chunks_segments_equal_whole_and_trace_each_stage_once(tmp_path):
     seg, info4 = _toy(tmp_path / "seg", 4)
     assert info4["traces_by_fn"] == {"start": 1, "advance": 1, "finish": 1}
     assert (info4["n_segments"], info4["blocks_per_segment"], info4["segments_run"]) == (4, 3, 12)
+    assert 0.0 < info4["run_s"] <= info4["wall_s"]
     assert whole.keys() == seg.keys()
     for k in whole:
         np.testing.assert_array_equal(whole[k], seg[k], err_msg=k)
