@@ -20,9 +20,10 @@ G_LAWS = ("paper", "leak")
 #: How α evolves: "paper" (Kayacan's |u_ARC| ramp, only rises while ν = 0) or
 #: "gradient" (sign-carrying: α̇_j = γ_j (s x_j - ν_j α_j), s the sliding variable).
 ALPHA_LAWS = ("paper", "gradient")
-#: The leak of the α law: "sigma" (-ν·α, the print's: it pulls α to α_min whenever the
-#: drive is small) or "emod" (-ν·|u_ARC|·α, Narendra and Annaswamy's e-modification:
-#: it vanishes with the error, so a loop that tracks keeps the gains it learned).
+#: The leak of the α law: "sigma" (-ν·α, Kayacan's leaky law, the spec's reading of the
+#: print: it pulls α to α_min whenever the drive is small) or "emod" (-ν·|u_ARC|·α,
+#: Narendra and Annaswamy's e-modification: it vanishes with the error, so a loop that
+#: tracks keeps the gains it learned).
 ALPHA_LEAKS = ("sigma", "emod")
 #: The learning parts `learn` can switch on: consequents (ω and G, step 5), the sliding
 #: gains (α, step 6) and the structure (rules after the first one, steps 8-10).
@@ -43,7 +44,7 @@ class GSpec:
       premise features z, the paper) or names from CONSEQUENT_INPUTS, each scaled by
       GParams.x_scale and clipped to [-1, 1].
     g_law, alpha_law, alpha_leak: the learning laws of G and α and the α law's leak
-      (G_LAWS, ALPHA_LAWS, ALPHA_LEAKS); "paper" and "sigma" are the print's.
+      (G_LAWS, ALPHA_LAWS, ALPHA_LEAKS); "paper" and "sigma" are the spec's reading.
     learn: the parts that learn (LEARN_PARTS); a part left out keeps its state bit for
       bit: ω and G, or α, or every rule field once the first rule exists (no growth,
       no premise adaptation, no prune or merge). () is the fixed law u = u_ARC(α_init).
