@@ -41,6 +41,9 @@ CASES = {
     "frozen_alpha": (dict(learn=("consequents", "structure")), dict()),
     "frozen_structure": (dict(learn=("consequents", "alpha"), prune=True), dict()),
     "all_frozen": (dict(learn=()), dict(alpha_init=(0.8, 0.2, 0.3))),
+    # consequents frozen at ω = 0: every rule's E is exactly 0 = k_e, a tie ERS prunes on
+    "ers_tie_at_k_e": (dict(learn=("alpha", "structure"), prune=True),
+                       dict(k_e=0.0, prune_min_count=5.0, prune_utility=1.0)),
     "prune_utility": (dict(FF, prune=True, merge=True),
                       dict(x_scale=(2.0, 4.0), k_e=0.05, prune_min_count=20.0,
                            prune_utility=0.3, merge_threshold=0.5)),
@@ -264,6 +267,10 @@ def test_options_reach_their_branches():
     ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
     _, info = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
     assert ref.n_grown == 1 and (info["case"] == -2).sum() > 2000
+    spec_kw, extra = CASES["ers_tie_at_k_e"]
+    ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra})
+    ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+    assert ref.n_pruned > 0 and all(not r.omega.any() for r in ref.rules)
     # utility decides: with prune_utility = 1 more rules are pruned than with 0.3
     spec_kw, extra = CASES["prune_utility"]
     pruned = {}
