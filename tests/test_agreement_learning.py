@@ -112,21 +112,26 @@ def test_flat_error_trend_is_not_rising(mode):
     assert info["n_rules"].max() == 1 and info["rising"].sum() == 1   # the first step only
 
 
-@pytest.mark.parametrize("mode", ("global", "local"))
-def test_vigilance_tie_at_rho_b_agrees(mode):
-    """Two rules of unit volume and rho_b = 1/2: V_win = rho_b · ΣV exactly, a tie that
-    `V_win <= V_max` counts as small (case I; with `<` it would be case III)."""
-    spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode)
-    pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "g": 1e-3, "z_scale": (1.0, 1.0)}
+#: two samples far apart: each grows a rule
+TWO_RULES = ((0.1, 0.0), (1.5, 1.0))
+
+
+def _obs(e, edot):
+    return gcjax.make_obs(e, edot, 0.0, 0.0, False)
+
+
+def _two_unit_rules(mode, merge=False, **pkw_extra):
+    """(spec, params, controller, reference, state) after TWO_RULES grew a rule each in
+    both, every rule then given unit width (Σ⁻¹ = I), rho_b = 1/2."""
+    spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode, merge=merge)
+    pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "g": 1e-3, "z_scale": (1.0, 1.0), **pkw_extra}
     spec = gcjax.GSpec(**spec_kw)
     params = gcjax.make_params(spec, **pkw)
     ctrl = gcjax.g_controller(spec)
     ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
-    samples = ((0.1, 0.0), (1.5, 1.0))      # the second grows a rule far from the first
-    obs = [gcjax.make_obs(e, de, 0.0, 0.0, False) for e, de in samples]
     state = ctrl.init(params)
-    for o, (e, de) in zip(obs, samples):
-        state, _, info_j = ctrl.update(state, o, params)
+    for e, de in TWO_RULES:
+        state, _, info_j = ctrl.update(state, _obs(e, de), params)
         _, info_r = ref.step(e, de)
         assert int(info_j["case"]) == info_r["case"] and info_r["grew"]
     eye = np.eye(2)
@@ -134,8 +139,16 @@ def test_vigilance_tie_at_rho_b_agrees(mode):
         rule.prec = eye.copy()
     state = state._replace(prec=jnp.where(state.active[:, None, None], jnp.asarray(eye),
                                           state.prec))
-    _, u_j, info_j = ctrl.update(state, obs[0], params)
-    u_r, info_r = ref.step(*samples[0])
+    return spec, params, ctrl, ref, state
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
+def test_vigilance_tie_at_rho_b_agrees(mode):
+    """Two rules of unit volume and rho_b = 1/2: V_win = rho_b · ΣV exactly, a tie that
+    `V_win <= V_max` counts as small (case I; with `<` it would be case III)."""
+    _, params, ctrl, ref, state = _two_unit_rules(mode)
+    _, u_j, info_j = ctrl.update(state, _obs(*TWO_RULES[0]), params)
+    u_r, info_r = ref.step(*TWO_RULES[0])
     assert info_r["case"] == int(info_j["case"]) == 1
     np.testing.assert_allclose(float(u_j), u_r, **TOL)
 
@@ -145,30 +158,15 @@ def test_merge_on_a_tie_of_counts_stays_in_the_winners_slot(mode):
     """Two rules of unit width, the partner's count set so that the winner's, after its
     case-I update, ties with it: the merged rule stays in the winner's slot with the
     winner's G, as the reference keeps it."""
-    spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode, merge=True)
-    pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "g": 1e-3, "z_scale": (1.0, 1.0),
-           "merge_threshold": 0.1}
-    spec = gcjax.GSpec(**spec_kw)
-    params = gcjax.make_params(spec, **pkw)
-    ctrl = gcjax.g_controller(spec)
-    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
-    samples = ((0.1, 0.0), (1.5, 1.0))      # the second grows a rule far from the first
-    obs = [gcjax.make_obs(e, de, 0.0, 0.0, False) for e, de in samples]
-    state = ctrl.init(params)
-    for o, (e, de) in zip(obs, samples):
-        state, _, _ = ctrl.update(state, o, params)
-        ref.step(e, de)
-    assert len(ref.rules) == 2
-    eye = np.eye(2)
+    spec, params, ctrl, ref, state = _two_unit_rules(mode, merge=True, merge_threshold=0.1)
     for rule, count in zip(ref.rules, (1.0, 2.0)):
-        rule.prec, rule.count = eye.copy(), count
+        rule.count = count
     act = state.active
     first_slot = np.asarray(state.born) == np.asarray(state.born)[np.asarray(act)].min()
-    state = state._replace(prec=jnp.where(act[:, None, None], jnp.asarray(eye), state.prec),
-                           count=jnp.where(act, jnp.where(jnp.asarray(first_slot), 1.0, 2.0),
+    state = state._replace(count=jnp.where(act, jnp.where(jnp.asarray(first_slot), 1.0, 2.0),
                                            state.count))
-    state, u_j, info_j = ctrl.update(state, obs[0], params)
-    u_r, info_r = ref.step(*samples[0])
+    state, u_j, info_j = ctrl.update(state, _obs(*TWO_RULES[0]), params)
+    u_r, info_r = ref.step(*TWO_RULES[0])
     assert info_r["case"] == int(info_j["case"]) == 1 and info_r["merged"] and bool(info_j["merged"])
     assert ref.n_merge_into_partner == 0 and len(ref.rules) == 1
     np.testing.assert_allclose(float(u_j), u_r, **TOL)
@@ -180,7 +178,7 @@ def test_merge_on_a_tie_of_counts_stays_in_the_winners_slot(mode):
                                                        slot * n:(slot + 1) * n]
     np.testing.assert_allclose(G, ref.rules[0].G if mode == "local" else ref.G, **TOL)
     for e, de in ((0.3, 0.2), (0.2, -0.1)):
-        state, u_j, _ = ctrl.update(state, gcjax.make_obs(e, de, 0.0, 0.0, False), params)
+        state, u_j, _ = ctrl.update(state, _obs(e, de), params)
         u_r, _ = ref.step(e, de)
         np.testing.assert_allclose(float(u_j), u_r, **TOL)
 
