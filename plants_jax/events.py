@@ -14,12 +14,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-#: actuators an actuator fault can weaken, per plant: the rotors / the wings
-N_ACTUATORS = {"fwmav": 4, "hexacopter": 6}
-ACTUATOR_NAMES = {"fwmav": "wing (1 front-left, 2 rear-left, 3 front-right, 4 rear-right; "
-                           "0-based)",
-                  "hexacopter": "rotor (at 30 + 60 i deg, 0-based)"}
-
 
 class PlantEvents(NamedTuple):
     scale: Any               # plant-params pytree of factors on every field (ones: nominal)
@@ -40,19 +34,20 @@ class EventInputs(NamedTuple):
 
 
 def supports(plant) -> bool:
-    return plant.dynamics_ev is not None and plant.name in N_ACTUATORS
+    """Whether the plant has a payload and actuator-fault model (`Plant.events`)."""
+    return plant.dynamics_ev is not None and plant.events is not None
 
 
 def neutral(plant, params) -> PlantEvents:
     """Events that change nothing (host arrays in the params' dtype)."""
-    if plant.name not in N_ACTUATORS:
-        raise ValueError(f"plant {plant.name!r}: no payload or actuator-fault model (allowed: "
-                         f"{', '.join(N_ACTUATORS)})")
+    if not supports(plant):
+        raise ValueError(f"plant {plant.name!r}: no payload or actuator-fault model "
+                         f"(Plant.events is None)")
     dtype = np.asarray(jax.tree_util.tree_leaves(params)[0]).dtype
     inf = np.asarray(np.inf, dtype)
     return PlantEvents(jax.tree_util.tree_map(lambda x: np.ones(np.shape(x), dtype), params),
                        inf, np.asarray(0.0, dtype), np.zeros((3,), dtype), inf,
-                       np.ones((N_ACTUATORS[plant.name],), dtype))
+                       np.ones((plant.events.n_actuators,), dtype))
 
 
 def randomised(params, ev: PlantEvents):
@@ -78,12 +73,10 @@ def triangle_defect(inertia):
                                                                  (1, 2, 0))))
 
 
-def principal_inertia(plant_name, params):
+def principal_inertia(plant, params):
     """(3,) principal inertia of the airframe the randomisation may change."""
-    if plant_name == "fwmav":
-        return np.asarray([params.inertia_xx, params.inertia_yy, params.inertia_zz], float)
-    return np.asarray(params.inertia_body, float)
+    return np.asarray(plant.events.principal_inertia(params), float)
 
 
-__all__ = ["PlantEvents", "EventInputs", "N_ACTUATORS", "ACTUATOR_NAMES", "supports",
+__all__ = ["PlantEvents", "EventInputs", "supports",
            "neutral", "randomised", "at", "triangle_defect", "principal_inertia"]

@@ -19,13 +19,13 @@ import jax.numpy as jnp
 from plants_jax import validate as v
 from plants_jax._fwmav_aero import COEFFICIENTS, wing_force
 from plants_jax._fwmav_params import DEFAULTS, FwmavParams, make_params
-from plants_jax._interface import Plant
+from plants_jax._interface import EventModel, Plant
 from plants_jax.integrate import rk4_step
 from plants_jax.rigid_body import (RigidState, normalize_quat, quat_derivative, quat_to_dcm,
                                    rigid_state)
 
 __all__ = ["FwmavActuator", "FwmavParams", "actuator_from_wings", "forces_and_moments",
-           "fwmav", "hover_trim", "make_params", "payload_params", "mean_vertical_force",
+           "fwmav", "EVENTS", "hover_trim", "make_params", "payload_params", "mean_vertical_force",
            "DEFAULTS",
            "WING_SIDE", "WING_FRONT", "WING_DIAG", "DT_RESOLVED", "DT_AVERAGED"]
 
@@ -210,7 +210,17 @@ def fwmav(fidelity: str = "averaged", attitude: str = "hold", coefficients: str 
     dt = DT_RESOLVED if fidelity == "resolved" else DT_AVERAGED
     dynamics = _make_dynamics(fidelity, attitude, coefficients, n_phase)
     return Plant("fwmav", ("z",), make_params, init_state, dynamics, actuator, outputs,
-                 normalize_quat, dt, dynamics)
+                 normalize_quat, dt, dynamics, EVENTS)
+
+
+def _principal_inertia(params):
+    return jnp.stack([params.inertia_xx, params.inertia_yy, params.inertia_zz])
+
+
+#: the payload and wing-fault model of `dynamics_ev` (plants_jax.events)
+EVENTS = EventModel(4, "wing (1 front-left, 2 rear-left, 3 front-right, 4 rear-right; 0-based)",
+                    _principal_inertia,
+                    (("inertia", ("inertia_xx", "inertia_yy", "inertia_zz")),))
 
 
 def _hover_state(params):

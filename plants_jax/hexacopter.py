@@ -19,10 +19,10 @@ import jax.numpy as jnp
 from plants_jax import validate as v
 from plants_jax._hexa_model import derivative, total_mass
 from plants_jax._hexa_params import HexaParams, make_params
-from plants_jax._interface import Plant
+from plants_jax._interface import EventModel, Plant
 from plants_jax.rigid_body import euler_rates, normalize_quat, quat_to_euler
 
-__all__ = ["HexaState", "HexaCommand", "HexaParams", "hexacopter", "hover_omega",
+__all__ = ["HexaState", "HexaCommand", "HexaParams", "EVENTS", "hexacopter", "hover_omega",
            "hover_trim"]
 
 CHANNELS = ("z", "roll", "pitch", "cg_x", "cg_y")
@@ -129,4 +129,12 @@ def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "d
         return y, ydot
 
     return Plant("hexacopter", CHANNELS, make_params, init_state, dynamics, actuator,
-                 outputs, normalize_quat, float(dt), dynamics_ev)
+                 outputs, normalize_quat, float(dt), dynamics_ev, EVENTS)
+
+
+#: the payload and rotor-fault model of `dynamics_ev` (plants_jax.events)
+EVENTS = EventModel(6, "rotor (at 30 + 60 i deg, 0-based)", lambda params: params.inertia_body,
+                    (("mass", ("mass_body",)), ("inertia", ("inertia_body",)),
+                     ("inertia_xx", (("inertia_body", 0),)),
+                     ("inertia_yy", (("inertia_body", 1),)),
+                     ("inertia_zz", (("inertia_body", 2),))))

@@ -19,7 +19,8 @@ import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
 from plants_jax import wind as wind_model
-from sweeps import ablation_report, build, execution, lawtune, plotting, report
+from sweeps import (ablation_report, build, controller_kinds, execution, lawtune, plant_kinds,
+                    plotting, report)
 from sweeps.config import FREE, ConfigError, load, packaged
 
 CONDITIONS = ("none", "gust", "dryden")
@@ -36,21 +37,27 @@ SCHEMA = {
              "quick_rounds": 2,
              "pid_range": [1e-3, 30.0], "alpha_range": [1e-3, 30.0], "ff_range": [1e-3, 3.0],
              "gamma_range": [1e-2, 100.0], "x_scale": [2.0, 4.0]},
-    "g": build.G_SCHEMA,   # the learner (variant "g_full")
-    "pid": build.PID_SCHEMA,
+    # the built controller kinds' sections: the learner (variant "g_full") and the baselines
+    **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
 }
-#: variant -> (kind, what), in table order
+#: the registry's tuned baselines: its built kinds that do not learn (each one a variant)
+BASELINES = tuple(n for n in controller_kinds.BUILT if not controller_kinds.REGISTRY[n].learns)
+LEARNER = next(n for n in controller_kinds.BUILT if controller_kinds.REGISTRY[n].learns)
+#: variant -> (family: learner | sliding | baseline, what), in table order
 VARIANTS = {
-    "g_full": ("g", "the learner: γ tuned, every part learning, from the paper's initial state"),
-    "g_paper_laws": ("g", "the print's laws (consequents on z, G without leak, |u_ARC| ramp "
-                          "without leak, no pruning), γ tuned the same way"),
-    "g_frozen_consequents": ("g", "g_full with ω and G frozen"),
-    "g_frozen_alpha": ("g", "g_full with α frozen at α_init"),
-    "g_frozen_structure": ("g", "g_full with no rule after the first"),
-    "g_all_frozen": ("g", "g_full with nothing learning: u_ARC at α_init"),
+    "g_full": ("learner", "the learner: γ tuned, every part learning, from the paper's "
+                          "initial state"),
+    "g_paper_laws": ("learner", "the print's laws (consequents on z, G without leak, |u_ARC| "
+                                "ramp without leak, no pruning), γ tuned the same way"),
+    "g_frozen_consequents": ("learner", "g_full with ω and G frozen"),
+    "g_frozen_alpha": ("learner", "g_full with α frozen at α_init"),
+    "g_frozen_structure": ("learner", "g_full with no rule after the first"),
+    "g_all_frozen": ("learner", "g_full with nothing learning: u_ARC at α_init"),
     "fixed_law": ("sliding", "u_ARC alone, α tuned offline"),
     "fixed_ff_fb": ("sliding", "u_ARC + fixed feedforward in ṙ, r̈: α and k_ff tuned offline"),
-    "pid": ("pid", "the PID baseline, kp, ki, kd tuned offline"),
+    **{n: ("baseline", f"the {controller_kinds.REGISTRY[n].label} baseline, "
+                       f"{', '.join(controller_kinds.REGISTRY[n].gains)} tuned offline")
+       for n in BASELINES},
     "oracle": ("sliding", "u_ARC with α tuned on each held-out reference itself (hindsight)"),
 }
 #: what "g_paper_laws" drops from the learner's params: the print has no leaks, no ERS
@@ -63,7 +70,7 @@ LEARN = {"g_frozen_consequents": ("alpha", "structure"),
 
 def add_arguments(p):
     # the reference sets are altitude references: the flapping MAV's one loop
-    p.add_argument("--plant", choices=["fwmav"], default="fwmav")
+    p.add_argument("--plant", choices=plant_kinds.with_config("ablation"), default="fwmav")
     p.add_argument("--config", default=None,
                    help="TOML config (default: configs/ablation_PLANT.toml)")
     p.add_argument("--out", default=None, help="output folder (default: out/ablation-PLANT)")
@@ -127,17 +134,18 @@ def prepare(cfg, quick=False):
     ranges = {k: _range(t, k) for k in ("pid_range", "alpha_range", "ff_range", "gamma_range")}
     if len(t["x_scale"]) != 2 or not all(x > 0 for x in t["x_scale"]):
         raise ConfigError(f"config key tune.x_scale = {t['x_scale']!r}: must be 2 numbers > 0")
-    g_ctrl, g_params = build.build_g(cfg["g"], plant, dt)
+    learner = controller_kinds.REGISTRY[LEARNER]
+    gcfg = cfg[LEARNER]
+    g_ctrl, g_params = learner.build(cfg, plant, dt)
     variants_g = {"g_full": (g_ctrl, g_params)}
-    paper_cfg = {**cfg["g"], "spec": {**cfg["g"]["spec"], "consequent_inputs": [],
-                                      "g_law": "paper", "alpha_law": "paper", "alpha_leak": "sigma",
-                                      "prune": False},
-                 "params": {k: v for k, v in cfg["g"]["params"].items() if k not in PAPER_DROP}}
-    variants_g["g_paper_laws"] = build.build_g(paper_cfg, plant, dt)
+    paper_cfg = {**gcfg, "spec": {**gcfg["spec"], "consequent_inputs": [], "g_law": "paper",
+                                  "alpha_law": "paper", "alpha_leak": "sigma", "prune": False},
+                 "params": {k: v for k, v in gcfg["params"].items() if k not in PAPER_DROP}}
+    variants_g["g_paper_laws"] = learner.build({**cfg, LEARNER: paper_cfg}, plant, dt)
     for name, learn in LEARN.items():
-        variants_g[name] = build.build_g(
-            {**cfg["g"], "spec": {**cfg["g"]["spec"], "learn": list(learn)}}, plant, dt)
-    pid_ctrl, pid_params = build.build_pid(cfg["pid"], plant, dt)
+        variants_g[name] = learner.build(
+            {**cfg, LEARNER: {**gcfg, "spec": {**gcfg["spec"], "learn": list(learn)}}}, plant, dt)
+    baselines = {n: controller_kinds.REGISTRY[n].build(cfg, plant, dt) for n in BASELINES}
     sl = loop.stack([sliding_law.make_sliding_params(
         alpha=np.asarray(g_params.alpha_init)[c],
         u_arc_max=float(np.asarray(g_params.u_arc_max)[c]),
@@ -151,7 +159,7 @@ def prepare(cfg, quick=False):
                 variants=[v for v in VARIANTS if v in variants],
                 tune_steps=tune_steps, steps=steps, window=window, sets=sets, conds=conds,
                 runs=runs, sc=sc, train_sc=train_sc, turb=turb, ranges=ranges,
-                variants_g=variants_g, pid=(pid_ctrl, pid_params), sliding=sl,
+                variants_g=variants_g, baselines=baselines, sliding=sl,
                 points=t["quick_points"] if quick else t["points"],
                 rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"])
 
@@ -188,11 +196,12 @@ def tune_all(p, say):
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["tune_steps"]
     want, rng, train = set(p["variants"]), p["ranges"], p["train_sc"]
     out, info = {}, {}
-    if "pid" in want:
-        ctrl, base = p["pid"]
-        axes = [lawtune.Axis(f, None, *rng["pid_range"]) for f in ("kp", "ki", "kd")]
-        out["pid"] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes), base,
-                               axes, train, "pid", info, say)
+    for name in (n for n in BASELINES if n in want):
+        ctrl, base = p["baselines"][name]
+        axes = [lawtune.Axis(f, None, *rng["pid_range"])
+                for f in controller_kinds.REGISTRY[name].gains]
+        out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes), base,
+                              axes, train, name, info, say)
     sl_cost = lawtune.make_cost(plant, sliding_law.sliding_controller(), pp, steps, dt)
     axes_a = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
     fixed_cost = sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle"} else None
@@ -310,10 +319,10 @@ def _floors(p):
 
 
 def _kind_ctrl(p, name):
-    kind = VARIANTS[name][0]
-    if kind == "g":
-        return p["variants_g"][name][0]
-    return p["pid"][0] if kind == "pid" else sliding_law.sliding_controller()
+    family = VARIANTS[name][0]
+    return {"learner": lambda: p["variants_g"][name][0],
+            "baseline": lambda: p["baselines"][name][0],
+            "sliding": sliding_law.sliding_controller}[family]()
 
 
 def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):

@@ -4,7 +4,7 @@ Workloads (the matrix is `matrix(quick)`; docs/performance.md says which and why
   update          the G-controller `update` alone, vmapped over a batch, in one `lax.scan`
                   over a scripted error signal (shared by every trajectory, scaled per
                   trajectory so no two are alike);
-  fwmav_averaged, fwmav_resolved, hexacopter
+  fwmav_averaged, fwmav_resolved, hexacopter_loops
                   the closed loop `loop.build_simulate` on the paper's references and gust
                   (configs/paper_PLANT.toml when present), tiled to the batch size;
   reference       the list-based NumPy `RefController` (gcjax/numpy_reference.py) on the
@@ -42,7 +42,7 @@ from gcjax._types import Obs
 from plants_jax import integrate
 from plants_jax import wind as wind_model
 
-GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter", "reference", "grad",
+GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter_loops", "reference", "grad",
           "numba")
 NUMBA_THREADS = (1, 2)
 NUMBA_SERIAL_COPIES = 64    # the single-trajectory row runs this many copies back to back
@@ -66,7 +66,7 @@ def matrix(quick=False, batches=None):
     if quick:
         bs = batches or (1, 256)
         rows = [W("update", b) for b in bs] + [W("update", bs[-1], g_mode="local")]
-        rows += [W("fwmav_averaged", b) for b in bs] + [W("hexacopter", bs[0])]
+        rows += [W("fwmav_averaged", b) for b in bs] + [W("hexacopter_loops", bs[0])]
         rows += [W("fwmav_resolved", bs[0])]
         rows += [W("reference", 0, 16, "global"), W("reference", 0, 16, "local")]
         rows += [W("grad", 4), W("numba", bs[-1], 16, "global")]
@@ -81,7 +81,7 @@ def matrix(quick=False, batches=None):
     rows += [W("fwmav_averaged", big, 16, "local"), W("fwmav_averaged", big, 32, "global")]
     small = tuple(b for b in bs if b in (1, 256, 1024)) or bs[:1]
     rows += [W("fwmav_resolved", b) for b in small]
-    rows += [W("hexacopter", b) for b in small]
+    rows += [W("hexacopter_loops", b) for b in small]
     rows += [W("reference", 0, c, m) for c in (8, 16, 32) for m in ("global", "local")]
     rows += [W("grad", 16)]
     rows += [W("numba", big, c, m) for c in (8, 16, 32) for m in ("global", "local")]
@@ -208,33 +208,26 @@ def scripted_signal(steps, dt=DT_UPDATE):
 
 
 #: the bench's workloads: the print's laws at the PID-seeded start, which every peer
-#: (NumPy reference, Numba port) implements, so its numbers stay comparable over time
-BENCH_CONFIGS = {"fwmav": "paper_fwmav_pid_seeded.toml"}
+#: (NumPy reference, Numba port) implements, so its numbers stay comparable over time.
+#: closed-loop group -> (packaged paper config, experiment overrides)
+LOOP_GROUPS = {"fwmav_averaged": ("paper_fwmav_pid_seeded.toml", {}),
+               "fwmav_resolved": ("paper_fwmav_pid_seeded.toml",
+                                  {"fidelity": "resolved", "dt": 0.0}),
+               "hexacopter_loops": ("paper_hexacopter.toml", {})}
+#: the config whose g.params the update and gradient groups use
+UPDATE_CONFIG = LOOP_GROUPS["fwmav_averaged"][0]
 
 
-def paper_config(plant_name):
-    """The bench's paper config of `plant_name` (defaults when configs/ has none)."""
+def paper_config(name):
+    """The bench's packaged paper config `name`, checked against the paper job's schema."""
     from sweeps import paper
     from sweeps.config import load, packaged
 
-    path = (packaged(BENCH_CONFIGS[plant_name]) if plant_name in BENCH_CONFIGS
-            else paper.default_config(plant_name))
-    if path.exists():
-        return load(paper.SCHEMA, path, [])
-    # every FREE table named, so the defaults hold tables, not the FREE marker
-    text = (f'[experiment]\nplant = "{plant_name}"\n[plant]\n[g.params]\n[g.channels]\n'
-            '[pid.params]\n[pid.channels]\n')
-    return load(paper.SCHEMA, text=text)
+    return load(paper.SCHEMA, packaged(name), [])
 
 
-def g_params_overrides(plant_name):
-    return dict(paper_config("fwmav")["g"]["params"]) if plant_name == "fwmav" else {}
-
-
-HEXA_RUNS = ({"z": "hexa_alt_step2", "roll": "hexa_roll_step5"},
-             {"z": "hexa_alt_sq01_a1", "pitch": "hexa_pitch_sq01_a5"},
-             {"z": "hexa_alt_sine01_a1", "roll": "hexa_roll_sine02_a5"},
-             {"z": "hexa_alt_step_1_2", "pitch": "hexa_pitch_step5"})
+def g_params_overrides():
+    return dict(paper_config(UPDATE_CONFIG)["g"]["params"])
 
 
 class Setup(NamedTuple):
@@ -250,16 +243,11 @@ def loop_setup(group):
     """Plant, params, step and the paper's scenario list for a closed-loop group."""
     from sweeps import build, paper
 
-    plant_name = "hexacopter" if group == "hexacopter" else "fwmav"
-    cfg = paper_config(plant_name)
-    exp = dict(cfg["experiment"])
-    if group == "fwmav_resolved":
-        exp.update(fidelity="resolved", dt=0.0)
+    name, overrides = LOOP_GROUPS[group]
+    cfg = paper_config(name)
+    exp = {**cfg["experiment"], **overrides}
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    if plant_name == "fwmav" or cfg["paper"]["runs"] != ["const10"]:
-        refs = [paper.parse_run(n, plant.channels) for n in cfg["paper"]["runs"]]
-    else:
-        refs = list(HEXA_RUNS)
+    refs = [paper.parse_run(n, plant.channels) for n in cfg["paper"]["runs"]]
     runs = [(r, bool(g)) for g in cfg["paper"]["gust"] for r in refs]
     return Setup(plant, pp, dt, cfg["g"], runs, cfg["gust"])
 
@@ -291,7 +279,7 @@ def bench_update(w, steps, repeats):
     """The controller update alone: vmap over the batch of a scan over the signal."""
     spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
     ctrl = gcjax.g_controller(spec)
-    params = gcjax.make_params(spec, **{**g_params_overrides("fwmav"), "dt": DT_UPDATE})
+    params = gcjax.make_params(spec, **{**g_params_overrides(), "dt": DT_UPDATE})
     dtype = jnp.asarray(0.0).dtype
     e, edot, sat = scripted_signal(steps)
     xs = (jnp.asarray(e, dtype), jnp.asarray(edot, dtype), jnp.asarray(sat))
@@ -372,7 +360,7 @@ def bench_reference_update(w, steps, repeats, warmup):
     """RefController.step over the scripted signal: `warmup` untimed steps, then `steps`."""
     ref = _reference_module()
     spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
-    params = gcjax.make_params(spec, **{**g_params_overrides("fwmav"), "dt": DT_UPDATE})
+    params = gcjax.make_params(spec, **{**g_params_overrides(), "dt": DT_UPDATE})
     kw = _ref_kwargs(dict(capacity=w.capacity, features=spec.features, g_mode=w.g_mode), params)
     e, edot, sat = scripted_signal(warmup + steps)
     ctrl = ref.RefController(**kw)
@@ -405,7 +393,7 @@ def bench_numba(w, steps, repeats, warmup, ref_steps, say=print):
     Batch: the JAX `update` row's workload (from init, `steps` steps, B = w.batch)."""
     nbp = _numba_peer()
     spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
-    params = gcjax.make_params(spec, **{**g_params_overrides("fwmav"), "dt": DT_UPDATE})
+    params = gcjax.make_params(spec, **{**g_params_overrides(), "dt": DT_UPDATE})
     kw = _ref_kwargs(dict(capacity=w.capacity, features=spec.features, g_mode=w.g_mode), params)
     import numba
 
@@ -563,7 +551,7 @@ def _row(w, steps, m, peak):
     tps = batch * steps / m["run_s"]
     row = dict(group=w.group, batch=w.batch, capacity=w.capacity, g_mode=w.g_mode,
                devices=(jax.device_count() if w.group in ("update", "fwmav_averaged",
-                        "fwmav_resolved", "hexacopter") and w.batch % jax.device_count() == 0
+                        "fwmav_resolved", "hexacopter_loops") and w.batch % jax.device_count() == 0
                         else 1),
                steps=steps, dtype=dtype, traj_steps_per_s=tps,
                cpu_traj_steps_per_s=batch * steps / m["run_cpu_s"],
@@ -605,7 +593,8 @@ def run_matrix(workloads, quick, repeats, steps_override=None, say=print):
             m = bench_reference_update(w, steps, repeats, warmup=100 if quick else 500)
             rows.append({**_row(w, steps, m, peak), "workload": "update"})
             if (w.capacity, w.g_mode) == (16, "global"):
-                loops = ["fwmav_averaged"] + ([] if quick else ["fwmav_resolved", "hexacopter"])
+                loops = ["fwmav_averaged"] + ([] if quick else ["fwmav_resolved",
+                                                                 "hexacopter_loops"])
                 for g in loops:
                     st = steps_override or (100 if quick else 300)
                     m = bench_reference_loop(g, w, st, repeats, warmup=50 if quick else 200)

@@ -11,12 +11,13 @@ import numpy as np
 
 import gcjax
 from gcjax import loop, pid, references, ts_fuzzy
-from plants_jax import fwmav, hexacopter, integrate, small, wind
+from plants_jax import integrate, wind
 from plants_jax.validate import InputError
+from sweeps import plant_kinds
 from sweeps.config import FREE, ConfigError
 
 EXPERIMENT_SCHEMA = {
-    "plant": "fwmav",        # fwmav | hexacopter | vertical_mass
+    "plant": "fwmav",        # a name in sweeps.plant_kinds.REGISTRY
     "fidelity": "averaged",  # fwmav: resolved | averaged
     "attitude": "hold",      # fwmav: hold | free
     "dt": 0.0,               # control step, s; 0 = the plant's default
@@ -41,15 +42,8 @@ TS_SCHEMA = {"n_rules": 5, "inputs": ["e", "edot"], "consequents": "local", "rid
 GUST_SCHEMA = {"amplitude": 40.0, "direction": [1.0, 0.0, 0.0], "start": 2.0, "ramp_up": 1.0,
                "hold": 2.0}
 
-PLANTS = ("fwmav", "hexacopter", "vertical_mass")
 TS_INPUTS = ("e", "edot", "int_e")
-#: hexacopter CG loops regulate attitude (cg_output="attitude"): they follow these references
-CHANNEL_ALIAS = {"cg_x": "pitch", "cg_y": "roll"}
-
-
-def _check_choice(key, value, allowed):
-    if value not in allowed:
-        raise ConfigError(f"config key {key} = {value!r}: must be one of {', '.join(allowed)}")
+_check_choice = plant_kinds.choice
 
 
 def _prefixed(where, fn, *args, **kwargs):
@@ -129,15 +123,7 @@ def check_plant_matches(cfg, plant_flag):
 def build_plant(exp, plant_overrides):
     """(plant, plant_params, dt) from the experiment table and the `plant` table."""
     check_experiment(exp)
-    _check_choice("experiment.plant", exp["plant"], PLANTS)
-    if exp["plant"] == "fwmav":
-        _check_choice("experiment.fidelity", exp["fidelity"], ("resolved", "averaged"))
-        _check_choice("experiment.attitude", exp["attitude"], ("hold", "free"))
-        plant = fwmav.fwmav(exp["fidelity"], exp["attitude"])
-    elif exp["plant"] == "hexacopter":
-        plant = hexacopter.hexacopter()
-    else:
-        plant = small.vertical_mass()
+    plant = plant_kinds.build(exp)
     pp = _prefixed("plant", plant.make_params, **plant_overrides)
     dt = exp["dt"] or plant.dt
     if dt <= 0:
@@ -214,11 +200,13 @@ def wind_for(gust_cfg, with_gust):
 def reference_set(plant, run_refs):
     """Per-channel RefParams for one run: `run_refs` maps channel -> reference id.
 
-    Channels not named hold 0 (the hexacopter's CG loops follow their attitude alias).
+    Channels not named follow their `reference_alias` (the hexacopter's CG loops: their
+    attitude channel), or else hold 0.
     """
+    alias = plant_kinds.of(plant).reference_alias
     out = []
     for ch in plant.channels:
-        name = run_refs.get(ch) or run_refs.get(CHANNEL_ALIAS.get(ch, ""))
+        name = run_refs.get(ch) or run_refs.get(alias.get(ch, ""))
         out.append(_prefixed(f"reference {ch} = {name!r}", references.make_reference, name)
                    if name else references.make_reference("step", a1=0.0, a2=0.0))
     return loop.stack(out)

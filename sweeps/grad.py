@@ -22,11 +22,11 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from gcjax import loop
-from sweeps import execution, studies
+from sweeps import controller_kinds, execution, studies
 from sweeps.config import ConfigError
 
 GRAD_SCHEMA = {
-    "controller": "g",                              # g | pid
+    "controller": "g",                              # a kind in controller_kinds.BUILT
     "params": ["g.alpha_init", "g.gamma", "g.nu"],  # dotted paths (a vector = every entry)
     "cost": "ise",                 # ise (∫e² dt) | rmse | weighted (+ effort_weight ∫u² dt)
     "effort_weight": 0.0,
@@ -51,22 +51,6 @@ COSTS = ("ise", "rmse", "weighted")
 OPTIMIZERS = ("adam", "sgd", "adamw", "rmsprop")
 LINE_SEARCHES = ("backtracking", "none")
 ARMIJO_C = 1e-4      # sufficient decrease: c(θ') <= c(θ) + ARMIJO_C · ∇c·(θ' - θ)
-
-_INF = math.inf
-#: projection box of tunable G / PID fields: (lo, hi, lo_open, hi_open)
-BOUNDS = {
-    ("g", "rho_a"): (0.0, 1.0, True, False), ("g", "rho_b"): (0.0, 1.0, True, True),
-    ("g", "g"): (0.0, 1.0, False, False), ("g", "k_fs"): (0.0, _INF, True, False),
-    ("g", "volume_power"): (0.0, _INF, True, False),
-    ("g", "prune_min_count"): (0.0, _INF, False, False),
-    ("g", "k_win"): (1.0, _INF, True, False), ("g", "eps"): (0.0, 1.0, True, True),
-    ("g", "sigma_min"): (0.0, _INF, True, False), ("g", "k_e"): (0.0, _INF, False, False),
-    ("g", "merge_threshold"): (0.0, 1.0, True, False), ("g", "g0"): (0.0, _INF, True, False),
-    ("g", "gamma"): (0.0, _INF, False, False), ("g", "nu"): (0.0, _INF, False, False),
-    ("g", "u_arc_max"): (0.0, _INF, True, False), ("g", "z_scale"): (0.0, _INF, True, False),
-    ("pid", "tau_d"): (0.0, _INF, False, False), ("pid", "u_max"): (0.0, _INF, True, False),
-}
-
 
 def block_size(steps, block):
     """(steps, block): `block` steps per checkpointed block, a divisor of `steps`.
@@ -106,8 +90,7 @@ def plan(cfg):
         lo = 1 if key == "seeds" else 0
         if not isinstance(v, int) or v < lo:
             raise ConfigError(f"config key grad.{key} = {v!r}: must be an integer >= {lo}")
-    if gcfg["controller"] not in ("g", "pid"):
-        raise ConfigError(f"config key grad.controller = {gcfg['controller']!r}: must be g or pid")
+    controller_kinds.built(gcfg["controller"], "grad.controller")
     paths = gcfg["params"]
     if not isinstance(paths, list) or not paths:
         raise ConfigError("config key grad.params: must be a non-empty list of dotted paths")
@@ -145,7 +128,7 @@ def make_batch_eval(setup, ents, sim, cost_kind, weight, wind_params):
     counters and final rule slots: active mask and win counts) tells whether the
     discrete decisions of two runs were the same; the gradient ignores it.
     """
-    with_rules = setup.kind == "g"
+    with_rules = controller_kinds.REGISTRY[setup.kind].learns
 
     def one(theta, ref, key, shared):
         pp, cp, noise = shared
@@ -282,12 +265,14 @@ def project(setup, ents, theta, where):
     [alpha_min, alpha_max]; then check the point with the components' validators."""
     out = theta.copy()
     for j, e in enumerate(ents):
-        if e.section == "g" and e.field == "alpha_init":
-            lo_v = np.asarray(setup.ctrl_params.alpha_min)[..., e.index].max()
-            hi_v = np.asarray(setup.ctrl_params.alpha_max)[..., e.index].min()
+        kind = controller_kinds.REGISTRY.get(e.section)
+        if kind is not None and e.field in kind.coupled_bounds:
+            lo_f, hi_f = kind.coupled_bounds[e.field]
+            lo_v = np.asarray(getattr(setup.ctrl_params, lo_f))[..., e.index].max()
+            hi_v = np.asarray(getattr(setup.ctrl_params, hi_f))[..., e.index].min()
             out[j] = np.clip(out[j], lo_v, hi_v)
             continue
-        b = BOUNDS.get((e.section, e.field))
+        b = None if kind is None else kind.bounds.get(e.field)
         if b is None:
             continue
         lo, hi, lo_open, hi_open = b
@@ -400,7 +385,7 @@ def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
 
 def fragment(setup, ents, theta, header):
     """A TOML fragment with the tuned values (full vectors for vector fields)."""
-    sections = {"g": "g.params", "pid": "pid.params", "plant": "plant"}
+    sections = {**{n: f"{n}.params" for n in controller_kinds.BUILT}, "plant": "plant"}
     fields = {}
     for e, v in zip(ents, theta):
         if e.section not in sections:
@@ -408,7 +393,7 @@ def fragment(setup, ents, theta, header):
         key = (sections[e.section], e.field)
         if key not in fields:
             base = np.asarray(getattr(studies.params_of(setup, e.section), e.field))
-            if e.section in ("g", "pid"):
+            if e.section in controller_kinds.BUILT:
                 base = base[0]
             fields[key] = np.array(base, dtype=float)
         if e.index is None:

@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop
-from sweeps import execution, studies
+from sweeps import controller_kinds, execution, studies
 from sweeps.config import ConfigError
 
 GRID_SCHEMA = {
-    "controller": "g",            # g | pid: the controller every run uses
+    "controller": "g",            # the controller every run uses (controller_kinds.BUILT)
     "mode": "product",            # product (a grid) | zip (explicit lists, equal lengths)
     "axes": [],                   # [[grid.axes]] tables: path + values, or start/stop/num/scale
     "references": ["sq01_a4"],    # reference ids crossed with the points
@@ -107,7 +107,7 @@ def make_chunk_fn(setup, paths, wind_params, events=None, max_latency=0) -> exec
     """Each row: its point's values written at their paths, one run, its metrics.
     events: the neutral loop.ScenarioEvents every run starts from (events.* / sensing.*
     paths), else None."""
-    counters = setup.kind == "g"
+    counters = controller_kinds.REGISTRY[setup.kind].learns
 
     def inputs(row, shared):
         pp, cp, noise = shared
@@ -127,8 +127,7 @@ def prepare(cfg):
     """Everything the grid needs from its config, checked on the host (no compile, no
     file): setup, paths and points, segments, references, keys, wind."""
     g = cfg["grid"]
-    if g["controller"] not in ("g", "pid"):
-        raise ConfigError(f"config key grid.controller = {g['controller']!r}: must be g or pid")
+    controller_kinds.built(g["controller"], "grid.controller")
     setup = studies.build_setup(cfg, kind=g["controller"])
     paths, points, axis_vals = plan(cfg, setup)
     segments = studies.time_segments(cfg, setup)

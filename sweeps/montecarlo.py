@@ -18,14 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import loop, ts_fuzzy
+from gcjax import loop
 from plants_jax import wind as wind_model
-from sweeps import build, execution, studies
+from sweeps import build, controller_kinds, execution, studies
 from sweeps.config import FREE, ConfigError
 
 MC_SCHEMA = {
     "seeds": 1000,                     # N wind keys
-    "controllers": ["pid", "ts", "g"],
+    "controllers": list(controller_kinds.REGISTRY),
     "references": ["sq01_a4"],
     "turbulence": "light",             # none | light | moderate | severe (Dryden, MIL-F-8785C)
     "altitude": 10.0,                  # m, Dryden scales
@@ -38,10 +38,11 @@ MC_SCHEMA = {
     "gust_hold": [0.0, 3.0],           # s
     "band_every": 1,                   # keep every m-th recorded sample for the error band
 }
-SCHEMA = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE, "g": build.G_SCHEMA,
-          "pid": build.PID_SCHEMA, "ts": build.TS_SCHEMA, "montecarlo": MC_SCHEMA,
-          "execution": studies.TIMED_EXECUTION_SCHEMA, "output": studies.OUTPUT_SCHEMA}
-CONTROLLERS = ("pid", "ts", "g")
+SCHEMA = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE,
+          **{n: k.schema for n, k in controller_kinds.REGISTRY.items()},
+          "montecarlo": MC_SCHEMA, "execution": studies.TIMED_EXECUTION_SCHEMA,
+          "output": studies.OUTPUT_SCHEMA}
+CONTROLLERS = tuple(controller_kinds.REGISTRY)
 RANGES = ("gust_amplitude", "gust_azimuth", "gust_elevation", "gust_onset", "gust_ramp_up",
           "gust_hold")
 STAT_METRICS = ("rmse", "ise", "max_abs_u", "settling_time", "final_rules")
@@ -83,44 +84,42 @@ def draw_winds(mc, n, seed):
     return jax.tree_util.tree_map(np.asarray, wp), d
 
 
-def _ts_params_path(out_dir):
-    return os.path.join(out_dir, "ts_params.npz")
+def _fitted_params_path(out_dir, name):
+    return os.path.join(out_dir, f"{name}_params.npz")
 
 
-def train_ts(cfg, pid_setup, out_dir):
-    """(TS controller, params stacked over channels, fit info): loaded from the output
-    folder when a previous (interrupted) run trained them, else fitted on a PID batch."""
-    tcfg = cfg["ts"]
-    n_in = len(tcfg["inputs"])
-    ctrl = ts_fuzzy.ts_controller(n_rules=tcfg["n_rules"], n_inputs=n_in)
-    path = _ts_params_path(out_dir)
+def train_fitted(cfg, name, base_setup, out_dir):
+    """(controller, params stacked over channels, fit info) of a fitted kind (the TS
+    baseline): loaded from the output folder when a previous (interrupted) run fitted them,
+    else fitted on a batch of the kind it is fitted on (`base_setup`) flying the kind's
+    `train_references` without wind."""
+    kind = controller_kinds.REGISTRY[name]
+    tcfg = cfg[name]
+    ctrl, params_type = kind.restore(cfg)
+    path = _fitted_params_path(out_dir, name)
     if os.path.exists(path):
         try:
             z = execution.load_npz(path)
-            params = ts_fuzzy.TSParams(**{f: jnp.asarray(z[f])
-                                          for f in ts_fuzzy.TSParams._fields})
+            params = params_type(**{f: jnp.asarray(z[f]) for f in params_type._fields})
             ctrl.init(jax.tree_util.tree_map(lambda x: x[0], params))   # shapes fit
             return ctrl, params, {"loaded": path, "fit_rmse": z["fit_rmse"].tolist()}
         except Exception:  # noqa: BLE001 - BadZipFile, a missing field, a wrong shape
-            execution.note(f"{path}: damaged (unreadable); training the TS baseline again")
+            execution.note(f"{path}: damaged (unreadable); fitting the {kind.label} "
+                           f"baseline again")
     t0 = time.perf_counter()
-    refs = studies.check_references(tcfg["train_references"], "ts.train_references")
-    sim = studies.simulator(pid_setup, record_every=1)
-    ref = studies.stack_host([studies.reference_params(pid_setup, r, f"ts.train_references ({r})")
+    refs = studies.check_references(tcfg["train_references"], f"{name}.train_references")
+    sim = studies.simulator(base_setup, record_every=1)
+    ref = studies.stack_host([studies.reference_params(base_setup, r,
+                                                       f"{name}.train_references ({r})")
                               for r in refs])
     n = len(refs)
     dtype = jnp.asarray(0.0).dtype
     sc = loop.Scenario(ref, wind_model.stack([wind_model.none()] * n),
                        jnp.asarray(studies.keys(cfg["experiment"]["seed"], n)),
-                       jnp.zeros((n, len(pid_setup.channels)), dtype))
-    traces = jax.jit(jax.vmap(sim, in_axes=(None, None, 0)))(pid_setup.plant_params,
-                                                            pid_setup.ctrl_params, sc)
-    per_ch, fit = [], []
-    for ch in range(len(pid_setup.channels)):
-        _, p, err = build.fit_ts_from_traces(tcfg, traces, pid_setup.dt, channel=ch)
-        per_ch.append(p)
-        fit.append(err)
-    params = loop.stack(per_ch)
+                       jnp.zeros((n, len(base_setup.channels)), dtype))
+    traces = jax.jit(jax.vmap(sim, in_axes=(None, None, 0)))(base_setup.plant_params,
+                                                            base_setup.ctrl_params, sc)
+    _, params, fit = kind.fit(cfg, traces, base_setup.dt, len(base_setup.channels))
     if execution.is_writer():
         execution.atomic_savez(path, {**{f: np.asarray(getattr(params, f))
                                          for f in params._fields}, "fit_rmse": np.asarray(fit)})
@@ -137,7 +136,8 @@ def make_chunk_fn(sims, dt, band_every) -> execution.TimeSplit:
     def finish(row, shared, traces):
         out = {}
         for name, tr in traces.items():
-            for k, v in studies.run_metrics(tr, row["ref"], dt, name == "g").items():
+            learns = controller_kinds.REGISTRY[name].learns
+            for k, v in studies.run_metrics(tr, row["ref"], dt, learns).items():
                 out[f"{name}.{k}"] = v
             out[f"{name}.e"] = (tr.r - tr.y)[::band_every]
         return out
@@ -160,11 +160,7 @@ def statistics(values, failed):
 
 def check_controllers(names, section):
     """A list of distinct controller names."""
-    if (not isinstance(names, list) or not names or any(c not in CONTROLLERS for c in names)
-            or len(set(names)) != len(names)):
-        raise ConfigError(f"config key {section}.controllers = {names!r}: must be a list of "
-                          f"distinct names from {', '.join(CONTROLLERS)}")
-    return names
+    return controller_kinds.check_names(names, f"{section}.controllers")
 
 
 def check_turbulence_scales(table, section):
@@ -176,17 +172,30 @@ def check_turbulence_scales(table, section):
 
 
 def controller_setups(cfg, names):
-    """{g, pid: Setup} the named controllers need (the TS baseline runs on the PID's), its
-    TS table and training references checked."""
-    setups = {}
-    if "g" in names:
-        setups["g"] = studies.build_setup(cfg, "g")
-    if "pid" in names or "ts" in names:
-        setups["pid"] = studies.build_setup(cfg, "pid")
-    if "ts" in names:
-        build.check_ts(cfg["ts"], need_train=True)
-        studies.check_references(cfg["ts"]["train_references"], "ts.train_references")
+    """{built kind: Setup} the named controllers fly on (a fitted kind: the kind it is
+    fitted on), each fitted kind's table and training references checked."""
+    setups = {n: studies.build_setup(cfg, n) for n in controller_kinds.needs(names)}
+    for n in names:
+        if controller_kinds.REGISTRY[n].fitted_on:
+            controller_kinds.REGISTRY[n].check(cfg, need_train=True)
+            studies.check_references(cfg[n]["train_references"], f"{n}.train_references")
     return setups
+
+
+def simulators(cfg, names, setups, out_dir, **sim_kw):
+    """({name: simulate}, {name: params stacked over channels}, {fitted kind: fit info}) of
+    the named controllers; a fitted kind is fitted (or loaded) first and flies on the setup
+    of the kind it is fitted on. `sim_kw`: `studies.simulator`'s options."""
+    sims, params, fitted = {}, {}, {}
+    for name in names:
+        on = controller_kinds.REGISTRY[name].fitted_on
+        if on:
+            ctrl, params[name], fitted[name] = train_fitted(cfg, name, setups[on], out_dir)
+            sims[name] = studies.simulator(setups[on], controller=ctrl, **sim_kw)
+        else:
+            sims[name] = studies.simulator(setups[name], **sim_kw)
+            params[name] = setups[name].ctrl_params
+    return sims, params, fitted
 
 
 def prepare(cfg):
@@ -222,15 +231,7 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     setups, base, segments = pl["setups"], pl["base"], pl["segments"]
     winds, draws, ref_params = pl["winds"], pl["draws"], pl["ref_params"]
 
-    sims, params, ts_info = {}, {}, None
-    for name in names:
-        if name == "ts":
-            ctrl, p, ts_info = train_ts(cfg, setups["pid"], study.out_dir)
-            sims["ts"] = studies.simulator(setups["pid"], controller=ctrl)
-            params["ts"] = p
-        else:
-            sims[name] = studies.simulator(setups[name])
-            params[name] = setups[name].ctrl_params
+    sims, params, fitted = simulators(cfg, names, setups, study.out_dir)
     t_setup = time.perf_counter() - t0
 
     R, N = len(refs), n_keys
@@ -240,8 +241,8 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
              "wind": jax.tree_util.tree_map(lambda x: x[i_key], winds), "key": keys[i_key]}
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (base.plant_params, params, np.zeros((len(base.channels),), dtype))
-    res, info = studies.run_chunks(study, make_chunk_fn(sims, base.dt, band_every), batch, shared, segments, "montecarlo",
-                                   quiet=quiet, chunk_delay=chunk_delay,
+    res, info = studies.run_chunks(study, make_chunk_fn(sims, base.dt, band_every), batch,
+                                   shared, segments, "montecarlo", quiet=quiet, chunk_delay=chunk_delay,
                                    segment_delay=segment_delay)
     t1 = time.perf_counter()
     if not execution.is_writer():
@@ -253,7 +254,8 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     if studies.plots_enabled(study):
         plot(study.out_dir, names, refs, i_ref, res, t_band)
     results = {"n_keys": N, "references": refs, "controllers": names, "stats": stats,
-               "ts": ts_info, "horizon_steps": base.horizon_steps, "dt": base.dt}
+               **controller_kinds.fit_info(fitted), "horizon_steps": base.horizon_steps,
+               "dt": base.dt}
     timings = {"setup": t_setup, "compile": info["compile_s"], "chunks": info["run_s"],
                "write": time.perf_counter() - t1, "wall": time.perf_counter() - t0}
     studies.write_summary(study, "montecarlo", results, timings, info["traces_by_fn"],

@@ -12,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop, metrics, references, tracking_floor
-from sweeps import build, execution, plotting, report
+from sweeps import build, controller_kinds, execution, plant_kinds, plotting, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
-CONTROLLERS = ("pid", "ts_fuzzy", "g_controller")
+#: the kinds' result columns, in the order they run (a fitted kind after its base)
+CONTROLLERS = tuple(k.column for k in controller_kinds.REGISTRY.values())
 METRICS = ("rmse", "rmse_late", "rise_time", "settling_time")
 PAPER_METRIC = {"rmse": "rmse", "rise_time": "rise_time_s", "settling_time": "settling_time_s"}
 
@@ -31,9 +32,7 @@ SCHEMA = {
     },
     "plant": FREE,
     "gust": build.GUST_SCHEMA,
-    "g": build.G_SCHEMA,
-    "pid": build.PID_SCHEMA,
-    "ts": build.TS_SCHEMA,
+    **{n: k.schema for n, k in controller_kinds.REGISTRY.items()},
     # the PID tuning procedure of `python -m sweeps tune-pid` (sweeps/tune.py)
     "tune": {"references": ["step_0_10", "sq01_a4", "sine1"], "horizon": 50.0, "points": 6,
              "rounds": 3, "span": [1e-3, 3.0], "shrink": 4.0},
@@ -41,7 +40,7 @@ SCHEMA = {
 
 
 def add_arguments(p):
-    p.add_argument("--plant", choices=["fwmav", "hexacopter"], default="fwmav")
+    p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
     p.add_argument("--config", default=None, help="TOML config (default: configs/paper_PLANT.toml)")
     p.add_argument("--out", default=None, help="output folder (default: out/paper-PLANT)")
     p.add_argument("--quick", action="store_true", help="short horizon (experiment.quick_horizon)")
@@ -110,7 +109,8 @@ def run(args):
 def prepare(cfg, quick=False):
     """Every check of the paper job's config and its host-side inputs (no compile)."""
     exp = cfg["experiment"]
-    build.check_ts(cfg["ts"])
+    for kind in controller_kinds.REGISTRY.values():
+        kind.check(cfg)
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
     hkey = "experiment.quick_horizon" if quick else "experiment.horizon"
     steps = build.horizon_steps(exp, dt, exp["quick_horizon"] if quick else None, key=hkey)
@@ -138,11 +138,10 @@ def prepare(cfg, quick=False):
                           f"paper.runs ({', '.join(run_names)}) or \"\"")
     runs = [(refs, g) for g in conditions for refs in run_refs]
     sc = build.scenarios(plant, runs, cfg["gust"], exp["seed"])
-    g_ctrl, g_params = build.build_g(cfg["g"], plant, dt)
-    pid_ctrl, pid_params = build.build_pid(cfg["pid"], plant, dt)
+    built = {n: k.build(cfg, plant, dt) for n, k in controller_kinds.REGISTRY.items()
+             if k.build is not None}
     return dict(plant=plant, pp=pp, dt=dt, steps=steps, run_names=run_names, run_refs=run_refs,
-                conditions=conditions, runs=runs, sc=sc, g_ctrl=g_ctrl, g_params=g_params,
-                pid_ctrl=pid_ctrl, pid_params=pid_params)
+                conditions=conditions, runs=runs, sc=sc, built=built)
 
 
 def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):
@@ -153,8 +152,7 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["steps"]
     run_names, run_refs, conditions, runs = (p["run_names"], p["run_refs"], p["conditions"],
                                              p["runs"])
-    sc, g_ctrl, g_params = p["sc"], p["g_ctrl"], p["g_params"]
-    pid_ctrl, pid_params = p["pid_ctrl"], p["pid_params"]
+    sc = p["sc"]
 
     def sim_for(ctrl):
         return loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=dt, n_sub=exp["n_sub"],
@@ -162,11 +160,14 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
 
     say(f"paper: {plant.name}, {len(runs)} runs x {len(CONTROLLERS)} controllers, "
         f"{steps} steps of {dt:g} s")
-    results, timing = {}, {}
-    results["pid"] = run_batch(sim_for(pid_ctrl), pp, pid_params, sc)
-    ts_ctrl, ts_params, fit = _train_ts(cfg, plant, results["pid"][0], runs, dt)
-    results["ts_fuzzy"] = run_batch(sim_for(ts_ctrl), pp, ts_params, sc)
-    results["g_controller"] = run_batch(sim_for(g_ctrl), pp, g_params, sc)
+    results, timing, fits = {}, {}, {}
+    for name, kind in controller_kinds.REGISTRY.items():
+        if kind.fitted_on:
+            base = controller_kinds.REGISTRY[kind.fitted_on].column
+            ctrl, params, fits[name] = _fit(cfg, kind, plant, results[base][0], runs, dt)
+        else:
+            ctrl, params = p["built"][name]
+        results[kind.column] = run_batch(sim_for(ctrl), pp, params, sc)
     for name, (_, _, c_s, r_s, n_tr) in results.items():
         if n_tr != 1:
             raise RuntimeError(f"{name}: the paper batch traced {n_tr} times, expected one compile")
@@ -176,14 +177,15 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = _rows(results, run_names, run_refs, conditions, plant)
-    paper_table = report.paper_table() if plant.name == "fwmav" else {}
+    paper_table = report.paper_table(plant_kinds.of(plant).paper_table)
     floors = unreachable_rows(plant, pp, dt, run_names, run_refs)
     n_ok, n_rows = report.write_tables(out, rows, paper_table, CONTROLLERS, METRICS, PAPER_METRIC,
                                        floors=floors)
     summary = {
         "command": "paper", "plant": plant.name, "config_file": str(config_file), "config": cfg,
         "quick": bool(quick), "horizon_steps": steps, "dt": dt, "runs": len(runs),
-        "timing": timing, "ts_fit_rmse": fit, "counters": _counters(results, run_names, conditions),
+        "timing": timing, **{f"{n}_fit_rmse": f for n, f in fits.items()},
+        "counters": _counters(results, run_names, conditions),
         "ordering_holds": {"rows": n_rows, "holds": n_ok}, "physically_unreachable": floors,
         **report.environment(),
     }
@@ -198,8 +200,9 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
 def unreachable_rows(plant, pp, dt, run_names, run_refs, periods=2):
     """{run: floor} for periodic references (>= 0.5 Hz) the first channel cannot follow:
     their RMSE floor under the plant's acceleration range (gcjax.tracking_floor), over
-    `periods` periods, exceeds 5 % of the reference's excursion. fwmav only (its one loop)."""
-    if plant.name != "fwmav":
+    `periods` periods, exceeds 5 % of the reference's excursion. Plants of one loop only
+    (the range is the first channel's with every actuator at a limit)."""
+    if len(plant.channels) != 1:
         return {}
     lo, hi = build.acceleration_range(plant, pp, dt)
     out = {}
@@ -219,20 +222,16 @@ def unreachable_rows(plant, pp, dt, run_names, run_refs, periods=2):
     return out
 
 
-def _train_ts(cfg, plant, pid_trace, runs, dt):
-    """TS trained per channel on the PID batch's no-gust runs of the training references."""
-    train = set(cfg["ts"]["train_references"])
+def _fit(cfg, kind, plant, base_trace, runs, dt):
+    """A fitted kind (the TS baseline), fitted per channel on its base kind's batch: the
+    no-gust runs of its training references. Returns (controller, params, {channel: fit})."""
+    train = set(cfg[kind.name]["train_references"])
     idx = [i for i, (refs, g) in enumerate(runs) if not g and set(refs.values()) & train]
     if not idx:
         idx = [i for i, (_, g) in enumerate(runs) if not g] or list(range(len(runs)))
-    sub = jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], pid_trace)
-    params, fits = [], {}
-    ctrl = None
-    for c, ch in enumerate(plant.channels):
-        ctrl, p, fit = build.fit_ts_from_traces(cfg["ts"], sub, dt, channel=c)
-        params.append(p)
-        fits[ch] = fit
-    return ctrl, loop.stack(params), fits
+    sub = jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], base_trace)
+    ctrl, params, fits = kind.fit(cfg, sub, dt, len(plant.channels))
+    return ctrl, params, dict(zip(plant.channels, fits))
 
 
 def _rows(results, run_names, run_refs, conditions, plant):
@@ -255,19 +254,23 @@ def _rows(results, run_names, run_refs, conditions, plant):
 
 
 def _counters(results, run_names, conditions):
-    st = results["g_controller"][0].ctrl_state
+    """The learning kinds' rule counters per run; diverged and blown-up runs per kind."""
     names = ("n_grown", "n_pruned", "n_merged", "n_overflow", "n_repairs")
     out = {}
     n = len(run_names)
-    for ci, g in enumerate(conditions):
-        for ri, name in enumerate(run_names):
-            i = ci * n + ri
-            out[f"{name}{' gust' if g else ''}"] = {
-                k: np.asarray(getattr(st, k))[i].tolist() for k in names}
+    for kind in controller_kinds.REGISTRY.values():
+        if not kind.learns:
+            continue
+        st = results[kind.column][0].ctrl_state
+        out[kind.column] = {}
+        for ci, g in enumerate(conditions):
+            for ri, name in enumerate(run_names):
+                out[kind.column][f"{name}{' gust' if g else ''}"] = {
+                    k: np.asarray(getattr(st, k))[ci * n + ri].tolist() for k in names}
     div = {ctrl: int(np.asarray(results[ctrl][0].diverged).sum()) for ctrl in CONTROLLERS}
     blown = {ctrl: int(np.asarray(results[ctrl][1]["blown_up"]).any(-1).sum())
              for ctrl in CONTROLLERS}
-    return {"g_controller": out, "diverged_runs": div, "blown_up_runs": blown}
+    return {**out, "diverged_runs": div, "blown_up_runs": blown}
 
 
 __all__ = ["add_arguments", "run", "run_paper", "run_batch", "parse_run", "SCHEMA"]

@@ -11,8 +11,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from sweeps import controller_kinds, plant_kinds
+
 COND = {False: "", True: "_gust"}
-LABEL = {"pid": "PID", "ts_fuzzy": "TS fuzzy", "g_controller": "G-controller"}
+LABEL = {k.column: k.label for k in controller_kinds.REGISTRY.values()}
 
 
 def write_json_atomic(path, obj):
@@ -56,9 +58,12 @@ def environment():
     }
 
 
-def paper_table():
-    """The paper's BIFW table: {(reference, metric): {column: value or nan}}."""
-    text = resources.files("sweeps").joinpath("data/bifw_table.csv").read_text()
+def paper_table(name="bifw_table.csv"):
+    """A paper's table (`sweeps/data/NAME`; {} for ""): {(reference, metric): {column: value
+    or nan}}."""
+    if not name:
+        return {}
+    text = resources.files("sweeps").joinpath(f"data/{name}").read_text()
     out = {}
     for row in csv.DictReader(text.splitlines()):
         key = (row.pop("reference"), row.pop("metric"))
@@ -159,13 +164,12 @@ def paper_plots(out, results, run_names, conditions, pcfg, plant):
         i = index(name, gust)
         if i is None:
             return
-        n_ch = len(plant.channels)
-        chans = [c for c in range(n_ch) if plant.channels[c] not in ("cg_x", "cg_y")]
+        chans = plant_kinds.plotted_channels(plant)
         fig, axes = plt.subplots(len(chans), 1, figsize=(8, 2.6 * len(chans)), squeeze=False)
         for ax, c in zip(axes[:, 0], chans):
-            tr = results["pid"][0]
+            tr = next(iter(results.values()))[0]
             ax.plot(np.asarray(tr.t[i]), np.asarray(tr.r[i, :, c]), "k--", lw=1, label="reference")
-            for ctrl in ("pid", "ts_fuzzy", "g_controller"):
+            for ctrl in results:
                 tr = results[ctrl][0]
                 ax.plot(np.asarray(tr.t[i]), np.asarray(tr.y[i, :, c]), lw=1, label=LABEL[ctrl])
             ax.set_ylabel(plant.channels[c])
@@ -184,17 +188,18 @@ def paper_plots(out, results, run_names, conditions, pcfg, plant):
             tracking(name, False)
     if pcfg["gust_plot"]:
         tracking(pcfg["gust_plot"], True)
+    learning = [k for k in controller_kinds.REGISTRY.values() if k.learns and k.column in results]
     for name in pcfg["rule_plots"]:
         i = index(name, False)
-        if not name or i is None:
+        if not name or i is None or not learning:
             continue
-        tr = results["g_controller"][0]
+        tr = results[learning[0].column][0]
         fig, ax = plt.subplots(figsize=(8, 2.6))
         for c, ch in enumerate(plant.channels):
             ax.step(np.asarray(tr.t[i]), np.asarray(tr.n_rules[i, :, c]), where="post", label=ch)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("rules")
-        ax.set_title(f"G-controller rules: {name}")
+        ax.set_title(f"{learning[0].label} rules: {name}")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fname = out / f"rules_{_safe(name)}.png"

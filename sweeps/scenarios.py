@@ -24,12 +24,13 @@ import numpy as np
 
 from gcjax import loop, metrics, sensing
 from plants_jax import events as plant_events
-from sweeps import build, execution, montecarlo, scenarios_report, studies
+from sweeps import (build, controller_kinds, execution, montecarlo, plant_kinds,
+                    scenarios_report, studies)
 from sweeps.config import FREE, ConfigError, packaged
 
 SC_SCHEMA = {
     "seeds": 100,                      # N seeds per class
-    "controllers": ["pid", "ts", "g"],
+    "controllers": list(controller_kinds.REGISTRY),
     "reference": "const10",            # the first channel's reference (the others hold 0)
     "event_time": 20.0,                # s: payload, fault and sensing impairments start here
     "window": 5.0,                     # s: RMSE windows before and right after the event
@@ -40,9 +41,10 @@ SC_SCHEMA = {
     "band_every": 1,                   # keep every m-th recorded sample for the error band
     "classes": FREE,                   # name -> class table (CLASS_KEYS)
 }
-SCHEMA = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE, "g": build.G_SCHEMA,
-          "pid": build.PID_SCHEMA, "ts": build.TS_SCHEMA, "scenarios": SC_SCHEMA,
-          "execution": studies.TIMED_EXECUTION_SCHEMA, "output": studies.OUTPUT_SCHEMA}
+SCHEMA = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE,
+          **{n: k.schema for n, k in controller_kinds.REGISTRY.items()},
+          "scenarios": SC_SCHEMA, "execution": studies.TIMED_EXECUTION_SCHEMA,
+          "output": studies.OUTPUT_SCHEMA}
 #: a class's keys and their neutral defaults (docs/scenarios.md)
 CLASS_KEYS = {
     "randomise": {},                 # plant field -> [lo, hi] factor on its nominal value
@@ -59,12 +61,6 @@ CLASS_KEYS = {
     "dropout_length": 1.0,           # mean burst length, control steps (>= 1)
     "rate_limit": [0.0],             # |du/dt| per channel, u per s (0: none; one: all)
 }
-#: names of the plant randomisation besides the params' own fields
-ALIASES = {"fwmav": {"inertia": ("inertia_xx", "inertia_yy", "inertia_zz")},
-           "hexacopter": {"mass": ("mass_body",), "inertia": ("inertia_body",),
-                          "inertia_xx": (("inertia_body", 0),),
-                          "inertia_yy": (("inertia_body", 1),),
-                          "inertia_zz": (("inertia_body", 2),)}}
 EVENT_METRICS = ("rmse_before", "rmse_after", "rmse_late", "peak_before", "peak_after",
                  "recovery_time")
 STAT_METRICS = EVENT_METRICS + ("rmse", "n_bad_obs", "n_dropped", "n_rate_limited")
@@ -123,7 +119,7 @@ def check_class(cls, table, plant, n_ch):
     _span(_key(cls, "payload_mass"), c["payload_mass"], lo=0.0)
     for k in ("payload_x", "payload_y", "payload_z"):
         _span(_key(cls, k), c[k], lo=-1.0, hi=1.0)
-    n_act = plant_events.N_ACTUATORS[plant.name]
+    n_act = plant.events.n_actuators
     _scalar(_key(cls, "fault_actuator"), c["fault_actuator"], -1, n_act - 1, integer=True)
     _span(_key(cls, "fault_efficiency"), c["fault_efficiency"], lo=0.0, hi=100.0,
           what=" (% of nominal)")
@@ -137,11 +133,12 @@ def check_class(cls, table, plant, n_ch):
 
 def _targets(plant, pp, name, key):
     """[(field, index or None)] a randomisation name scales."""
-    alias = ALIASES.get(plant.name, {}).get(name)
+    aliases = dict(plant.events.aliases)
+    alias = aliases.get(name)
     if alias is not None:
         return [a if isinstance(a, tuple) else (a, None) for a in alias]
     if name not in pp._fields:
-        allowed = sorted(set(pp._fields) | set(ALIASES.get(plant.name, {})))
+        allowed = sorted(set(pp._fields) | set(aliases))
         raise ConfigError(f"config key {key}: unknown plant field (allowed: "
                           f"{', '.join(allowed)})")
     return [(name, None)]
@@ -191,7 +188,7 @@ def check_draws(cls, plant, pp, base, scale, spans, n, plant_over):
     """Every drawn plant passes the plant's own checks, and its principal inertia stays
     physical: positive, and the triangle inequalities hold (where the nominal airframe
     already breaks one, a draw may break it no further)."""
-    nominal = plant_events.triangle_defect(plant_events.principal_inertia(plant.name, pp))
+    nominal = plant_events.triangle_defect(plant_events.principal_inertia(plant, pp))
     limit = max(0.0, nominal) + 1e-6     # float32 params round at ~6e-8
     drawn = {sp[2] for sp in spans}
     axes = ("inertia_xx", "inertia_yy", "inertia_zz")
@@ -207,7 +204,7 @@ def check_draws(cls, plant, pp, base, scale, spans, n, plant_over):
             key, span = _culprit(spans, lambda f, j: f == bad)
             raise ConfigError(f"config key {key} = {span!r}: seed {i} draws "
                               f"{str(exc).splitlines()[0]}") from None
-        inert = plant_events.principal_inertia(plant.name, row)
+        inert = plant_events.principal_inertia(plant, row)
         d = plant_events.triangle_defect(inert)
         if d > limit:
             c = int(np.argmax([(inert[c] - inert[a] - inert[b]) / inert[c]
@@ -225,7 +222,7 @@ def check_draws(cls, plant, pp, base, scale, spans, n, plant_over):
 def draw_events(cls, c, plant, pp, n, event_time, dtype, rng, plant_over=None):
     """(loop.ScenarioEvents with [n] leading, host arrays; draws dict of [n] arrays)."""
     scale = draw_scale(cls, c, plant, pp, n, rng, plant_over)
-    n_act = plant_events.N_ACTUATORS[plant.name]
+    n_act = plant.events.n_actuators
     n_ch = len(plant.channels)
     d = {"payload_mass": rng.uniform(*c["payload_mass"], size=n)}
     pos = np.stack([rng.uniform(*c[k], size=n) for k in ("payload_x", "payload_y",
@@ -278,9 +275,9 @@ def prepare(cfg):
     n = _scalar("scenarios.seeds", sc["seeds"], 1, 10**7, integer=True)
     band_every = _scalar("scenarios.band_every", sc["band_every"], 1, 10**9, integer=True)
     montecarlo.check_turbulence_scales(sc, "scenarios")
-    if cfg["experiment"]["plant"] not in plant_events.N_ACTUATORS:
+    if cfg["experiment"]["plant"] not in plant_kinds.with_events():
         raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
-                          f"must be one of {', '.join(plant_events.N_ACTUATORS)} (the plants "
+                          f"must be one of {', '.join(plant_kinds.with_events())} (the plants "
                           f"with payload and fault models)")
     build.check_reference_id(sc["reference"], "scenarios.reference")
     setups = montecarlo.controller_setups(cfg, names)
@@ -356,7 +353,8 @@ def make_chunk_fn(sims, dt, dt_rec, band_every, t_event, window, band) -> execut
     def finish(row, shared, traces):
         out = {}
         for name, tr in traces.items():
-            for k, v in studies.run_metrics(tr, shared[3], dt, name == "g").items():
+            learns = controller_kinds.REGISTRY[name].learns
+            for k, v in studies.run_metrics(tr, shared[3], dt, learns).items():
                 out[f"{name}.{k}"] = v
             for k, v in event_metrics(tr, t_event, window, band, dt_rec).items():
                 out[f"{name}.{k}"] = v
@@ -374,16 +372,8 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     cfg, pl = study.cfg, study.plan if study.plan is not None else prepare(study.cfg)
     sc = cfg["scenarios"]
     names, n, setups, base = pl["names"], pl["n"], pl["setups"], pl["base"]
-    sims, params, ts_info = {}, {}, None
-    lat = pl["max_latency"]
-    for name in names:
-        if name == "ts":
-            ctrl, p, ts_info = montecarlo.train_ts(cfg, setups["pid"], study.out_dir)
-            sims["ts"] = studies.simulator(setups["pid"], controller=ctrl, max_latency=lat)
-            params["ts"] = p
-        else:
-            sims[name] = studies.simulator(setups[name], max_latency=lat)
-            params[name] = setups[name].ctrl_params
+    sims, params, fitted = montecarlo.simulators(cfg, names, setups, study.out_dir,
+                                                 max_latency=pl["max_latency"])
     t_setup = time.perf_counter() - t0
     C = len(pl["classes"])
     i_cls, i_seed = np.unravel_index(np.arange(C * n), (C, n))
@@ -418,7 +408,7 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     if studies.plots_enabled(study):
         rep.plot(t_rec[::pl["band_every"]], sc["event_time"], sc["window"])
     results = {"plant": base.plant.name, "n_seeds": n, "classes": pl["classes"],
-               "controllers": names, "stats": stats, "ts": ts_info,
+               "controllers": names, "stats": stats, **controller_kinds.fit_info(fitted),
                "horizon_steps": base.horizon_steps, "dt": base.dt,
                "event_time": sc["event_time"]}
     timings = {"setup": t_setup, "compile": info["compile_s"], "chunks": info["run_s"],
@@ -435,7 +425,7 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
 
 def add_arguments(parser):
     studies.add_common_arguments(parser)
-    parser.add_argument("--plant", choices=sorted(plant_events.N_ACTUATORS), default=None,
+    parser.add_argument("--plant", choices=plant_kinds.with_config("scenarios"), default=None,
                         help="run the packaged suite configs/scenarios_<plant>.toml (or "
                              "check that --config is for this plant)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per class "

@@ -6,9 +6,9 @@ import platform
 
 import numpy as np
 
-from sweeps import execution, montecarlo, studies
+from sweeps import controller_kinds, execution, montecarlo, studies
 
-LABEL = {"pid": "PID", "ts": "TS fuzzy", "g": "G-controller"}
+LABEL = {n: k.label for n, k in controller_kinds.REGISTRY.items()}
 #: table.md columns: (metric, heading)
 TABLE = (("rmse_before", "RMSE before"), ("rmse_after", "RMSE after"),
          ("rmse_late", "RMSE late"), ("peak_after", "peak |e| after"),

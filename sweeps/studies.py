@@ -29,11 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import gcjax
-from gcjax import loop, metrics, pid, sensing
+from gcjax import loop, metrics, sensing
 from plants_jax import events as plant_events
 from plants_jax import wind as wind_model
-from sweeps import build, config, execution, plotting
+from sweeps import build, config, controller_kinds, execution, plant_kinds, plotting
 from sweeps.config import FREE, ConfigError
 
 EXECUTION_SCHEMA = {"chunk_size": 64, "x64": False}
@@ -48,16 +47,19 @@ WIND_SCHEMA = {"gust": False,          # the [gust] table's discrete 1-cosine gu
 TURBULENCE = ("none", "light", "moderate", "severe")
 
 _PATH_RE = re.compile(
-    r"^(g|pid|plant|wind|events|sensing)(?:\.params)?\.([A-Za-z_]\w*)(?:\[(\d+)\])?$")
+    rf"^({'|'.join(controller_kinds.BUILT)}|plant|wind|events|sensing)(?:\.params)?"
+    r"\.([A-Za-z_]\w*)(?:\[(\d+)\])?$")
 #: the scenario sections of a path (the runs then carry loop.ScenarioEvents)
 EVENT_SECTIONS = ("events", "sensing")
 LATENCY_MAX = 1000
 
 
 def base_schema(*extra_sections):
-    """experiment, plant, g, pid, wind, gust, execution, output + the given sections."""
-    schema = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE, "g": build.G_SCHEMA,
-              "pid": build.PID_SCHEMA, "wind": WIND_SCHEMA, "gust": build.GUST_SCHEMA,
+    """experiment, plant, the built controllers' sections, wind, gust, execution, output +
+    the given sections."""
+    schema = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE,
+              **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
+              "wind": WIND_SCHEMA, "gust": build.GUST_SCHEMA,
               "execution": EXECUTION_SCHEMA, "output": OUTPUT_SCHEMA}
     for name, sec in extra_sections:
         schema[name] = sec
@@ -132,7 +134,7 @@ def time_split(sims, inputs, finish) -> execution.TimeSplit:
 
 class ParamPath(NamedTuple):
     text: str
-    section: str        # g | pid | plant | wind | events | sensing
+    section: str        # a built controller kind | plant | wind | events | sensing
     field: str
     index: int | None   # entry of a vector field; None = the whole field
 
@@ -159,30 +161,25 @@ class Setup(NamedTuple):
     horizon_steps: int
     record_every: int
     n_sub: int
-    kind: str                 # the controller kind of the runs: g | pid
+    kind: str                 # the controller kind of the runs (controller_kinds.BUILT)
     controller: object
     ctrl_params: object       # stacked over channels [n_ch, ...]
-    spec: object              # GSpec (g) or None
+    params_check: object      # fields of one channel -> params (the kind's own checks)
     channels: tuple
 
 
 def build_setup(cfg, kind="g", horizon=None, record_every=None) -> Setup:
-    """Plant and one controller (g or pid) from the checked config."""
+    """Plant and one controller of a built kind (controller_kinds.BUILT) from the checked
+    config."""
     exp = dict(cfg["experiment"])
     if record_every is not None:
         exp["record_every"] = record_every
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
     steps = build.horizon_steps(exp, dt, horizon)
-    if kind == "g":
-        ctrl, cp = build.build_g(cfg["g"], plant, dt)
-        spec = build.g_spec(cfg["g"])
-    elif kind == "pid":
-        ctrl, cp = build.build_pid(cfg["pid"], plant, dt)
-        spec = None
-    else:
-        raise ConfigError(f"controller {kind!r}: must be g or pid")
+    ck = controller_kinds.built(kind, "controller")
+    ctrl, cp = ck.build(cfg, plant, dt)
     return Setup(plant, pp, dt, steps, int(exp["record_every"]), int(exp["n_sub"]), kind, ctrl,
-                 cp, spec, tuple(plant.channels))
+                 cp, ck.params_check(cfg), tuple(plant.channels))
 
 
 def simulator(setup: Setup, controller=None, checkpoint=False, record_every=None, steps=None,
@@ -195,7 +192,7 @@ def simulator(setup: Setup, controller=None, checkpoint=False, record_every=None
 
 def params_of(setup: Setup, section):
     """The base params a path's section points into (controller params: [n_ch, ...])."""
-    if section in ("g", "pid"):
+    if section in controller_kinds.BUILT:
         return setup.ctrl_params
     if section == "plant":
         return setup.plant_params
@@ -208,10 +205,10 @@ def params_of(setup: Setup, section):
 def neutral_events(setup: Setup):
     """loop.ScenarioEvents that change nothing (host arrays): what a grid with events.* or
     sensing.* paths starts every run from."""
-    if setup.plant.name not in plant_events.N_ACTUATORS:
+    if not plant_events.supports(setup.plant):
         raise ConfigError(f"config key experiment.plant = {setup.plant.name!r}: scenario "
                           f"paths need a plant with payload and fault models "
-                          f"({', '.join(plant_events.N_ACTUATORS)})")
+                          f"({', '.join(plant_kinds.with_events())})")
     dtype = np.asarray(jax.tree_util.tree_leaves(setup.plant_params)[0]).dtype
     se = jax.tree_util.tree_map(np.asarray, sensing.neutral(len(setup.channels), dtype))
     return loop.ScenarioEvents(plant_events.neutral(setup.plant, setup.plant_params), se)
@@ -225,7 +222,7 @@ def max_latency(paths, points):
 
 def check_path(setup: Setup, path: ParamPath, where) -> int:
     """Check the path against the setup; returns the number of entries it names."""
-    if path.section in ("g", "pid") and path.section != setup.kind:
+    if path.section in controller_kinds.BUILT and path.section != setup.kind:
         raise ConfigError(f"config key {where} = {path.text!r}: this study runs the "
                           f"{setup.kind} controller (a {path.section}.* path needs "
                           f"controller = \"{path.section}\")")
@@ -237,13 +234,13 @@ def check_path(setup: Setup, path: ParamPath, where) -> int:
     if path.field not in fields:
         raise ConfigError(f"config key {where} = {path.text!r}: unknown field {path.field!r} "
                           f"of {path.section} (allowed: {', '.join(fields)})")
-    if path.section == "g" and path.field == "dt":
-        raise ConfigError(f"config key {where} = {path.text!r}: g.dt follows the plant "
-                          f"step (set experiment.dt)")
+    if path.section in controller_kinds.BUILT and path.field == "dt":
+        raise ConfigError(f"config key {where} = {path.text!r}: {path.section}.dt follows "
+                          f"the plant step (set experiment.dt)")
     leaf = np.asarray(getattr(tmpl, path.field))
     if not (np.issubdtype(leaf.dtype, np.floating) or path.text == "sensing.latency"):
         raise ConfigError(f"config key {where} = {path.text!r}: not a float parameter")
-    shape = leaf.shape[1:] if path.section in ("g", "pid") else leaf.shape
+    shape = leaf.shape[1:] if path.section in controller_kinds.BUILT else leaf.shape
     size = int(np.prod(shape)) if shape else 1
     if path.index is not None:
         if not shape:
@@ -259,7 +256,7 @@ def check_path(setup: Setup, path: ParamPath, where) -> int:
 def entries(setup: Setup, path: ParamPath):
     """The scalar entries a path names: itself, or one path per entry of a vector field."""
     tmpl = np.asarray(getattr(params_of(setup, path.section), path.field))
-    shape = tmpl.shape[1:] if path.section in ("g", "pid") else tmpl.shape
+    shape = tmpl.shape[1:] if path.section in controller_kinds.BUILT else tmpl.shape
     if path.index is not None or not shape:
         return [path]
     return [ParamPath(f"{path.section}.{path.field}[{i}]", path.section, path.field, i)
@@ -269,7 +266,7 @@ def entries(setup: Setup, path: ParamPath):
 def base_value(setup: Setup, path: ParamPath) -> float:
     """The base value of a scalar entry (channel 0 for controller fields)."""
     leaf = np.asarray(getattr(params_of(setup, path.section), path.field))
-    if path.section in ("g", "pid"):
+    if path.section in controller_kinds.BUILT:
         leaf = leaf[0]
     return float(leaf if path.index is None else leaf[..., path.index])
 
@@ -286,7 +283,7 @@ def apply_paths(paths, values, plant_params, ctrl_params, scenario):
     params [n_ch, ...]: every channel). Returns (plant_params, ctrl_params, scenario)."""
     for j, p in enumerate(paths):
         v = values[j]
-        if p.section in ("g", "pid"):
+        if p.section in controller_kinds.BUILT:
             ctrl_params = ctrl_params._replace(
                 **{p.field: _set_leaf(getattr(ctrl_params, p.field), p.index, v)})
         elif p.section == "plant":
@@ -351,15 +348,12 @@ def validate_point(setup: Setup, point, where):
     text = ", ".join(f"{p.text} = {v!r}" for p, v in point.items())
     try:
         for sec, items in by_section.items():
-            if sec in ("g", "pid"):
+            if sec in controller_kinds.BUILT:
                 for ch in range(len(setup.channels)):
                     fields = _host_fields(setup.ctrl_params, ch)
                     for p, v in items:
                         _set_host(fields, p, v)
-                    if sec == "g":
-                        gcjax.make_params(setup.spec, **fields)
-                    else:
-                        pid.make_pid_params(**{k: float(x) for k, x in fields.items()})
+                    setup.params_check(fields)
             elif sec in EVENT_SECTIONS:
                 for p, v in items:
                     _check_scenario_value(p, v)

@@ -8,14 +8,14 @@ times around the best point, each time shrinking the log-span by `shrink`. Sever
 (the hexacopter's) are tuned jointly: each loop's grid is flown with the other loops at
 their current best gains.
 """
-from sweeps import build, lawtune, paper
+from sweeps import build, controller_kinds, lawtune, paper, plant_kinds
 from sweeps.config import ConfigError, load
 
 SCHEMA = paper.SCHEMA
 
 
 def add_arguments(p):
-    p.add_argument("--plant", choices=["fwmav", "hexacopter"], default="fwmav")
+    p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
     p.add_argument("--config", default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--quiet", action="store_true")
@@ -54,8 +54,9 @@ def tune_setup(cfg):
 
 
 def pid_axes(tcfg):
-    """kp, ki, kd on the log range `tune.span`."""
-    return [lawtune.Axis(f, None, *lawtune.log_center(*tcfg["span"])) for f in ("kp", "ki", "kd")]
+    """The PID's gains (kp, ki, kd: `ControllerKind.gains`) on the log range `tune.span`."""
+    return [lawtune.Axis(f, None, *lawtune.log_center(*tcfg["span"]))
+            for f in controller_kinds.REGISTRY["pid"].gains]
 
 
 def tune(cfg, say=print):

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from sweeps import build, lawtune, paper
+from sweeps import build, lawtune, paper, plant_kinds
 from sweeps.config import ConfigError, load
 from sweeps.tune import tune_setup
 
@@ -20,7 +20,7 @@ SCHEMA = paper.SCHEMA
 
 
 def add_arguments(p):
-    p.add_argument("--plant", choices=["fwmav", "hexacopter"], default="fwmav")
+    p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
     p.add_argument("--config", default=None,
                    help="TOML config (default: configs/paper_PLANT.toml); its [g] is tuned")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -118,13 +118,12 @@ def test_pid_tuning_procedure_improves_on_its_start():
     assert cost["z"] < float(centre[0, 0])
 
 
-@pytest.mark.parametrize("name", ["paper_fwmav.toml", "paper_fwmav_pid_seeded.toml",
-                                  "paper_hexacopter.toml"])
+@pytest.mark.parametrize("name", sorted(p.name for p in config.packaged("").glob("paper_*.toml")))
 def test_packaged_paper_configs_prepare(name):
     """Every shipped paper config passes every check; the main one learns from scratch."""
     cfg = config.load(paper.SCHEMA, config.packaged(name))
     prepared = paper.prepare(cfg, quick=True)
-    alpha0 = np.asarray(prepared["g_params"].alpha_init)[0]
+    alpha0 = np.asarray(prepared["built"]["g"][1].alpha_init)[0]
     if name == "paper_fwmav.toml":
         np.testing.assert_array_equal(alpha0, [0.01, 0.001, 0.0])
         assert cfg["g"]["spec"]["prune"] and cfg["g"]["spec"]["consequent_inputs"]

@@ -77,13 +77,13 @@ def test_randomised_inertia_is_positive_definite_and_meets_the_triangle_inequali
         cfg["scenarios"]["seeds"] = 50
         plan = scenarios.prepare(cfg)
         pp = plan["base"].plant_params
-        name = plan["base"].plant.name
-        nominal = max(0.0, events.triangle_defect(events.principal_inertia(name, pp)))
+        plant = plan["base"].plant
+        nominal = max(0.0, events.triangle_defect(events.principal_inertia(plant, pp)))
         for ev in plan["events"]:
             s = ev.plant.scale
             for i in range(50):
                 row = type(pp)(*[np.asarray(p) * np.asarray(f)[i] for p, f in zip(pp, s)])
-                inertia = events.principal_inertia(name, row)
+                inertia = events.principal_inertia(plant, row)
                 assert np.all(inertia > 0)
                 assert events.triangle_defect(inertia) <= nominal + 1e-6
 

@@ -1,0 +1,77 @@
+"""The plant kinds the experiments know, as data: one entry per plant.
+
+An entry says how to build the plant from the experiment table and what the commands
+need to know of it beyond the `Plant` interface. Nothing outside this module chooses by
+a plant's name (tests/test_kinds.py greps for that); a command takes `--plant X` where
+its packaged config `COMMAND_X.toml` exists (`with_config`).
+"""
+from types import MappingProxyType
+from typing import Callable, Mapping, NamedTuple
+
+from plants_jax import Plant, events, fwmav, hexacopter
+from sweeps.config import ConfigError, packaged
+
+
+class PlantKind(NamedTuple):
+    name: str
+    factory: Callable[..., Plant]      # keyword options -> Plant (every option has a default)
+    #: experiment-table keys passed to the factory -> their allowed values
+    options: Mapping = MappingProxyType({})
+    #: channel -> the channel whose reference it follows (and is plotted with, not alone)
+    reference_alias: Mapping = MappingProxyType({})
+    #: the paper's own table for this plant (packaged `sweeps/data` CSV; "" = none)
+    paper_table: str = ""
+
+
+def choice(key, value, allowed):
+    """`value` must be one of `allowed` (one-line ConfigError naming `key`)."""
+    if value not in allowed:
+        raise ConfigError(f"config key {key} = {value!r}: must be one of {', '.join(allowed)}")
+    return value
+
+
+REGISTRY = MappingProxyType({k.name: k for k in (
+    PlantKind("fwmav", fwmav.fwmav, paper_table="bifw_table.csv",
+              options=MappingProxyType({"fidelity": ("resolved", "averaged"),
+                                        "attitude": ("hold", "free")})),
+    PlantKind("hexacopter", hexacopter.hexacopter,
+              reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"})),
+)})
+
+
+def build(exp) -> Plant:
+    """The plant the experiment table names, with the options its kind reads from it."""
+    kind = get(exp["plant"])
+    return kind.factory(**{k: choice(f"experiment.{k}", exp[k], allowed)
+                           for k, allowed in kind.options.items()})
+
+
+def get(name, key="experiment.plant") -> PlantKind:
+    """The registry entry of plant `name` (one-line ConfigError naming `key` if unknown)."""
+    return REGISTRY[choice(key, name, tuple(REGISTRY))]
+
+
+def of(plant) -> PlantKind:
+    """The registry entry of a built plant (an unregistered one, e.g. a test's, gets the
+    defaults: no alias, no paper table)."""
+    return REGISTRY.get(plant.name) or PlantKind(plant.name, lambda: plant)
+
+
+def with_config(command):
+    """The plants that have a packaged config `COMMAND_PLANT.toml` (the `--plant` choices)."""
+    return [n for n in REGISTRY if packaged(f"{command}_{n}.toml").is_file()]
+
+
+def with_events():
+    """The plants with payload and actuator-fault models (`plants_jax.events.supports`)."""
+    return [n for n, k in REGISTRY.items() if events.supports(k.factory())]
+
+
+def plotted_channels(plant):
+    """Indices of the channels plotted on their own (not following another's reference)."""
+    alias = of(plant).reference_alias
+    return [c for c, ch in enumerate(plant.channels) if ch not in alias]
+
+
+__all__ = ["PlantKind", "REGISTRY", "build", "get", "of", "with_config", "with_events",
+           "choice", "plotted_channels"]
