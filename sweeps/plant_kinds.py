@@ -8,7 +8,7 @@ its packaged config `COMMAND_X.toml` exists (`with_config`).
 from types import MappingProxyType
 from typing import Callable, Mapping, NamedTuple
 
-from plants_jax import Plant, events, fwmav, hexacopter
+from plants_jax import Plant, events, fwmav, hexacopter, small
 from sweeps.config import ConfigError, packaged
 
 
@@ -36,6 +36,7 @@ REGISTRY = MappingProxyType({k.name: k for k in (
                                         "attitude": ("hold", "free")})),
     PlantKind("hexacopter", hexacopter.hexacopter,
               reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"})),
+    PlantKind("vertical_mass", small.vertical_mass),
 )})
 
 

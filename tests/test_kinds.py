@@ -1,6 +1,7 @@
 """Kinds as data (sweeps/plant_kinds.py, sweeps/controller_kinds.py): the registries are the
 one place that chooses by a plant's or a controller's name, and a registered plant with a
 packaged config runs every command that takes `--plant`."""
+import json
 import re
 from pathlib import Path
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from plants_jax import events
-from sweeps import config, controller_kinds, grid, paper, plant_kinds
+from sweeps import cli, config, controller_kinds, grid, paper, plant_kinds
 from sweeps.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,7 +73,7 @@ def test_registry_entries_build_their_plant():
 
 def test_unknown_plant_and_option_are_one_line_errors():
     with pytest.raises(ConfigError, match=r"^config key experiment.plant = 'quad': must be "
-                                          r"one of fwmav, hexacopter$"):
+                                          r"one of fwmav, hexacopter, vertical_mass$"):
         plant_kinds.get("quad")
     with pytest.raises(ConfigError, match=r"experiment.fidelity = 'full': must be one of "
                                           r"resolved, averaged$"):
@@ -86,12 +87,28 @@ def test_command_choices_and_event_plants_come_from_the_registry():
     for name in plant_kinds.with_events():
         plant = plant_kinds.REGISTRY[name].factory()
         assert events.supports(plant) and plant.events.n_actuators >= 4
+    assert not events.supports(plant_kinds.REGISTRY["vertical_mass"].factory())
 
 
 def test_plotted_channels_leave_out_the_aliased_ones():
     hexa = plant_kinds.REGISTRY["hexacopter"].factory()
     assert [hexa.channels[c] for c in plant_kinds.plotted_channels(hexa)] == ["z", "roll",
                                                                              "pitch"]
+
+
+def test_vertical_mass_runs_the_paper_job(tmp_path):
+    """The plant added as one registry entry and one config runs the main job."""
+    out = tmp_path / "vm"
+    rc = cli.main(["paper", "--plant", "vertical_mass", "--quick", "--no-plots", "--quiet",
+                   "--out", str(out), "--set", "experiment.quick_horizon=2.0",
+                   "--set", 'paper.runs=["step_5_10", "custom"]'])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["plant"] == "vertical_mass" and summary["runs"] == 4
+    assert summary["counters"]["diverged_runs"] == {"pid": 0, "ts_fuzzy": 0,
+                                                    "g_controller": 0}
+    table = (out / "table.md").read_text()
+    assert "The paper gives no table for this plant" in table and "| custom | z |" in table
 
 
 def test_controller_registry_orders_and_needs():
@@ -115,7 +132,7 @@ def test_a_fitted_kind_cannot_be_swept():
         grid.prepare(cfg)
 
 
-@pytest.mark.parametrize("plant_name", ["fwmav", "hexacopter"])
+@pytest.mark.parametrize("plant_name", ["fwmav", "hexacopter", "vertical_mass"])
 def test_built_kinds_build_and_check_their_params(plant_name):
     """Every built kind builds from each packaged paper config; its host check accepts the
     built params and refuses a bad field with the component's one-line error."""
