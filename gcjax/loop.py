@@ -24,6 +24,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gcjax import sensing
 from gcjax._types import Obs
@@ -221,6 +222,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
 
     def start(plant_params, ctrl_params, scenario: Scenario) -> Carry:
         """The carry at t = 0 (step k = 0)."""
+        check_dt(ctrl_params, dt)
         sev = _parts(scenario)[1]
         pp0 = _run_params(plant_params, scenario)
         pstate = plant.init_state(pp0)
@@ -265,6 +267,24 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     simulate.advance = advance
     simulate.finish = finish
     return simulate
+
+
+def check_dt(ctrl_params, dt):
+    """One line where the controller params step at another dt than the loop (a params
+    `dt` field, any channel). Concrete params only: under jit or vmap the params are traced
+    and whoever built them answers for their dt (the sweeps give every controller the
+    experiment's)."""
+    got = getattr(ctrl_params, "dt", None)
+    if got is None:
+        return
+    try:
+        got = np.asarray(got, dtype=float)
+    except jax.errors.TracerArrayConversionError:
+        return
+    bad = ~np.isclose(got, dt, rtol=1e-6, atol=0.0)
+    if np.any(bad):
+        fail("ctrl_params.dt", float(f"{got[bad].ravel()[0] if got.ndim else got:.7g}"),
+             f"the loop's dt = {dt:g} s (make the controller's params with dt={dt:g})")
 
 
 def stack(trees):

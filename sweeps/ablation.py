@@ -20,7 +20,7 @@ import numpy as np
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
 from plants_jax import wind as wind_model
 from sweeps import (ablation_report, build, controller_kinds, execution, lawtune, plant_kinds,
-                    plotting, report)
+                    plotting)
 from sweeps.config import FREE, ConfigError, load, packaged
 
 CONDITIONS = ("none", "gust", "dryden")
@@ -359,14 +359,17 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
     floors = _floors(p)
     tables = ablation_report.write(out, rows, results, p, p["variants"], floors)
-    summary = {"command": "ablation", "plant": p["plant"].name, "config_file": str(config_file),
-               "config": cfg, "quick": bool(quick), "horizon_steps": p["steps"], "dt": p["dt"],
-               "runs": len(p["runs"]),
-               "variants": {k: VARIANTS[k][1] for k in p["variants"]},
-               "tuning": tuning, "timing": timing, "tables": tables, **report.environment()}
+    results_doc = {"plant": p["plant"].name, "quick": bool(quick), "horizon_steps": p["steps"],
+                   "dt": p["dt"], "runs": len(p["runs"]),
+                   "variants": {k: VARIANTS[k][1] for k in p["variants"]},
+                   "tuning": tuning, "tables": tables}
     if plots:
-        summary["plots"] = ablation_report.plots(out, results, p)
-    summary["wall_s"] = round(time.perf_counter() - t_start, 2)
+        results_doc["plots"] = ablation_report.plots(out, results, p)
+    timings = {**{k: t["wall_s"] for k, t in timing.items()},
+               "wall": round(time.perf_counter() - t_start, 2)}
+    summary = execution.summary("ablation", cfg, results_doc, timings,
+                                {k: t["traces"] for k, t in timing.items()},
+                                config_file=str(config_file))
     execution.atomic_write_json(out / "summary.json", summary)
     return summary
 
@@ -382,7 +385,7 @@ def run(args):
                         prepared=prepared)
     if not args.quiet:
         print((out / "ablation.md").read_text())
-        print(f"wrote {out}/ in {summary['wall_s']:.1f} s")
+        print(f"wrote {out}/ in {summary['run']['timings_s']['wall']:.1f} s")
         if not args.no_plots:
             plotting.available()            # one line where matplotlib is missing
     return 0

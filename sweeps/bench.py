@@ -729,7 +729,7 @@ def _use_devices(n):
 
 def run(args):
     from plants_jax.validate import fail
-    from sweeps import report
+    from sweeps import execution
 
     only = tuple(g.strip() for g in args.only.split(",") if g.strip())
     for g in only:
@@ -754,11 +754,11 @@ def run(args):
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        report.write_json_atomic(path, {
+        execution.atomic_write_json(path, {
             "command": "bench", "started_utc": started, "quick": bool(args.quick),
             "repeats": repeats, "wall_s": round(time.perf_counter() - t0, 3),
             "machine_peak": peak, "load_avg_end": os.getloadavg(), "rows": rows,
-            "table_md": table, **report.environment()})
+            "table_md": table, **execution.run_info()})
         say(f"wrote {path}")
     return 0
 

@@ -287,6 +287,15 @@ def run_info() -> dict:
     }
 
 
+def summary(command, cfg, results, timings, traces, **run):
+    """The summary.json of every command: `results` (what was computed) and `run` (the
+    command, its config, `run_info`, wall and compile times, trace counts, and `run`'s
+    extra keys)."""
+    return {"results": results,
+            "run": {"command": command, "config": cfg, **run_info(), "timings_s": timings,
+                    "traces": traces, **run}}
+
+
 # --------------------------------------------------------------------------- tracing
 
 

@@ -98,9 +98,9 @@ def run(args):
                         prepared=prepared)
     if not args.quiet:
         print((out / "table.md").read_text())
-        plotted = bool(summary.get("plots"))
+        plotted = bool(summary["results"].get("plots"))
         print(f"wrote {out}/ (table.csv, table.md, summary.json"
-              f"{', plots' if plotted else ''}) in {summary['wall_s']:.1f} s")
+              f"{', plots' if plotted else ''}) in {summary['run']['timings_s']['wall']:.1f} s")
         if not args.no_plots:
             plotting.available()            # one line where matplotlib is missing
     return 0
@@ -145,7 +145,8 @@ def prepare(cfg, quick=False):
 
 
 def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):
-    """Run every run x condition for the three controllers; write the outputs; return the summary."""
+    """Run every run x condition for every controller kind; write the outputs; return the
+    summary (`execution.summary`: results, run)."""
     t_start = time.perf_counter()
     exp = cfg["experiment"]
     p = prepared if prepared is not None else prepare(cfg, quick)
@@ -160,7 +161,7 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
 
     say(f"paper: {plant.name}, {len(runs)} runs x {len(CONTROLLERS)} controllers, "
         f"{steps} steps of {dt:g} s")
-    results, timing, fits = {}, {}, {}
+    results, timing, traces, fits = {}, {}, {}, {}
     for name, kind in controller_kinds.REGISTRY.items():
         if kind.fitted_on:
             base = controller_kinds.REGISTRY[kind.fitted_on].column
@@ -171,7 +172,8 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     for name, (_, _, c_s, r_s, n_tr) in results.items():
         if n_tr != 1:
             raise RuntimeError(f"{name}: the paper batch traced {n_tr} times, expected one compile")
-        timing[name] = {"compile_s": round(c_s, 3), "run_s": round(r_s, 3), "traces": n_tr}
+        timing[name] = {"compile_s": round(c_s, 3), "run_s": round(r_s, 3)}
+        traces[name] = n_tr
         say(f"  {name:13s} compile {c_s:6.2f} s, run {r_s:6.2f} s")
 
     out = Path(out)
@@ -181,19 +183,19 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     floors = unreachable_rows(plant, pp, dt, run_names, run_refs)
     n_ok, n_rows = report.write_tables(out, rows, paper_table, CONTROLLERS, METRICS, PAPER_METRIC,
                                        floors=floors)
-    summary = {
-        "command": "paper", "plant": plant.name, "config_file": str(config_file), "config": cfg,
-        "quick": bool(quick), "horizon_steps": steps, "dt": dt, "runs": len(runs),
-        "timing": timing, **{f"{n}_fit_rmse": f for n, f in fits.items()},
+    results_doc = {
+        "plant": plant.name, "quick": bool(quick), "horizon_steps": steps, "dt": dt,
+        "runs": len(runs), **{f"{n}_fit_rmse": f for n, f in fits.items()},
         "counters": _counters(results, run_names, conditions),
         "ordering_holds": {"rows": n_rows, "holds": n_ok}, "physically_unreachable": floors,
-        **report.environment(),
     }
     if plots:
-        summary["plots"] = report.paper_plots(out, results, run_names, conditions, cfg["paper"],
-                                              plant)
-    summary["wall_s"] = round(time.perf_counter() - t_start, 3)
-    report.write_json_atomic(out / "summary.json", summary)
+        results_doc["plots"] = report.paper_plots(out, results, run_names, conditions,
+                                                  cfg["paper"], plant)
+    timing["wall"] = round(time.perf_counter() - t_start, 3)
+    summary = execution.summary("paper", cfg, results_doc, timing, traces,
+                                config_file=str(config_file))
+    execution.atomic_write_json(out / "summary.json", summary)
     return summary
 
 

@@ -1,61 +1,16 @@
-"""Outputs of the paper job: tables beside the paper's, the run environment, plots."""
+"""Outputs of the paper job: tables beside the paper's, plots."""
 import csv
 import io
-import json
 import math
-import platform
-import subprocess
 from importlib import resources
 from pathlib import Path
 
-import jax
 import numpy as np
 
-from sweeps import controller_kinds, plant_kinds
+from sweeps import controller_kinds, execution, plant_kinds
 
 COND = {False: "", True: "_gust"}
 LABEL = {k.column: k.label for k in controller_kinds.REGISTRY.values()}
-
-
-def write_json_atomic(path, obj):
-    """Write JSON to a temporary file beside `path`, then rename it into place."""
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
-
-
-def write_text_atomic(path, text):
-    """`execution.atomic_write_text`: a `.tmp-*` file beside `path`, then a rename (a
-    leftover of a killed write is removed when the folder is next used)."""
-    from sweeps import execution
-    execution.atomic_write_text(str(path), text)
-
-
-def _json_default(o):
-    if isinstance(o, (np.generic,)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
-def environment():
-    """Versions, git revision and devices, for every summary.json."""
-    import chex
-    import optax
-
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parents[1], timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        rev = ""
-    return {
-        "versions": {"python": platform.python_version(), "jax": jax.__version__,
-                     "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else "",
-                     "numpy": np.__version__, "optax": optax.__version__,
-                     "chex": chex.__version__},
-        "git_revision": rev or "unknown",
-        "devices": [str(d) for d in jax.devices()],
-        "x64": bool(jax.config.jax_enable_x64),
-    }
 
 
 def paper_table(name="bifw_table.csv"):
@@ -123,7 +78,7 @@ def write_tables(out, rows, paper, controllers, metrics, paper_metric, floors=No
                           f"{LABEL.get(lo_p, '-')} | {holds or '-'} |")
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerows(lines)
-    write_text_atomic(out / "table.csv", buf.getvalue())
+    execution.atomic_write_text(out / "table.csv", buf.getvalue())
     agree = [ln for ln in lines[1:] if ln[-1] != ""]
     n_ok = sum(ln[-1] == "True" for ln in agree)
     if paper:
@@ -139,7 +94,7 @@ def write_tables(out, rows, paper, controllers, metrics, paper_metric, floors=No
                  + "".join(f"| {r} | {f['rmse_floor']:.3f} | {f['acc_range']} | "
                            f"{f['peak_acc_needed']} |\n" for r, f in floors.items()))
         md = [_mark_unreachable(ln, floors) for ln in md]
-    write_text_atomic(out / "table.md", head + "\n".join(md) + "\n")
+    execution.atomic_write_text(out / "table.md", head + "\n".join(md) + "\n")
     return n_ok, len(agree)
 
 

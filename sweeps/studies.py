@@ -590,11 +590,9 @@ def open_study(args, command, schema, prepare=None) -> Study:
 def write_summary(study: Study, command, results, timings, traces, chunks=None):
     """summary.json: `results` (what was computed, identical on resume) and `run` (config,
     versions, git revision, devices, wall and compile times, trace counts, chunk counts)."""
-    run = {"command": command, "study_id": study.study_id, "config": study.cfg,
-           **execution.run_info(), "timings_s": timings, "traces": traces,
-           "resumed": study.resume, "chunks": chunks}
-    execution.atomic_write_json(os.path.join(study.out_dir, "summary.json"),
-                                {"results": results, "run": run})
+    execution.atomic_write_json(os.path.join(study.out_dir, "summary.json"), execution.summary(
+        command, study.cfg, results, timings, traces, study_id=study.study_id,
+        resumed=study.resume, chunks=chunks))
 
 
 def plots_enabled(study: Study):

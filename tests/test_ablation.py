@@ -109,13 +109,13 @@ def test_tiny_run_writes_every_output(tmp_path):
     assert {r["reference"] for r in rows if r["set"] == "heldout"} == {"ho_chirp_a1"}
     assert all(np.isfinite(float(r["rmse"])) for r in rows)
     s = json.loads((out / "summary.json").read_text())
-    assert all(v["traces"] == 1 for v in s["timing"].values())
-    assert set(s["tuning"]) == {"fixed_law", "g_full", "oracle"}
+    assert s["run"]["traces"] == {v: 1 for v in VARIANTS}
+    assert set(s["results"]["tuning"]) == {"fixed_law", "g_full", "oracle"}
     d = np.load(out / "diagnostics.npz")
     assert d["g_full/alpha"].shape == (n_runs, 2, 3)
     frozen = d["g_frozen_alpha/alpha"]
     np.testing.assert_array_equal(frozen, np.broadcast_to(frozen[:, :1], frozen.shape))
-    g = s["config"]["g"]
+    g = s["run"]["config"]["g"]
     bound = g["params"]["g0"] * g["spec"]["capacity"] * (1 + len(g["spec"]["consequent_inputs"]))
     assert np.all(d["g_full/G_trace"] <= bound + 1e-9) and np.all(d["g_full/G_min_eig"] > 0)
     assert np.all(np.isnan(d["fixed_law/G_trace"]))

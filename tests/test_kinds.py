@@ -103,7 +103,7 @@ def test_vertical_mass_runs_the_paper_job(tmp_path):
                    "--out", str(out), "--set", "experiment.quick_horizon=2.0",
                    "--set", 'paper.runs=["step_5_10", "custom"]'])
     assert rc == 0
-    summary = json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())["results"]
     assert summary["plant"] == "vertical_mass" and summary["runs"] == 4
     assert summary["counters"]["diverged_runs"] == {"pid": 0, "ts_fuzzy": 0,
                                                     "g_controller": 0}

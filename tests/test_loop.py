@@ -143,6 +143,29 @@ def test_bad_build_arguments():
         loop.build_simulate(plant, pid.pid_controller(), horizon_steps=100, dt=0.0)
 
 
+def test_controller_params_at_another_dt_are_one_line(setup):
+    """The loop owns dt: params made for another step (make_params' default 1e-3 in a
+    10 ms loop) stop a concrete call with one line naming both; a matching channel does
+    not hide a mismatched one; under jit the builder answers for dt (nothing raised)."""
+    plant, pp, ctrl, gp, sc = setup
+    sim = loop.build_simulate(plant, ctrl, horizon_steps=10, dt=plant.dt)
+    one = jax.tree_util.tree_map(lambda x: x[0], sc)
+    spec = gcjax.GSpec(capacity=4)
+    wrong = loop.stack([gcjax.make_params(spec)])
+    with pytest.raises(ValueError, match=r"^ctrl_params.dt = 0.001: must be the loop's dt = "
+                                         r"0.01 s \(make the controller's params with "
+                                         r"dt=0.01\)$"):
+        sim(pp, wrong, one)
+    with pytest.raises(ValueError, match=r"ctrl_params.dt = 0.02"):
+        sim.start(pp, gp._replace(dt=jnp.asarray([0.02])), one)
+    mixed = loop.stack([pid.make_pid_params(dt=0.01), pid.make_pid_params(dt=0.005)])
+    with pytest.raises(ValueError, match=r"ctrl_params.dt = 0.005"):
+        loop.check_dt(mixed, 0.01)
+    loop.check_dt(mixed._replace(dt=jnp.full((2,), 0.01)), 0.01)
+    assert int(sim(pp, gp, one).n_steps) == 10
+    assert int(jax.jit(sim)(pp, wrong, one).n_steps) == 10
+
+
 def _ignoring_saturation(ctrl):
     """The same controller told the actuator is never saturated (anti-windup defeated)."""
     def update(state, obs, params):

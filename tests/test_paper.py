@@ -26,8 +26,8 @@ def small_run(tmp_path_factory):
 
 def test_one_compile_per_controller_kind(small_run):
     _, summary = small_run
-    assert set(summary["timing"]) == set(paper.CONTROLLERS)
-    assert all(t["traces"] == 1 for t in summary["timing"].values())
+    assert summary["run"]["traces"] == {c: 1 for c in paper.CONTROLLERS}
+    assert set(summary["run"]["timings_s"]) == {*paper.CONTROLLERS, "wall"}
 
 
 def test_outputs_written(small_run):
@@ -38,9 +38,11 @@ def test_outputs_written(small_run):
     # 3 runs x 2 conditions x 3 metrics, plus the header
     assert len(lines) == 1 + 3 * 2 * len(paper.METRICS)
     saved = json.loads((out / "summary.json").read_text())
-    assert saved["runs"] == 6 and saved["git_revision"]
-    assert "tracking_sine1.png" in saved["plots"] and "rules_sine1.png" in saved["plots"]
-    assert summary["counters"]["diverged_runs"] == {c: 0 for c in paper.CONTROLLERS}
+    assert saved["results"]["runs"] == 6 and saved["run"]["git"]["commit"]
+    assert saved["run"]["command"] == "paper" and saved["run"]["versions"]["jax"]
+    plots = saved["results"]["plots"]
+    assert "tracking_sine1.png" in plots and "rules_sine1.png" in plots
+    assert summary["results"]["counters"]["diverged_runs"] == {c: 0 for c in paper.CONTROLLERS}
 
 
 def test_table_numbers_match_the_stored_table(small_run):
@@ -144,7 +146,7 @@ def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypat
     not list them among what it wrote."""
     def fake_run_paper(cfg, out, **kw):
         (Path(out) / "table.md").write_text("| table |\n")
-        return {"wall_s": 1.0, "plots": []}
+        return {"results": {"plots": []}, "run": {"timings_s": {"wall": 1.0}}}
     monkeypatch.setattr(paper, "run_paper", fake_run_paper)
     monkeypatch.setattr(paper.execution, "claim_out_dir",
                         lambda out, prepare: Path(out).mkdir(parents=True))
