@@ -123,7 +123,8 @@ def make_params(spec: GSpec, **overrides) -> GParams:
         fail("g_leak", v["g_leak"], f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of "
              "itself and g0·I)")
     if not v["alpha_min"][0] > 0:
-        fail("alpha_min", v["alpha_min"], "a vector whose first entry is > 0 (alpha1 never reaches 0)")
+        fail("alpha_min", v["alpha_min"],
+             "a vector whose first entry is > 0 (alpha1 never reaches 0)")
     if np.any(v["alpha_min"] > v["alpha_max"]):
         fail("alpha_max", v["alpha_max"], f"entrywise >= alpha_min = {v['alpha_min'].tolist()}")
     if np.any(v["alpha_init"] < v["alpha_min"]) or np.any(v["alpha_init"] > v["alpha_max"]):

@@ -191,7 +191,8 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         big = jnp.any(jnp.stack([jnp.any(jnp.abs(x) > diverge_bound) for x in leaves]))
         diverged = c.diverged | ~finite | big
         # A diverged run freezes its plant so nothing non-finite spreads (also into gradients).
-        new_plant = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), c.plant, new_plant)
+        new_plant = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), c.plant,
+                                           new_plant)
         e = r - y
         carry = Carry(new_plant, ctrl, wstate, key, sat,
                       c.sum_e2 + jnp.where(diverged, 0.0, e * e),

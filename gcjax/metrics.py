@@ -139,8 +139,9 @@ def summarize(t, y, r, u, n_rules, ref_params, info=None, settle_frac=0.02,
     """Scalars of one channel's run: traces t, y, r, u, n_rules of shape [T].
 
     Keys: rmse, rmse_late (after LATE_AFTER s; the whole run if shorter), rise_time,
-    settling_time, t10, t90, max_abs_u, final_rules, max_rules, mean_rules, nonfinite; with `info` (dict of [T] traces holding grew/pruned/merged),
-    also n_grown, n_pruned, n_merged. Rise/settling are NaN when anything is non-finite.
+    settling_time, t10, t90, max_abs_u, final_rules, max_rules, mean_rules, nonfinite;
+    with `info` (dict of [T] traces holding grew/pruned/merged), also n_grown, n_pruned,
+    n_merged. Rise/settling are NaN when anything is non-finite.
     """
     y, r, u = jnp.asarray(y), jnp.asarray(r), jnp.asarray(u)
     nonfinite = ~(jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(r)))

@@ -3,8 +3,9 @@
 It keeps the rules in a Python list (append on grow, delete on prune/merge) and
 the global G as a matrix that gains and loses blocks with them, so that it shares
 no structure with the padded JAX controller in `gcjax`; the agreement tests
-compare the two step by step. It is also the speed baseline of `python -m sweeps bench`. It lives in the
-package (not in tests/) so the bench runs from an installed wheel.
+compare the two step by step. It is also the speed baseline of `python -m sweeps
+bench`. It lives in the package (not in tests/) so the bench runs from an installed
+wheel.
 
 Step numbers in the comments refer to "One step, in order" in docs/controller.md.
 """

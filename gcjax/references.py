@@ -139,7 +139,8 @@ PRESETS = {**_BIFW, **_TRAIN, **_HELDOUT, **_HEXA}
 
 
 def _pad_knots(kt, kr):
-    """Validate knots (2..N_KNOTS, strictly increasing) and pad to N_KNOTS by holding the last value."""
+    """Validate knots (2..N_KNOTS, strictly increasing) and pad to N_KNOTS by holding the
+    last value."""
     kt = finite("knots_t", kt).reshape(-1)
     kr = finite("knots_r", kr).reshape(-1)
     if not 2 <= kt.size <= N_KNOTS:
@@ -170,7 +171,8 @@ def make_reference(name: str, **overrides) -> RefParams:
         fields[key] = value
     kind = fields["kind"]
     kind = KINDS[kind] if isinstance(kind, str) and kind in KINDS else kind
-    if isinstance(kind, bool) or not isinstance(kind, (int, np.integer)) or kind not in KINDS.values():
+    if (isinstance(kind, bool) or not isinstance(kind, (int, np.integer))
+            or kind not in KINDS.values()):
         fail("kind", kind, f"one of {', '.join(KINDS)} or its code 0..{len(KINDS) - 1}")
     scalars = {}
     for key in ("offset", "amp", "freq", "duty", "t0", "t1", "a1", "t2", "a2", "chirp_rate",

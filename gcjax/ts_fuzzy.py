@@ -9,8 +9,9 @@ t-norm, first-order consequents:
 
 `fit_ts` trains it: k-means for the premise centres (fixed iterations, quantile
 init, deterministic), widths from each cluster's spread, then ridge-regularised least
-squares for the consequents (per rule, firing-weighted, by default; or global). With ∫e as an input the controller integrates
-conditionally (frozen while the actuator is saturated), like the PID.
+squares for the consequents (per rule, firing-weighted, by default; or global). With
+∫e as an input the controller integrates conditionally (frozen while the actuator is
+saturated), like the PID.
 
 A non-finite `e` or `edot` makes the step a hold, as in the PID: the state is kept bit
 for bit except `n_bad_obs`, the output is the last output (`u_last`).

@@ -670,7 +670,8 @@ def markdown(rows):
     out = [HEADER, "|" + "---|" * (HEADER.count("|") - 1)]
     for r in rows:
         name = _name(r)
-        vs_nb = [f"{_fmt(r.get(f'vs_numba_{t}t'), '.2f')} ({_fmt(r.get(f'vs_numba_{t}t_cpu'), '.2f')})"
+        vs_nb = [f"{_fmt(r.get(f'vs_numba_{t}t'), '.2f')} "
+                 f"({_fmt(r.get(f'vs_numba_{t}t_cpu'), '.2f')})"
                  if f"vs_numba_{t}t" in r else "-" for t in (2, 1)]
         comp = (f"{r['compile_s']:.2f} ({r['compile_cpu_s']:.2f})" if "compile_s" in r else "-")
         mib = _fmt(r["peak_bytes"] / 2 ** 20, ".1f") if r.get("peak_bytes") else "-"

@@ -98,7 +98,8 @@ def merge(schema, user, prefix=""):
 
 
 def parse_set(item):
-    """'a.b.c=value' -> (['a','b','c'], value); the value is read as TOML (bare words as strings)."""
+    """'a.b.c=value' -> (['a','b','c'], value); the value is read as TOML (bare words as
+    strings)."""
     if "=" not in item:
         raise ConfigError(f"--set {item!r}: must look like dotted.key=value")
     key, raw = item.split("=", 1)

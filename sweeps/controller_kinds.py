@@ -92,7 +92,8 @@ def _ts_check(cfg, need_train=False):
 #: in the order the paper job runs them (a fitted kind after the one it is fitted on)
 REGISTRY = MappingProxyType({k.name: k for k in (
     ControllerKind("pid", "pid", "PID", build.PID_SCHEMA, _build_pid, _pid_check,
-                   gains=("kp", "ki", "kd"), bounds=MappingProxyType({"tau_d": (0.0, _INF, False, False),
+                   gains=("kp", "ki", "kd"),
+                   bounds=MappingProxyType({"tau_d": (0.0, _INF, False, False),
                                             "u_max": (0.0, _INF, True, False)})),
     ControllerKind("ts", "ts_fuzzy", "TS fuzzy", build.TS_SCHEMA, fitted_on="pid",
                    fit=_ts_fit, restore=_ts_restore, check=_ts_check),

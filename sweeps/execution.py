@@ -861,7 +861,9 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
         from tqdm import tqdm
         bar = tqdm(total=n_chunks * segments, initial=seg_before, desc=desc, unit="seg",
                    disable=quiet or not is_writer(), file=sys.stderr, dynamic_ncols=True)
-        put = (lambda tree: jax.tree_util.tree_map(lambda x: to_global(x, row_sh), tree))
+        def put(tree):
+            return jax.tree_util.tree_map(lambda x: to_global(x, row_sh), tree)
+
         t_run = time.perf_counter()
         for i in todo:
             lo, hi = i * chunk_rows, min((i + 1) * chunk_rows, n)

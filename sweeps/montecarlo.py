@@ -242,8 +242,8 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (base.plant_params, params, np.zeros((len(base.channels),), dtype))
     res, info = studies.run_chunks(study, make_chunk_fn(sims, base.dt, band_every), batch,
-                                   shared, segments, "montecarlo", quiet=quiet, chunk_delay=chunk_delay,
-                                   segment_delay=segment_delay)
+                                   shared, segments, "montecarlo", quiet=quiet,
+                                   chunk_delay=chunk_delay, segment_delay=segment_delay)
     t1 = time.perf_counter()
     if not execution.is_writer():
         return None

@@ -90,7 +90,8 @@ def write_tables(out, rows, paper, controllers, metrics, paper_metric, floors=No
         head += ("\nRuns marked *physically unreachable*: the vehicle's acceleration range "
                  "cannot follow them; the floor is the lowest RMSE any controller can reach "
                  "(gcjax.tracking_floor, thrust range at rest).\n\n| run | RMSE floor | "
-                 "acceleration range (m/s²) | peak acceleration needed (m/s²) |\n|---|---|---|---|\n"
+                 "acceleration range (m/s²) | peak acceleration needed (m/s²) |\n"
+                 "|---|---|---|---|\n"
                  + "".join(f"| {r} | {f['rmse_floor']:.3f} | {f['acc_range']} | "
                            f"{f['peak_acc_needed']} |\n" for r, f in floors.items()))
         md = [_mark_unreachable(ln, floors) for ln in md]

@@ -69,7 +69,8 @@ def _candidates(tree):
     for node in ast.walk(tree):
         line = getattr(node, "lineno", 0)
         if isinstance(node, (ast.BinOp, ast.BoolOp)) and type(node.op) in SWAP_OPS:
-            yield node, "op", line, f"{type(node.op).__name__} -> {SWAP_OPS[type(node.op)].__name__}"
+            swap = SWAP_OPS[type(node.op)].__name__
+            yield node, "op", line, f"{type(node.op).__name__} -> {swap}"
         elif isinstance(node, ast.Compare):
             for i, op in enumerate(node.ops):
                 if type(op) in SWAP_OPS:

@@ -167,7 +167,8 @@ def test_merge_on_a_tie_of_counts_stays_in_the_winners_slot(mode):
                                            state.count))
     state, u_j, info_j = ctrl.update(state, _obs(*TWO_RULES[0]), params)
     u_r, info_r = ref.step(*TWO_RULES[0])
-    assert info_r["case"] == int(info_j["case"]) == 1 and info_r["merged"] and bool(info_j["merged"])
+    assert info_r["case"] == int(info_j["case"]) == 1
+    assert info_r["merged"] and bool(info_j["merged"])
     assert ref.n_merge_into_partner == 0 and len(ref.rules) == 1
     np.testing.assert_allclose(float(u_j), u_r, **TOL)
     # the merged rule carries the winner's G (it learned on every step, the partner's on

@@ -115,7 +115,8 @@ def test_ts_hand_computed_two_rules():
     assert int(info["n_rules"]) == 2 and int(info["case"]) == -1 and set(info) == set(INFO_KEYS)
     # untrained default params give u = 0
     p0 = TS.make_ts_params()
-    assert float(TS.ts_controller().update(TS.ts_controller().init(p0), make_obs(e, ed), p0)[1]) == 0.0
+    ts = TS.ts_controller()
+    assert float(ts.update(ts.init(p0), make_obs(e, ed), p0)[1]) == 0.0
 
 
 def test_ts_softmax_never_nan_far_from_rules():
@@ -170,7 +171,8 @@ def mass_loop(ctrl, params, ref, n=1000, dt=0.01, m=1.0, c=0.5, u_sat=15.0):
         ua = jnp.clip(u, -u_sat, u_sat)
         x, v = x + dt * v, v + dt * (ua - c * v) / m
         integ = cs.integral
-        return ((x, v), cs, jnp.abs(u) >= u_sat), (r - obs.y, jnp.stack([obs.e, obs.edot, integ]), u)
+        return (((x, v), cs, jnp.abs(u) >= u_sat),
+                (r - obs.y, jnp.stack([obs.e, obs.edot, integ]), u))
 
     zero = jnp.zeros(())
     carry0 = ((zero, zero), ctrl.init(params), jnp.asarray(False))

@@ -1,4 +1,5 @@
-"""Invariants of the padded G-controller: masking, slot reuse, SPD, repair, vmap, retrace, anti-windup.
+"""Invariants of the padded G-controller: masking, slot reuse, SPD, repair, vmap, retrace,
+anti-windup.
 
 One jitted scan runner per spec (fixed horizon T) serves every test, so the module
 compiles a handful of programs only.
@@ -175,7 +176,8 @@ def test_inactive_slots_are_inert(busy_run, allow_growth):
     clean = at(states, t0)
     dirty = plant_garbage(spec, clean, seed=t0)
     ref = jax.tree_util.tree_map(jnp.asarray, clean)
-    params = p if allow_growth else gcjax.make_params(spec, **{**BUSY, "g": 1.0})  # D < 1: no growth
+    # D < 1: no growth
+    params = p if allow_growth else gcjax.make_params(spec, **{**BUSY, "g": 1.0})
     run = runner(spec)
     out_c = host(run(ref, obs_seq(7), params)[1])
     out_d = host(run(like(dirty, ref), obs_seq(7), params)[1])
@@ -187,7 +189,7 @@ def test_inactive_slots_are_inert(busy_run, allow_growth):
 @pytest.mark.parametrize("event", ["pruned", "merged"])
 def test_freed_slot_is_reset_and_reused_like_fresh(busy_run, event):
     spec, p, (_, info, states), obs = busy_run
-    n, idx = spec.n, np.arange(R)
+    n = spec.n
     fresh = host(gcjax.g_controller(spec).init(p))
     other = "pruned" if event == "merged" else "merged"
     run = runner(spec)
@@ -463,7 +465,8 @@ def test_anti_windup_freezes_learning_while_saturated(mode):
         was = h0.active
         same = [np.array_equal(st.int_e, np.full(T, h0.int_e)),
                 np.array_equal(st.alpha, np.broadcast_to(h0.alpha, st.alpha.shape)),
-                np.array_equal(st.omega[:, was], np.broadcast_to(h0.omega[was], st.omega[:, was].shape)),
+                np.array_equal(st.omega[:, was],
+                               np.broadcast_to(h0.omega[was], st.omega[:, was].shape)),
                 np.array_equal(st.G, np.broadcast_to(h0.G, st.G.shape))]
         assert all(same) if frozen else not any(same), same
         # Structure learning goes on while saturated.

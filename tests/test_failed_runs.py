@@ -35,7 +35,8 @@ def test_diverged_run_has_nan_metrics_and_its_divergence_time():
     for k in metrics.DIVERGED_NAN:
         assert np.isnan(np.asarray(m[k])[0]).all(), k
     assert np.isfinite(np.asarray(m["rmse"])[1]).all()
-    assert np.isnan(np.asarray(loop.rmse(tr))[0, 0]) and np.isfinite(np.asarray(loop.rmse(tr))[1, 0])
+    rmse = np.asarray(loop.rmse(tr))
+    assert np.isnan(rmse[0, 0]) and np.isfinite(rmse[1, 0])
     assert np.asarray(m["blown_up"]).tolist() == [[True], [False]]
     # the divergence time: the step whose integration first left the bound, per the same
     # runs without a bound (fine records), to within the stride of 3 steps

@@ -75,7 +75,9 @@ def test_substeps_are_n_steps_of_dt_over_n(n_sub):
 
 
 def test_pytree_leaves_step_independently_and_keep_dtypes():
-    f = lambda s: {"a": -2.0 * s["a"], "b": (s["b"][0] * jnp.asarray([1.0, -3.0], s["b"][0].dtype),)}  # noqa: E731
+    def f(s):
+        return {"a": -2.0 * s["a"], "b": (s["b"][0] * jnp.asarray([1.0, -3.0], s["b"][0].dtype),)}
+
     s0 = {"a": jnp.asarray(1.5), "b": (jnp.asarray([1.0, 2.0], jnp.float32),)}
     out = integrate.rk4_step(f, s0, 0.1)
     assert out["a"].dtype == jnp.float64 and out["b"][0].dtype == jnp.float32

@@ -103,7 +103,8 @@ def test_pid_tracks_small_plant():
     plant = small.vertical_mass()
     pp = plant.make_params()
     cp = loop.stack([pid.make_pid_params(kp=0.3, ki=0.1, kd=0.3, dt=plant.dt)])
-    sc = loop.Scenario(loop.stack([references.make_reference("step", t1=1.0, a1=2.0, t2=1.0, a2=0.0)]),
+    ref = references.make_reference("step", t1=1.0, a1=2.0, t2=1.0, a2=0.0)
+    sc = loop.Scenario(loop.stack([ref]),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
     tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), horizon_steps=3000,
                                      dt=plant.dt))(pp, cp, sc)

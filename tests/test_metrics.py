@@ -65,7 +65,8 @@ def test_nan_cases_and_zero_settling():
 
 def test_rmse_known_signals():
     t = jnp.linspace(0.0, 10.0, 100_000, endpoint=False)
-    assert float(M.rmse(jnp.sin(2 * jnp.pi * t), 0.0 * t)) == pytest.approx(1 / math.sqrt(2), rel=1e-9)
+    assert float(M.rmse(jnp.sin(2 * jnp.pi * t), 0.0 * t)) == pytest.approx(1 / math.sqrt(2),
+                                                                             rel=1e-9)
     assert float(M.rmse(t * 0 + 3.0, t * 0 + 1.0)) == pytest.approx(2.0)
     mask = t >= 5.0
     e = jnp.where(mask, 1.0, 100.0)
@@ -97,7 +98,8 @@ def test_step_5_10_rise_is_about_21s(step_runs):
     t90 = 20 + TAU * math.log((10 - y20) / 1.0)
     assert float(s["rise_time"]) == pytest.approx(t90 - t10, abs=1e-3)
     assert 20.0 < float(s["rise_time"]) < 22.0
-    assert float(s["settling_time"]) == pytest.approx(20 + TAU * math.log((10 - y20) / 0.2), abs=1e-3)
+    assert float(s["settling_time"]) == pytest.approx(20 + TAU * math.log((10 - y20) / 0.2),
+                                                      abs=1e-3)
     # MATLAB's |y - y_final| band and the tracking band |y - r| agree on step references
     si = STEP_INFO(t, y, 0.0, 10.0, r)
     assert float(si["settling_time"]) == pytest.approx(float(s["settling_time"]), abs=1e-9)

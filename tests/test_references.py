@@ -100,7 +100,8 @@ def test_vmap_mixed_kinds_equals_single(batch):
         np.testing.assert_array_equal(rb[i], r1)
         np.testing.assert_array_equal(db[i], d1)
     # scalar t under vmap (the loop's use) agrees with the [T] evaluation
-    rs, _ = jax.jit(jax.vmap(jax.vmap(R.reference, in_axes=(0, None)), in_axes=(None, 0)))(t, stacked)
+    per_run = jax.vmap(jax.vmap(R.reference, in_axes=(0, None)), in_axes=(None, 0))
+    rs, _ = jax.jit(per_run)(t, stacked)
     np.testing.assert_allclose(rs, rb, atol=1e-12)
 
 

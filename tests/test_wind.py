@@ -1,4 +1,5 @@
-"""Wind: 1-cosine gust profile, exact Dryden discretisation and statistics, keys, batching, errors."""
+"""Wind: 1-cosine gust profile, exact Dryden discretisation and statistics, keys, batching,
+errors."""
 import functools
 import math
 import re
@@ -337,7 +338,8 @@ def test_gradients_are_finite_and_right():
 
 
 def test_float32_params_give_float32_wind():
-    p = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), wind.dryden("light", gust_amplitude=3.0))
+    p = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32),
+                               wind.dryden("light", gust_amplitude=3.0))
     ws = wind.init(jax.random.PRNGKey(0), p)
     ws, v_air = jax.jit(wind.step)(ws, 2.5, 0.01, p)
     assert v_air.dtype == jnp.float32 and ws.xv.dtype == jnp.float32
@@ -348,9 +350,11 @@ def test_float32_params_give_float32_wind():
 
 
 @pytest.mark.parametrize("call,pattern", [
-    (lambda: wind.make_params(gust_amplitude=-1.0), r"^gust_amplitude = -1\.0: must be in \[0, inf\]$"),
+    (lambda: wind.make_params(gust_amplitude=-1.0),
+     r"^gust_amplitude = -1\.0: must be in \[0, inf\]$"),
     (lambda: wind.make_params(gust_ramp_up=0.0), r"^gust_ramp_up = 0\.0: must be in \(0, inf\]$"),
-    (lambda: wind.make_params(gust_ramp_down=-2.0), r"^gust_ramp_down = -2\.0: must be in \(0, inf\]$"),
+    (lambda: wind.make_params(gust_ramp_down=-2.0),
+     r"^gust_ramp_down = -2\.0: must be in \(0, inf\]$"),
     (lambda: wind.make_params(gust_hold=-0.5), r"^gust_hold = -0\.5: must be in \[0, inf\]$"),
     (lambda: wind.make_params(gust_start=float("nan")), r"^gust_start = nan: must be finite$"),
     (lambda: wind.make_params(w20=-3.0), r"^w20 = -3\.0: must be in \[0, inf\]$"),
@@ -365,7 +369,8 @@ def test_float32_params_give_float32_wind():
     (lambda: wind.make_params(gusts=1.0), r"^make_params field = 'gusts': must be one of mean, "),
     (lambda: wind.make_params(gust_amplitude=[1.0, 2.0], w20=[1.0, 2.0, 3.0]),
      r"^make_params batch shapes = gust_amplitude \(2,\), w20 \(3,\): must broadcast together$"),
-    (lambda: wind.dryden("extreme"), r"^level = 'extreme': must be one of 'light', 'moderate', 'severe'$"),
+    (lambda: wind.dryden("extreme"),
+     r"^level = 'extreme': must be one of 'light', 'moderate', 'severe'$"),
     (lambda: wind.dryden(w20=0.0), r"^airspeed = None: must be given \(> 0\) when w20 = 0$"),
     (lambda: wind.gust(amplitude=-40.0), r"^gust_amplitude = -40\.0: must be in \[0, inf\]$"),
     (lambda: wind.stack([]), r"^params_seq = \[\]: must be a non-empty sequence of WindParams$"),
