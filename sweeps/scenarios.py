@@ -27,6 +27,7 @@ from plants_jax import events as plant_events
 from sweeps import (build, controller_kinds, execution, montecarlo, plant_kinds,
                     scenarios_report, studies)
 from sweeps.config import FREE, ConfigError, packaged
+from sweeps.paths import LATENCY_MAX
 
 SC_SCHEMA = {
     "seeds": 100,                      # N seeds per class
@@ -64,7 +65,6 @@ CLASS_KEYS = {
 EVENT_METRICS = ("rmse_before", "rmse_after", "rmse_late", "peak_before", "peak_after",
                  "recovery_time")
 STAT_METRICS = EVENT_METRICS + ("rmse", "n_bad_obs", "n_dropped", "n_rate_limited")
-LATENCY_MAX = 1000
 
 
 # --------------------------------------------------------------------------- config checks

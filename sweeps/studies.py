@@ -1,5 +1,7 @@
-"""Shared pieces of the batch studies: config sections, parameter paths, batched inputs,
-per-run metrics, tables and the command-line plumbing of `grid`, `montecarlo`, `grad`.
+"""Shared pieces of the batch studies: config sections, time segments, batched inputs,
+per-run metrics, tables and the command-line plumbing of `grid`, `montecarlo`, `grad`;
+with the parameter paths (`sweeps/paths.py`) and the setups (`sweeps/setups.py`), which
+it re-exports.
 
 A parameter path names a float parameter of one run by a dotted path:
 
@@ -20,20 +22,22 @@ by the component's own `make_params`, so a bad value fails before anything runs.
 import argparse
 import csv
 import io
-import math
 import os
-import re
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import loop, metrics, sensing
-from plants_jax import events as plant_events
+from gcjax import metrics
 from plants_jax import wind as wind_model
-from sweeps import build, config, controller_kinds, execution, plant_kinds, plotting
+from sweeps import build, config, controller_kinds, execution, plotting
 from sweeps.config import FREE, ConfigError
+# a study's pieces, importable from here as one namespace
+from sweeps.paths import (EVENT_SECTIONS, SCENARIO_RANGES, ParamPath,
+                          apply_paths, base_value, check_path, entries, max_latency,
+                          neutral_events, params_of, parse_path, validate_point)
+from sweeps.setups import Setup, build_setup, simulator
 
 EXECUTION_SCHEMA = {"chunk_size": 64, "x64": False}
 #: grid and montecarlo also split each run's horizon in time (`time_segments`); 0 = off
@@ -46,12 +50,6 @@ WIND_SCHEMA = {"gust": False,          # the [gust] table's discrete 1-cosine gu
                "airspeed": 0.0}        # m/s the turbulence sweeps past; 0 = W20
 TURBULENCE = ("none", "light", "moderate", "severe")
 
-_PATH_RE = re.compile(
-    rf"^({'|'.join(controller_kinds.BUILT)}|plant|wind|events|sensing)(?:\.params)?"
-    r"\.([A-Za-z_]\w*)(?:\[(\d+)\])?$")
-#: the scenario sections of a path (the runs then carry loop.ScenarioEvents)
-EVENT_SECTIONS = ("events", "sensing")
-LATENCY_MAX = 1000
 
 
 def base_schema(*extra_sections):
@@ -127,248 +125,6 @@ def time_split(sims, inputs, finish) -> execution.TimeSplit:
 
     return execution.TimeSplit(jax.vmap(start_row, in_axes=(0, None)), advance,
                                jax.vmap(finish_row, in_axes=(0, 0, 0, None)), n_blocks.pop())
-
-
-# --------------------------------------------------------------------------- parameter paths
-
-
-class ParamPath(NamedTuple):
-    text: str
-    section: str        # a built controller kind | plant | wind | events | sensing
-    field: str
-    index: int | None   # entry of a vector field; None = the whole field
-
-
-def parse_path(text, where) -> ParamPath:
-    """Parse a dotted path; the error names `where` (the config key holding it)."""
-    if not isinstance(text, str):
-        raise ConfigError(f"config key {where} = {text!r}: must be a dotted path string")
-    m = _PATH_RE.match(text.strip())
-    if not m:
-        raise ConfigError(f"config key {where} = {text!r}: must be a dotted path like "
-                          f"g.rho_b, g.alpha_init[0], pid.kp, plant.mass, wind.gust_amplitude, "
-                          f"events.fault_gain[0] or sensing.latency")
-    sec, field, idx = m.groups()
-    return ParamPath(text.strip(), sec, field, None if idx is None else int(idx))
-
-
-class Setup(NamedTuple):
-    """The static structure and base params of a study's runs."""
-
-    plant: object
-    plant_params: object
-    dt: float
-    horizon_steps: int
-    record_every: int
-    n_sub: int
-    kind: str                 # the controller kind of the runs (controller_kinds.BUILT)
-    controller: object
-    ctrl_params: object       # stacked over channels [n_ch, ...]
-    params_check: object      # fields of one channel -> params (the kind's own checks)
-    channels: tuple
-
-
-def build_setup(cfg, kind="g", horizon=None, record_every=None) -> Setup:
-    """Plant and one controller of a built kind (controller_kinds.BUILT) from the checked
-    config."""
-    exp = dict(cfg["experiment"])
-    if record_every is not None:
-        exp["record_every"] = record_every
-    plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    steps = build.horizon_steps(exp, dt, horizon)
-    ck = controller_kinds.built(kind, "controller")
-    ctrl, cp = ck.build(cfg, plant, dt)
-    return Setup(plant, pp, dt, steps, int(exp["record_every"]), int(exp["n_sub"]), kind, ctrl,
-                 cp, ck.params_check(cfg), tuple(plant.channels))
-
-
-def simulator(setup: Setup, controller=None, checkpoint=False, record_every=None, steps=None,
-              max_latency=0):
-    return loop.build_simulate(setup.plant, controller or setup.controller,
-                               horizon_steps=steps or setup.horizon_steps, dt=setup.dt,
-                               n_sub=setup.n_sub, record_every=record_every or setup.record_every,
-                               checkpoint=checkpoint, max_latency=max_latency)
-
-
-def params_of(setup: Setup, section):
-    """The base params a path's section points into (controller params: [n_ch, ...])."""
-    if section in controller_kinds.BUILT:
-        return setup.ctrl_params
-    if section == "plant":
-        return setup.plant_params
-    if section in EVENT_SECTIONS:
-        ev = neutral_events(setup)
-        return ev.plant if section == "events" else ev.sensing
-    return wind_model.none()
-
-
-def neutral_events(setup: Setup):
-    """loop.ScenarioEvents that change nothing (host arrays): what a grid with events.* or
-    sensing.* paths starts every run from."""
-    if not plant_events.supports(setup.plant):
-        raise ConfigError(f"config key experiment.plant = {setup.plant.name!r}: scenario "
-                          f"paths need a plant with payload and fault models "
-                          f"({', '.join(plant_kinds.with_events())})")
-    dtype = np.asarray(jax.tree_util.tree_leaves(setup.plant_params)[0]).dtype
-    se = jax.tree_util.tree_map(np.asarray, sensing.neutral(len(setup.channels), dtype))
-    return loop.ScenarioEvents(plant_events.neutral(setup.plant, setup.plant_params), se)
-
-
-def max_latency(paths, points):
-    """The latency buffer a grid needs: the largest swept sensing.latency (0 if none)."""
-    cols = [j for j, p in enumerate(paths) if (p.section, p.field) == ("sensing", "latency")]
-    return int(max((np.max(np.asarray(points)[:, j]) for j in cols), default=0))
-
-
-def check_path(setup: Setup, path: ParamPath, where) -> int:
-    """Check the path against the setup; returns the number of entries it names."""
-    if path.section in controller_kinds.BUILT and path.section != setup.kind:
-        raise ConfigError(f"config key {where} = {path.text!r}: this study runs the "
-                          f"{setup.kind} controller (a {path.section}.* path needs "
-                          f"controller = \"{path.section}\")")
-    tmpl = params_of(setup, path.section)
-    fields = tuple(f for f in tmpl._fields if not (path.section == "events" and f == "scale"))
-    if path.section == "events" and path.field == "scale":
-        raise ConfigError(f"config key {where} = {path.text!r}: sweep the plant's own fields "
-                          f"instead (plant.<field>): that is the randomisation")
-    if path.field not in fields:
-        raise ConfigError(f"config key {where} = {path.text!r}: unknown field {path.field!r} "
-                          f"of {path.section} (allowed: {', '.join(fields)})")
-    if path.section in controller_kinds.BUILT and path.field == "dt":
-        raise ConfigError(f"config key {where} = {path.text!r}: {path.section}.dt follows "
-                          f"the plant step (set experiment.dt)")
-    leaf = np.asarray(getattr(tmpl, path.field))
-    if not (np.issubdtype(leaf.dtype, np.floating) or path.text == "sensing.latency"):
-        raise ConfigError(f"config key {where} = {path.text!r}: not a float parameter")
-    shape = leaf.shape[1:] if path.section in controller_kinds.BUILT else leaf.shape
-    size = int(np.prod(shape)) if shape else 1
-    if path.index is not None:
-        if not shape:
-            raise ConfigError(f"config key {where} = {path.text!r}: {path.field} is a scalar "
-                              f"(no [index])")
-        if path.index >= shape[-1]:
-            raise ConfigError(f"config key {where} = {path.text!r}: index {path.index} out "
-                              f"of range (length {shape[-1]})")
-        return 1
-    return size
-
-
-def entries(setup: Setup, path: ParamPath):
-    """The scalar entries a path names: itself, or one path per entry of a vector field."""
-    tmpl = np.asarray(getattr(params_of(setup, path.section), path.field))
-    shape = tmpl.shape[1:] if path.section in controller_kinds.BUILT else tmpl.shape
-    if path.index is not None or not shape:
-        return [path]
-    return [ParamPath(f"{path.section}.{path.field}[{i}]", path.section, path.field, i)
-            for i in range(shape[-1])]
-
-
-def base_value(setup: Setup, path: ParamPath) -> float:
-    """The base value of a scalar entry (channel 0 for controller fields)."""
-    leaf = np.asarray(getattr(params_of(setup, path.section), path.field))
-    if path.section in controller_kinds.BUILT:
-        leaf = leaf[0]
-    return float(leaf if path.index is None else leaf[..., path.index])
-
-
-def _set_leaf(leaf, index, value):
-    value = jnp.asarray(value, leaf.dtype)
-    if index is None:
-        return jnp.broadcast_to(value, leaf.shape)
-    return leaf.at[..., index].set(value)
-
-
-def apply_paths(paths, values, plant_params, ctrl_params, scenario):
-    """Write `values[j]` (traced scalars) at `paths[j]` into ONE run's inputs (controller
-    params [n_ch, ...]: every channel). Returns (plant_params, ctrl_params, scenario)."""
-    for j, p in enumerate(paths):
-        v = values[j]
-        if p.section in controller_kinds.BUILT:
-            ctrl_params = ctrl_params._replace(
-                **{p.field: _set_leaf(getattr(ctrl_params, p.field), p.index, v)})
-        elif p.section == "plant":
-            plant_params = plant_params._replace(
-                **{p.field: _set_leaf(getattr(plant_params, p.field), p.index, v)})
-        elif p.section in EVENT_SECTIONS:
-            ev = scenario.events
-            part = ev.plant if p.section == "events" else ev.sensing
-            part = part._replace(**{p.field: _set_leaf(getattr(part, p.field), p.index, v)})
-            scenario = scenario._replace(events=ev._replace(
-                **{"plant" if p.section == "events" else "sensing": part}))
-        else:
-            w = scenario.wind
-            scenario = scenario._replace(
-                wind=w._replace(**{p.field: _set_leaf(getattr(w, p.field), p.index, v)}))
-    return plant_params, ctrl_params, scenario
-
-
-#: allowed values of the scenario fields a grid may sweep: (lo, hi, integer)
-SCENARIO_RANGES = {"payload_t": (0.0, math.inf, False), "payload_mass": (0.0, math.inf, False),
-                   "payload_pos": (-1.0, 1.0, False), "fault_t": (0.0, math.inf, False),
-                   "fault_gain": (0.0, 1.0, False), "t_on": (0.0, math.inf, False),
-                   "latency": (0, LATENCY_MAX, True), "noise_std": (0.0, math.inf, False),
-                   "drop_start": (0.0, 1.0, False), "drop_stop": (0.0, 1.0, False),
-                   "rate_limit": (0.0, math.inf, False)}
-
-
-def _check_scenario_value(p, v):
-    lo, hi, integer = SCENARIO_RANGES[p.field]
-    if (integer and float(v) != int(v)) or not lo <= v <= hi or (
-            p.field in ("drop_stop", "rate_limit") and not v > 0):
-        kind = "an integer" if integer else "a number"
-        rng = (f"({lo:g}, {hi:g}]" if p.field in ("drop_stop", "rate_limit")
-               else f"[{lo:g}, {hi:g}]")
-        raise ValueError(f"{p.text} = {v!r}: must be {kind} in {rng}")   # prefixed below
-
-
-def _host_fields(tree, channel=None):
-    def get(f):
-        x = np.asarray(getattr(tree, f))
-        return x if channel is None else x[channel]
-    return {f: get(f) for f in tree._fields}
-
-
-def _set_host(fields, path, value):
-    arr = np.array(fields[path.field], dtype=float)
-    if path.index is None:
-        arr[...] = value
-    else:
-        arr[..., path.index] = value
-    fields[path.field] = arr
-
-
-def validate_point(setup: Setup, point, where):
-    """Check one combination {ParamPath: value} with each component's own validator.
-
-    wind.* paths are checked on the no-wind defaults with the value set.
-    """
-    by_section = {}
-    for p, v in point.items():
-        by_section.setdefault(p.section, []).append((p, v))
-    text = ", ".join(f"{p.text} = {v!r}" for p, v in point.items())
-    try:
-        for sec, items in by_section.items():
-            if sec in controller_kinds.BUILT:
-                for ch in range(len(setup.channels)):
-                    fields = _host_fields(setup.ctrl_params, ch)
-                    for p, v in items:
-                        _set_host(fields, p, v)
-                    setup.params_check(fields)
-            elif sec in EVENT_SECTIONS:
-                for p, v in items:
-                    _check_scenario_value(p, v)
-            elif sec == "plant":
-                fields = _host_fields(setup.plant_params)
-                for p, v in items:
-                    _set_host(fields, p, v)
-                setup.plant.make_params(**{k: float(x) for k, x in fields.items()})
-            else:
-                fields = _host_fields(wind_model.none())
-                for p, v in items:
-                    _set_host(fields, p, v)
-                wind_model.make_params(**fields)
-    except ValueError as exc:
-        raise ConfigError(f"config {where}: {text}: {str(exc).splitlines()[0]}") from None
 
 
 # --------------------------------------------------------------------------- scenarios

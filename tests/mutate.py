@@ -43,6 +43,10 @@ TARGETS = {
     # the time-segmented chunk loop is held by test_time_chunks.py
     "sweeps/execution.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
                             "tests/test_time_chunks.py"),
+    "sweeps/files.py": ("tests/test_folder_faults.py", "tests/test_execution.py"),
+    "sweeps/folders.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
+                          "tests/test_bad_inputs.py"),
+    "sweeps/devices.py": ("tests/test_execution.py",),
 }
 SWAP_OPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
             ast.Eq: ast.NotEq, ast.NotEq: ast.Eq, ast.Add: ast.Sub, ast.Sub: ast.Add,

@@ -20,7 +20,7 @@ import pytest
 import gcjax
 from gcjax import loop, pid, references, ts_fuzzy
 from plants_jax import fwmav, small, wind
-from sweeps import cli, execution
+from sweeps import cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -204,9 +204,9 @@ def workdir(tmp_path, monkeypatch):
     (dmg / "study.json").write_text('{"command": "gr')
     locked = tmp_path / "locked"
     locked.mkdir()
-    (locked / execution.LOCK).write_text(json.dumps(
+    (locked / folders.LOCK).write_text(json.dumps(
         {"pid": os.getpid(), "host": os.uname().nodename,
-         "start": execution._start_time(os.getpid())}))
+         "start": folders._start_time(os.getpid())}))
     calls = []
     real_jit = jax.jit
 

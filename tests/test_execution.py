@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from study_files import same_chunks, same_tables, summary
-from sweeps import cli, execution
+from sweeps import cli, devices, execution, files, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -228,14 +228,14 @@ def test_distributed_settings_from_the_environment(monkeypatch):
     one line naming the variable."""
     from sweeps.config import ConfigError
     monkeypatch.delenv("JAX_NUM_PROCESSES", raising=False)
-    assert execution._env_int("JAX_NUM_PROCESSES") is None
+    assert devices._env_int("JAX_NUM_PROCESSES") is None
     monkeypatch.setenv("JAX_NUM_PROCESSES", "")
-    assert execution._env_int("JAX_NUM_PROCESSES") is None
+    assert devices._env_int("JAX_NUM_PROCESSES") is None
     monkeypatch.setenv("JAX_NUM_PROCESSES", "4")
-    assert execution._env_int("JAX_NUM_PROCESSES") == 4
+    assert devices._env_int("JAX_NUM_PROCESSES") == 4
     monkeypatch.setenv("JAX_NUM_PROCESSES", "four")
     with pytest.raises(ConfigError, match="JAX_NUM_PROCESSES = 'four'"):
-        execution._env_int("JAX_NUM_PROCESSES")
+        devices._env_int("JAX_NUM_PROCESSES")
 
 
 def test_compile_once_times_the_compile_and_counts_one_trace():
@@ -271,10 +271,10 @@ def test_release_locks_removes_only_this_process_locks(tmp_path, monkeypatch):
     for path, pid in ((mine, os.getpid()), (taken, os.getpid() + 1)):
         with open(path, "w") as f:
             json.dump({"pid": pid, "host": "h", "start": 0.0}, f)
-    monkeypatch.setattr(execution, "_held_locks", [mine, taken, gone])
+    monkeypatch.setattr(folders, "_held_locks", [mine, taken, gone])
     execution.release_locks()
     assert not os.path.exists(mine) and os.path.exists(taken) and not os.path.exists(gone)
-    assert execution._held_locks == []
+    assert folders._held_locks == []
 
 
 def test_git_revision_of_a_checkout(tmp_path):
@@ -292,13 +292,13 @@ def test_git_revision_of_a_checkout(tmp_path):
     subprocess.run(git + ["commit", "-q", "-m", "c"], check=True)
     head = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True,
                           check=True).stdout.strip()
-    assert execution._git_revision(repo) == {"commit": head, "dirty": False}
+    assert files._git_revision(repo) == {"commit": head, "dirty": False}
     with open(os.path.join(repo, "f"), "w") as f:
         f.write("b")
-    assert execution._git_revision(repo) == {"commit": head, "dirty": True}
+    assert files._git_revision(repo) == {"commit": head, "dirty": True}
     outside = str(tmp_path / "plain")
     os.makedirs(outside)
-    assert execution._git_revision(outside) is None
+    assert files._git_revision(outside) is None
 
 
 def test_lock_owner_and_a_lock_being_written(tmp_path):
@@ -309,13 +309,13 @@ def test_lock_owner_and_a_lock_being_written(tmp_path):
                        ("garbage", None), ('{"pid": 7, "host": "h"}', {"pid": 7, "host": "h"})):
         with open(path, "w") as f:
             f.write(text)
-        assert execution._owner(path) == want, text
+        assert folders._owner(path) == want, text
     with open(path, "w") as f:
         f.write("garbage")
-    assert execution._live_owner(path) == {"pid": "?", "host": "?"}
+    assert folders._live_owner(path) == {"pid": "?", "host": "?"}
     old = time.time() - 10.0
     os.utime(path, (old, old))
-    assert execution._live_owner(path) is None
+    assert folders._live_owner(path) is None
 
 
 def test_an_index_from_before_time_segments_resumes(tmp_path):
@@ -346,13 +346,13 @@ def test_a_stale_lock_is_replaced_with_a_note_naming_its_process(tmp_path, capsy
     import platform
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    with open(tmp_path / execution.LOCK, "w") as f:
+    with open(tmp_path / folders.LOCK, "w") as f:
         json.dump({"pid": dead.pid, "host": platform.node(), "start": 1.0}, f)
-    monkeypatch.setattr(execution, "_held_locks", [])
+    monkeypatch.setattr(folders, "_held_locks", [])
     path = execution.acquire_lock(str(tmp_path))
     assert f"stale lock of process {dead.pid} (no longer running) replaced" in \
         capsys.readouterr().err
-    assert execution._owner(path)["pid"] == os.getpid()
+    assert folders._owner(path)["pid"] == os.getpid()
     execution.release_locks()
     assert not os.path.exists(path)
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from study_files import same_chunks, same_tables, summary
-from sweeps import cli, execution
+from sweeps import cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PID_GRID = os.path.join(ROOT, "tests", "data", "grid_pid_small.toml")   # 24 rows, 5 chunks
@@ -222,7 +222,7 @@ def test_lock_refuses_a_live_writer_and_replaces_a_stale_one(tmp_path, capsys):
 def reference(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("faults") / "ref")
     assert cli.main(["grid", "--config", PID_GRID, "--out", out, "--quiet"]) == 0
-    assert not os.path.exists(os.path.join(out, execution.LOCK))     # released
+    assert not os.path.exists(os.path.join(out, folders.LOCK))     # released
     return out
 
 
@@ -238,7 +238,7 @@ def test_resume_repairs_a_damaged_folder(reference, tmp_path, capsys):
     _truncate(_chunk(out, 1))
     os.remove(_chunk(out, 3))
     open(os.path.join(out, "chunks", ".tmp-4242-chunk_00004.npz"), "wb").write(b"x")
-    with open(os.path.join(out, execution.LOCK), "w") as f:
+    with open(os.path.join(out, folders.LOCK), "w") as f:
         json.dump({"pid": _dead_pid(), "host": os.uname().nodename, "start": None}, f)
     capsys.readouterr()
     assert cli.main(["grid", "--resume", out, "--quiet"]) == 0
@@ -304,6 +304,6 @@ def test_sigint_one_line_and_a_live_second_writer(reference, tmp_path, capsys):
     assert err.strip().splitlines() == [
         f"interrupted; {len(done)} of 5 chunks kept; resume with --resume {out}"]
     assert 1 <= len(done) < 5
-    assert not os.path.exists(os.path.join(out, execution.LOCK))
+    assert not os.path.exists(os.path.join(out, folders.LOCK))
     assert cli.main(["grid", "--resume", out, "--quiet"]) == 0
     _same(reference, out)

@@ -15,7 +15,7 @@ from sweeps.config import ConfigError
 ROOT = Path(__file__).resolve().parents[1]
 REGISTRY_FILES = {ROOT / "sweeps" / "plant_kinds.py", ROOT / "sweeps" / "controller_kinds.py"}
 #: (file, literal) that name something else: the lock owner's process id
-NOT_KINDS = {("sweeps/execution.py", "pid")}
+NOT_KINDS = {("sweeps/folders.py", "pid")}
 
 
 def kind_name_comparisons(text, names):
