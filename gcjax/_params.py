@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax._spec import GSpec
-from plants_jax.validate import fail, finite, in_range, nonnegative, positive
+from plants_jax.validate import fail, finite, in_range, known_fields, nonnegative, positive
 
 
 class GParams(NamedTuple):
@@ -75,10 +75,7 @@ def make_params(spec: GSpec, **overrides) -> GParams:
     """Default hyperparameters with `overrides`, checked on the host (one-line ValueError)."""
     if not isinstance(spec, GSpec):
         fail("spec", type(spec).__name__, "a GSpec")
-    unknown = sorted(set(overrides) - set(DEFAULTS))
-    if unknown:
-        fail(unknown[0], overrides[unknown[0]],
-             f"a GParams field (unknown name; allowed: {', '.join(DEFAULTS)})")
+    known_fields("GParams", tuple(DEFAULTS), overrides)
     p = {**DEFAULTS, **overrides}
     if p["z_scale"] is None:
         p["z_scale"] = 1.0

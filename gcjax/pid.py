@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from gcjax._types import Controller, Obs
-from plants_jax.validate import fail, finite, nonnegative, positive
+from plants_jax.validate import checked_fields, fail, finite, nonnegative, positive
 
 
 class PIDParams(NamedTuple):
@@ -47,6 +47,7 @@ def check_limit(field, value):
     return v
 
 
+@checked_fields("PIDParams")
 def make_pid_params(kp=1.0, ki=0.0, kd=0.0, dt=1e-3, tau_d=0.0, u_max=math.inf) -> PIDParams:
     """Validated PID params (scalars), in the default float dtype."""
     vals = dict(kp=finite("kp", kp), ki=finite("ki", ki), kd=finite("kd", kd),

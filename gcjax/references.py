@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plants_jax.validate import fail, finite, in_range, positive, shape
+from plants_jax.validate import fail, finite, in_range, known_fields, positive, shape
 
 KIND_STEP, KIND_SQUARE, KIND_SAW, KIND_SINE, KIND_PWL = range(5)
 KINDS = {"step": KIND_STEP, "square": KIND_SQUARE, "saw": KIND_SAW,
@@ -165,10 +165,8 @@ def make_reference(name: str, **overrides) -> RefParams:
     else:
         fail("name", name, f"a reference id ({', '.join(PRESETS)}) or a kind "
              f"({', '.join(KINDS)})")
-    for key, value in overrides.items():
-        if key not in RefParams._fields:
-            fail("override", key, f"one of {', '.join(RefParams._fields)}")
-        fields[key] = value
+    known_fields("RefParams", RefParams._fields, overrides)
+    fields.update(overrides)
     kind = fields["kind"]
     kind = KINDS[kind] if isinstance(kind, str) and kind in KINDS else kind
     if (isinstance(kind, bool) or not isinstance(kind, (int, np.integer))

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from gcjax._types import Controller, Obs
 from gcjax.pid import bad_obs, baseline_info, hold
-from plants_jax.validate import fail, finite, positive
+from plants_jax.validate import checked_fields, fail, finite, positive
 
 
 class SlidingParams(NamedTuple):
@@ -32,6 +32,7 @@ class SlidingState(NamedTuple):
     n_bad_obs: jax.Array
 
 
+@checked_fields("SlidingParams")
 def make_sliding_params(alpha=(1.0, 0.0, 0.0), u_arc_max=10.0, k_ff=(0.0, 0.0),
                         x_scale=(1.0, 1.0), dt=1e-3) -> SlidingParams:
     """Validated parameters (one channel), in the default float dtype."""

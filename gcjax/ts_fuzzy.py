@@ -26,7 +26,8 @@ import numpy as np
 
 from gcjax._types import Controller, Obs
 from gcjax.pid import bad_obs, baseline_info, check_limit, hold
-from plants_jax.validate import choice, fail, finite, integer, nonnegative, positive, shape
+from plants_jax.validate import (checked_fields, choice, fail, finite, integer, nonnegative,
+                                 positive, shape)
 
 FEATURES = ("e", "edot", "int_e")
 
@@ -54,6 +55,7 @@ def _check_inputs(n_rules, n_inputs):
     return n_rules, n_inputs
 
 
+@checked_fields("TSParams")
 def make_ts_params(n_rules=5, n_inputs=2, centers=None, sigmas=None, conseq=None,
                    z_scale=None, dt=1e-3, u_max=math.inf) -> TSParams:
     """Validated TS params. Defaults (untrained): centres evenly on the diagonal of

@@ -90,10 +90,7 @@ DEFAULTS = dict(
 
 def make_params(**overrides) -> FwmavParams:
     """Defaults merged with overrides, each checked on the host (one-line ValueError)."""
-    for name in overrides:
-        if name not in DEFAULTS:
-            raise ValueError(f"fwmav.{name}: unknown parameter; the fields are "
-                             f"{', '.join(FwmavParams._fields)}")
+    v.known_fields("fwmav", FwmavParams._fields, overrides)
     vals = {**DEFAULTS, **overrides}
     for name, val in vals.items():
         v.shape(f"fwmav.{name}", val, ())

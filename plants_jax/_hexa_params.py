@@ -104,10 +104,7 @@ _NONNEG = ("omega_min", "drag_lin", "drag_quad", "gravity", "kp_rate", "ki_rate"
 
 def make_params(**overrides) -> HexaParams:
     """Defaults + overrides, validated on the host (one-line ValueError naming the field)."""
-    for name in overrides:
-        if name not in _DEFAULTS:
-            raise ValueError(f"hexacopter.{name}: unknown parameter; the fields are "
-                             f"{', '.join(HexaParams._fields)}")
+    v.known_fields("hexacopter", HexaParams._fields, overrides)
     vals = {**_DEFAULTS, **{k: val for k, val in overrides.items()}}
     for name in ("k_f", "omega_max"):
         vals[name] = float(v.shape(f"hexacopter.{name}", vals[name], ()))

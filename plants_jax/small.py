@@ -19,11 +19,8 @@ from plants_jax._interface import Plant
 
 
 def _fill(cls, defaults, overrides, plant):
-    """Merge overrides into defaults; unknown names raise the one-line ValueError."""
-    for name in overrides:
-        if name not in defaults:
-            raise ValueError(f"{plant}.{name}: unknown parameter; the fields are "
-                             f"{', '.join(cls._fields)}")
+    """Merge overrides into defaults; an unknown name is the one-line input error."""
+    v.known_fields(plant, cls._fields, overrides)
     vals = {**defaults, **overrides}
     for name, val in vals.items():
         vals[name] = float(v.shape(f"{plant}.{name}", val, ()))

@@ -3,6 +3,8 @@
 Run before anything is traced. Shared by `plants_jax` and `gcjax` (which may import
 `plants_jax`, never the reverse).
 """
+import functools
+import inspect
 import math
 
 import numpy as np
@@ -90,6 +92,25 @@ def integer(field, value, lo=None):
     return int(value)
 
 
-def unknown(field, allowed):
-    """An unknown name (e.g. a parameter override)."""
-    raise InputError(f"{field}: unknown name (allowed: {', '.join(sorted(allowed))})")
+def known_fields(where, fields, overrides):
+    """Refuse an override that names no field of a params NamedTuple: one line naming it,
+    its value and the fields (every params factory checks its overrides with this, so a
+    typo in a config or a call is the same error everywhere)."""
+    for name, value in overrides.items():
+        if name not in fields:
+            fail(f"{where}.{name}", value,
+                 f"a field of {where} (unknown name; the fields are {', '.join(fields)})")
+
+
+def checked_fields(where):
+    """Decorator of a params factory with keyword arguments: an unknown keyword is
+    `known_fields`' one-line input error, not Python's TypeError."""
+    def wrap(fn):
+        names = tuple(inspect.signature(fn).parameters)
+
+        @functools.wraps(fn)
+        def factory(*args, **overrides):
+            known_fields(where, names, overrides)
+            return fn(*args, **overrides)
+        return factory
+    return wrap

@@ -107,9 +107,7 @@ def make_params(**overrides) -> WindParams:
     broadcast against each other) to build a batch for `vmap` in one call.
     `gust_direction` is normalised to a unit vector here.
     """
-    unknown = sorted(set(overrides) - set(_DEFAULTS))
-    if unknown:
-        v.fail("make_params field", unknown[0], f"one of {', '.join(_DEFAULTS)}")
+    v.known_fields("WindParams", tuple(_DEFAULTS), overrides)
     raw = {**_DEFAULTS, **overrides}
     arrs = {k: _check_field(k, raw[k]) for k in _DEFAULTS}
     batch_shapes = {k: a.shape[:-1] if k in _VECTOR_FIELDS else a.shape for k, a in arrs.items()}

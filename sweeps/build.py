@@ -52,7 +52,7 @@ def _prefixed(where, fn, *args, **kwargs):
         return fn(*args, **kwargs)
     except ValueError as exc:  # InputError, or a component's own one-line ValueError
         raise ConfigError(f"config {where}: {str(exc).splitlines()[0]}") from None
-    except TypeError as exc:  # an unknown keyword of a make_params
+    except TypeError as exc:  # a factory called with a wrong positional argument
         raise ConfigError(f"config {where}: {exc}") from None
 
 

@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 
 import gcjax
-from gcjax import loop, pid, references, ts_fuzzy
-from plants_jax import fwmav, small, wind
+from gcjax import loop, pid, references, sliding_law, ts_fuzzy
+from plants_jax import fwmav, hexacopter, small, wind
+from plants_jax.validate import InputError
 from sweeps import cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -330,6 +331,31 @@ def test_api_bad_input(name, call, field):
         call()
     msg = str(info.value)
     assert len(msg.splitlines()) == 1 and field in msg, msg
+
+
+#: every params factory, called with one unknown keyword: (where, call)
+UNKNOWN_FIELD = [
+    ("GParams", lambda **kw: gcjax.make_params(_SPEC, **kw)),
+    ("PIDParams", pid.make_pid_params), ("TSParams", ts_fuzzy.make_ts_params),
+    ("SlidingParams", sliding_law.make_sliding_params),
+    ("RefParams", lambda **kw: references.make_reference("step", **kw)),
+    ("WindParams", wind.make_params), ("fwmav", fwmav.make_params),
+    ("hexacopter", lambda **kw: hexacopter.hexacopter().make_params(**kw)),
+    ("vertical_mass", lambda **kw: _VM().make_params(**kw)),
+    ("pendulum", lambda **kw: small.pendulum().make_params(**kw)),
+]
+
+
+@pytest.mark.parametrize("where, call", UNKNOWN_FIELD, ids=[c[0] for c in UNKNOWN_FIELD])
+def test_every_params_factory_refuses_an_unknown_field_alike(where, call):
+    """One helper (plants_jax.validate.known_fields) for every make_params: an unknown field
+    is the same one-line input error (the CLI's exit 2), naming it, its value and the
+    fields, never Python's TypeError."""
+    with pytest.raises(InputError) as info:
+        call(bogus_field=0.5)
+    msg = str(info.value)
+    assert msg.startswith(f"{where}.bogus_field = 0.5: must be a field of {where} (unknown "
+                          f"name; the fields are ") and "\n" not in msg, msg
 
 
 def test_the_jit_counter_sees_a_compile(workdir):

@@ -74,7 +74,7 @@ def test_bad_spec_raises_one_line_naming_the_field(kwargs, field):
     (dict(z_scale=(1.0, float("nan"))), "z_scale"),
     (dict(k_e="small"), "k_e"),
     (dict(dt=(1e-3, 1e-3)), "dt"),
-    (dict(learning_rate=0.1), "learning_rate"),
+    (dict(learning_rate=0.1), "GParams.learning_rate"),
 ])
 def test_bad_params_raise_one_line_naming_the_field(overrides, field):
     with pytest.raises(ValueError) as exc:

@@ -318,7 +318,8 @@ def test_jit_vmap_grad(rate_plant, params, dyn):
     ("thrust_0", 50.0, "hexacopter.thrust_0 = 50.0: must be in [0, 36.0191]"),
     ("omega_min", 900.0, "hexacopter.omega_min = 900.0, hexacopter.omega_max = 838.0: must "
                          "satisfy hexacopter.omega_min < hexacopter.omega_max"),
-    ("wings", 4.0, "hexacopter.wings: unknown parameter"),
+    ("wings", 4.0, "hexacopter.wings = 4.0: must be a field of hexacopter (unknown name; "
+                   "the fields are mass_body, "),
 ])
 def test_bad_params_raise_one_line(rate_plant, field, value, needle):
     with pytest.raises(ValueError) as err:

@@ -165,7 +165,7 @@ def test_short_knots_are_padded():
     (lambda: R.make_reference("sq1_a1", duty=1.0), "duty"),
     (lambda: R.make_reference("sine1", amp=float("nan")), "amp"),
     (lambda: R.make_reference("sine1", amp=[1.0, 2.0]), "amp"),
-    (lambda: R.make_reference("sine1", ampl=1.0), "override"),
+    (lambda: R.make_reference("sine1", ampl=1.0), "RefParams.ampl"),
     (lambda: R.make_reference("sine1", kind="cosine"), "kind"),
     (lambda: R.make_reference("pwl", knots_t=[0.0, 2.0, 1.0], knots_r=[0, 1, 2]), "knots_t"),
     (lambda: R.make_reference("pwl", knots_t=[0.0, 1.0], knots_r=[0, 1, 2]), "knots_r"),

@@ -171,7 +171,8 @@ def test_reversed_limits_and_unknown_field_raise():
     with pytest.raises(ValueError, match=r"^pendulum.torque_min = 1.0, pendulum.torque_max = "
                        r"-1.0: must satisfy"):
         pendulum().make_params(torque_min=1.0, torque_max=-1.0)
-    with pytest.raises(ValueError, match=r"^pendulum.masss: unknown parameter; the fields are "):
+    with pytest.raises(ValueError, match=r"^pendulum.masss = 1.0: must be a field of pendulum "
+                                         r"\(unknown name; the fields are mass, length, "):
         pendulum().make_params(masss=1.0)
 
 

@@ -366,7 +366,9 @@ def test_float32_params_give_float32_wind():
      r"^gust_direction = \[0, 0, 0\]: must be a non-zero vector$"),
     (lambda: wind.make_params(mean=(1.0, 2.0)), r"^mean = \[1\., 2\.\]: must be of shape \(3,\)"),
     (lambda: wind.make_params(heading="north"), r"^heading = 'north': must be a number$"),
-    (lambda: wind.make_params(gusts=1.0), r"^make_params field = 'gusts': must be one of mean, "),
+    (lambda: wind.make_params(gusts=1.0),
+     r"^WindParams.gusts = 1.0: must be a field of WindParams \(unknown name; the fields are "
+     r"mean, "),
     (lambda: wind.make_params(gust_amplitude=[1.0, 2.0], w20=[1.0, 2.0, 3.0]),
      r"^make_params batch shapes = gust_amplitude \(2,\), w20 \(3,\): must broadcast together$"),
     (lambda: wind.dryden("extreme"),
