@@ -140,6 +140,22 @@ class TimeSplit(NamedTuple):
     n_blocks: int
 
 
+def whole_run(fn) -> TimeSplit:
+    """A chunk function `fn(batch, shared) -> dict` as a `TimeSplit` of one block that
+    carries and records nothing and computes `fn` at the finish: the one chunk loop runs
+    it like any split (its only time segment is the whole horizon)."""
+    def start(batch, shared):
+        return ()
+
+    def advance(carry, batch, shared, n_blocks):
+        return carry, {}
+
+    def finish(carry, records, batch, shared):
+        return fn(batch, shared)
+
+    return TimeSplit(start, advance, finish, 1)
+
+
 def check_segments(split: TimeSplit, time_segments) -> int:
     if (isinstance(time_segments, bool) or not isinstance(time_segments, int)
             or time_segments < 1 or split.n_blocks % time_segments):
@@ -164,10 +180,13 @@ def run_chunks(fn, batch, *, out_dir, chunk_size, study_id, shared=None, quiet=F
                desc="chunks", chunk_delay=0.0, time_segments=1, segment_delay=0.0):
     """Run `fn(batch_rows, shared) -> dict[str, array]` over `batch` in fixed-size chunks.
 
-    fn: a chunk function, or a `TimeSplit` (compiled as its three stages); with
-      `time_segments = S > 1` (a split only) each chunk runs its horizon in S segments,
-      every one saved (carry and records) before the next, and a resumed chunk
-      continues from its last saved segment.
+    fn: a `TimeSplit` (compiled as its three stages), or a chunk function (run as
+      `whole_run(fn)`, one segment). With `time_segments = S > 1` each chunk runs its
+      horizon in S segments, every one saved (carry and records) before the next, and a
+      resumed chunk continues from its last saved segment. S = 1 runs the same three
+      compiled functions: XLA compiles the loop inside one program differently (float32
+      results then differ in the last bits), so only this makes a segmented study equal
+      to an unsegmented one bit for bit.
 
     batch: pytree of host arrays with a common leading axis of N rows. shared: a pytree
       passed whole (replicated) to every chunk.
@@ -182,70 +201,11 @@ def run_chunks(fn, batch, *, out_dir, chunk_size, study_id, shared=None, quiet=F
     info["traces_by_fn"] counts the traces of each compiled function).
     """
     t_start = time.perf_counter()
-    if isinstance(fn, TimeSplit):
-        # S = 1 runs the same three compiled functions as S > 1: XLA compiles the loop
-        # inside one program differently (float32 results then differ in the last bits),
-        # so only this makes a segmented study equal to an unsegmented one bit for bit.
-        return _run_segmented(fn, batch, out_dir=out_dir, chunk_size=chunk_size,
-                              study_id=study_id, shared=shared, quiet=quiet, desc=desc,
-                              segments=check_segments(fn, time_segments),
-                              segment_delay=segment_delay, chunk_delay=chunk_delay,
-                              t_start=t_start)
-    if time_segments != 1:
-        raise ValueError("time_segments > 1 needs a TimeSplit chunk function")
-    n, n_dev, per_device, chunk_rows, n_chunks = _layout(batch, chunk_size)
-    expect = {"study_id": study_id, "n_rows": n, "chunk_rows": chunk_rows, "n_chunks": n_chunks,
-              "n_segments": 1}
-    index = _read_index(out_dir, expect)
-    done = _done_chunks(out_dir, index)
-    sums = {_chunk_name(i): ((index or {}).get("sha256") or {}).get(_chunk_name(i))
-            for i in done}
-    sums = {k: v for k, v in sums.items() if v}
-    todo = [i for i in range(n_chunks) if i not in done]
-    progress.note(out_dir, len(done), n_chunks, "chunks")
-
-    mesh = batch_mesh()
-    row_sh = NamedSharding(mesh, PartitionSpec("batch"))
-    rep_sh = NamedSharding(mesh, PartitionSpec())
-    info = {"n_rows": n, "rows_per_device": per_device, "chunk_rows": chunk_rows,
-            "n_chunks": n_chunks, "n_segments": 1,
-            "chunks_done_before": len(done), "chunks_run": 0, "n_devices": n_dev,
-            "traces": 0, "traces_by_fn": {"chunk_fn": 0}, "compile_s": 0.0, "run_s": 0.0}
-    if todo:
-        example = pad_rows(rows(batch, 0, chunk_rows), chunk_rows)
-        compiled, counter, info["compile_s"] = compile_once(
-            fn, (abstract(example, row_sh), abstract(shared, rep_sh)), (row_sh, rep_sh), row_sh,
-            name=desc)
-        info["memory_bytes"] = {"chunk_fn": memory_bytes(compiled)}
-        shared_dev = jax.tree_util.tree_map(lambda x: to_global(x, rep_sh), shared)
-        os.makedirs(os.path.join(out_dir, CHUNK_DIR), exist_ok=True)
-        from tqdm import tqdm
-        bar = tqdm(total=n_chunks, initial=len(done), desc=desc, unit="chunk",
-                   disable=quiet or not is_writer(), file=sys.stderr, dynamic_ncols=True)
-        t_run = time.perf_counter()
-        for i in todo:
-            lo, hi = i * chunk_rows, min((i + 1) * chunk_rows, n)
-            part = pad_rows(rows(batch, lo, hi), chunk_rows)
-            part = jax.tree_util.tree_map(lambda x: to_global(x, row_sh), part)
-            out = to_host(compiled(part, shared_dev))
-            out = {k: v[: hi - lo] for k, v in out.items()}
-            if is_writer():
-                sums[_chunk_name(i)] = atomic_savez(_chunk_path(out_dir, i), out)
-                done.add(i)
-                _write_index(out_dir, expect, done, sums=sums)
-            info["chunks_run"] += 1
-            progress.note(out_dir, len(done), n_chunks, "chunks")
-            rate = info["chunks_run"] * chunk_rows / max(time.perf_counter() - t_run, 1e-9)
-            bar.set_postfix(runs_per_s=f"{rate:.3g}")
-            bar.update(1)
-            if chunk_delay:
-                time.sleep(chunk_delay)
-        bar.close()
-        info["run_s"] = time.perf_counter() - t_run
-        counter.check(desc)
-        info["traces"] = counter.count
-        info["traces_by_fn"] = {"chunk_fn": counter.count}
-    return _gather(out_dir, n_chunks, info, t_start)
+    split = fn if isinstance(fn, TimeSplit) else whole_run(fn)
+    return _chunk_loop(split, batch, out_dir=out_dir, chunk_size=chunk_size,
+                       study_id=study_id, shared=shared, quiet=quiet, desc=desc,
+                       segments=check_segments(split, time_segments),
+                       segment_delay=segment_delay, chunk_delay=chunk_delay, t_start=t_start)
 
 
 def _gather(out_dir, n_chunks, info, t_start):
@@ -301,9 +261,10 @@ def _concat_time(parts):
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
 
-def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, shared, quiet,
-                   desc, segments, segment_delay, chunk_delay, t_start):
-    """`run_chunks` with every chunk's horizon in `segments` saved segments.
+def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, shared, quiet,
+                desc, segments, segment_delay, chunk_delay, t_start):
+    """The chunk loop of `run_chunks`: every chunk's horizon in `segments` saved segments
+    (one: nothing saved but the chunk).
 
     Three compiled functions, each traced once: start, advance (one segment's blocks),
     finish (the whole records). The carry stays on the devices from segment to segment;
@@ -365,8 +326,10 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
         shared_dev = jax.tree_util.tree_map(lambda x: to_global(x, rep_sh), shared)
         os.makedirs(os.path.join(out_dir, CHUNK_DIR), exist_ok=True)
         from tqdm import tqdm
-        bar = tqdm(total=n_chunks * segments, initial=seg_before, desc=desc, unit="seg",
+        bar = tqdm(total=n_chunks * segments, initial=seg_before, desc=desc,
+                   unit="chunk" if segments == 1 else "seg",
                    disable=quiet or not is_writer(), file=sys.stderr, dynamic_ncols=True)
+
         def put(tree):
             return jax.tree_util.tree_map(lambda x: to_global(x, row_sh), tree)
 
@@ -384,13 +347,14 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
                 carry = compiled["start"](part, shared_dev)
             for j in range(k, segments):
                 carry, rec = compiled["advance"](carry, part, shared_dev)
-                host_carry, rec = to_host((carry, rec))
+                if segments > 1:    # one segment: its records stay on the devices
+                    host_carry, rec = to_host((carry, rec))
+                    if is_writer():
+                        sums[_segment_name(i, j)] = _save_segment(
+                            _segment_path(out_dir, i, j), host_carry, rec)
+                        seg_done[i] = j + 1
+                        _write_index(out_dir, expect, done, seg_done, sums)
                 records.append(rec)
-                if is_writer() and segments > 1:   # one segment: the chunk file follows
-                    sums[_segment_name(i, j)] = _save_segment(_segment_path(out_dir, i, j),
-                                                              host_carry, rec)
-                    seg_done[i] = j + 1
-                    _write_index(out_dir, expect, done, seg_done, sums)
                 info["segments_run"] += 1
                 elapsed = max(time.perf_counter() - t_run, 1e-9)
                 rate = info["segments_run"] * chunk_rows / segments / elapsed
@@ -398,8 +362,8 @@ def _run_segmented(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, sh
                 bar.update(1)
                 if segment_delay:
                     time.sleep(segment_delay)
-            out = to_host(compiled["finish"](carry, put(_concat_time(records)), part,
-                                             shared_dev))
+            whole = records[0] if segments == 1 else put(_concat_time(records))
+            out = to_host(compiled["finish"](carry, whole, part, shared_dev))
             out = {key: v[: hi - lo] for key, v in out.items()}
             if is_writer():
                 sums[_chunk_name(i)] = atomic_savez(_chunk_path(out_dir, i), out)
@@ -432,5 +396,5 @@ __all__ = ["atomic_write", "atomic_write_text", "atomic_write_json", "atomic_sav
            "load_npz", "fingerprint", "add_distributed_arguments", "initialize_distributed",
            "is_writer", "batch_mesh", "to_global", "to_host", "run_info", "TraceCounter",
            "compile_once", "memory_bytes", "abstract", "rows", "pad_rows", "n_rows_of",
-           "TimeSplit", "check_segments", "run_chunks", "stop_on_exists", "summary", "INDEX",
-           "CHUNK_DIR"]
+           "TimeSplit", "whole_run", "check_segments", "run_chunks", "stop_on_exists", "summary",
+           "INDEX", "CHUNK_DIR"]
