@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from plants_jax import validate as v
 from plants_jax._fwmav_aero import COEFFICIENTS, wing_force
@@ -214,7 +215,8 @@ def fwmav(fidelity: str = "averaged", attitude: str = "hold", coefficients: str 
 
 
 def _principal_inertia(params):
-    return jnp.stack([params.inertia_xx, params.inertia_yy, params.inertia_zz])
+    """Host-side (float64): the randomisation's triangle-inequality check reads it."""
+    return np.asarray([params.inertia_xx, params.inertia_yy, params.inertia_zz], float)
 
 
 #: the payload and wing-fault model of `dynamics_ev` (plants_jax.events)

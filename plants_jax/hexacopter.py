@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from plants_jax import validate as v
 from plants_jax._hexa_model import derivative, total_mass
@@ -133,7 +134,8 @@ def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "d
 
 
 #: the payload and rotor-fault model of `dynamics_ev` (plants_jax.events)
-EVENTS = EventModel(6, "rotor (at 30 + 60 i deg, 0-based)", lambda params: params.inertia_body,
+EVENTS = EventModel(6, "rotor (at 30 + 60 i deg, 0-based)",
+                    lambda params: np.asarray(params.inertia_body, float),
                     (("mass", ("mass_body",)), ("inertia", ("inertia_body",)),
                      ("inertia_xx", (("inertia_body", 0),)),
                      ("inertia_yy", (("inertia_body", 1),)),

@@ -14,7 +14,7 @@ from gcjax import loop, pid, references, ts_fuzzy
 from plants_jax import integrate, wind
 from plants_jax.validate import InputError
 from sweeps import plant_kinds
-from sweeps.config import FREE, ConfigError
+from sweeps.config import FREE, ConfigError, check_choice
 
 EXPERIMENT_SCHEMA = {
     "plant": "fwmav",        # a name in sweeps.plant_kinds.REGISTRY
@@ -43,7 +43,6 @@ GUST_SCHEMA = {"amplitude": 40.0, "direction": [1.0, 0.0, 0.0], "start": 2.0, "r
                "hold": 2.0}
 
 TS_INPUTS = ("e", "edot", "int_e")
-_check_choice = plant_kinds.choice
 
 
 def _prefixed(where, fn, *args, **kwargs):
@@ -90,7 +89,7 @@ def check_ts(tcfg, need_train=False):
     _int_at_least("ts.n_rules", tcfg["n_rules"], 1)
     if tcfg["ridge"] < 0:
         raise ConfigError(f"config key ts.ridge = {tcfg['ridge']!r}: must be >= 0")
-    _check_choice("ts.consequents", tcfg["consequents"], ("local", "global"))
+    check_choice("ts.consequents", tcfg["consequents"], ("local", "global"))
     refs = tcfg["train_references"]
     if need_train and not refs:
         raise ConfigError("config key ts.train_references = []: must name at least one "

@@ -25,6 +25,13 @@ class ConfigError(InputError):
     """A bad config: the message is one line naming the key."""
 
 
+def check_choice(key, value, allowed):
+    """`value` must be one of `allowed` (one-line ConfigError naming `key`)."""
+    if value not in allowed:
+        raise ConfigError(f"config key {key} = {value!r}: must be one of {', '.join(allowed)}")
+    return value
+
+
 def _kind(default):
     """The kind of a default value: bool, int, float, str, list, other."""
     for kind in (bool, int, float, str, list):

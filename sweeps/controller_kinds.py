@@ -77,6 +77,7 @@ G_BOUNDS = MappingProxyType({
     "gamma": (0.0, _INF, False, False), "nu": (0.0, _INF, False, False),
     "u_arc_max": (0.0, _INF, True, False), "z_scale": (0.0, _INF, True, False)})
 
+
 def _build_pid(cfg, plant, dt):
     return build.build_pid(cfg["pid"], plant, dt)
 
@@ -104,13 +105,6 @@ REGISTRY = MappingProxyType({k.name: k for k in (
 #: the kinds built from their own config section (a study may sweep their params)
 BUILT = tuple(n for n, k in REGISTRY.items() if k.build is not None)
 BY_COLUMN = MappingProxyType({k.column: k for k in REGISTRY.values()})
-
-
-def get(name, key="controller") -> ControllerKind:
-    """The entry of controller `name` (one-line ConfigError naming `key` if unknown)."""
-    if name not in REGISTRY:
-        raise ConfigError(f"config key {key} = {name!r}: must be one of {', '.join(REGISTRY)}")
-    return REGISTRY[name]
 
 
 def built(name, key) -> ControllerKind:
@@ -145,9 +139,5 @@ def fit_info(fitted):
     return {n: fitted.get(n) for n, k in REGISTRY.items() if k.fitted_on}
 
 
-def label(name):
-    return (REGISTRY.get(name) or BY_COLUMN[name]).label
-
-
-__all__ = ["ControllerKind", "REGISTRY", "BUILT", "BY_COLUMN", "get", "built", "check_names",
-           "needs", "fit_info", "label"]
+__all__ = ["ControllerKind", "REGISTRY", "BUILT", "BY_COLUMN", "built", "check_names",
+           "needs", "fit_info"]

@@ -9,7 +9,7 @@ from types import MappingProxyType
 from typing import Callable, Mapping, NamedTuple
 
 from plants_jax import Plant, events, fwmav, hexacopter, small
-from sweeps.config import ConfigError, packaged
+from sweeps.config import check_choice, packaged
 
 
 class PlantKind(NamedTuple):
@@ -21,13 +21,6 @@ class PlantKind(NamedTuple):
     reference_alias: Mapping = MappingProxyType({})
     #: the paper's own table for this plant (packaged `sweeps/data` CSV; "" = none)
     paper_table: str = ""
-
-
-def choice(key, value, allowed):
-    """`value` must be one of `allowed` (one-line ConfigError naming `key`)."""
-    if value not in allowed:
-        raise ConfigError(f"config key {key} = {value!r}: must be one of {', '.join(allowed)}")
-    return value
 
 
 REGISTRY = MappingProxyType({k.name: k for k in (
@@ -43,13 +36,13 @@ REGISTRY = MappingProxyType({k.name: k for k in (
 def build(exp) -> Plant:
     """The plant the experiment table names, with the options its kind reads from it."""
     kind = get(exp["plant"])
-    return kind.factory(**{k: choice(f"experiment.{k}", exp[k], allowed)
+    return kind.factory(**{k: check_choice(f"experiment.{k}", exp[k], allowed)
                            for k, allowed in kind.options.items()})
 
 
 def get(name, key="experiment.plant") -> PlantKind:
     """The registry entry of plant `name` (one-line ConfigError naming `key` if unknown)."""
-    return REGISTRY[choice(key, name, tuple(REGISTRY))]
+    return REGISTRY[check_choice(key, name, tuple(REGISTRY))]
 
 
 def of(plant) -> PlantKind:
@@ -75,4 +68,4 @@ def plotted_channels(plant):
 
 
 __all__ = ["PlantKind", "REGISTRY", "build", "get", "of", "with_config", "with_events",
-           "choice", "plotted_channels"]
+           "plotted_channels"]

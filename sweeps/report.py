@@ -10,7 +10,7 @@ import numpy as np
 from sweeps import controller_kinds, execution, plant_kinds
 
 COND = {False: "", True: "_gust"}
-LABEL = {k.column: k.label for k in controller_kinds.REGISTRY.values()}
+LABEL = {column: k.label for column, k in controller_kinds.BY_COLUMN.items()}
 
 
 def paper_table(name="bifw_table.csv"):

@@ -117,8 +117,8 @@ def test_controller_registry_orders_and_needs():
     assert controller_kinds.needs(["ts"]) == ["pid"]
     assert controller_kinds.needs(["g", "ts", "pid"]) == ["pid", "g"]
     assert controller_kinds.fit_info({}) == {"ts": None}
-    assert [controller_kinds.label(n) for n in ("g", "g_controller", "ts")] == [
-        "G-controller", "G-controller", "TS fuzzy"]
+    assert {c: k.label for c, k in controller_kinds.BY_COLUMN.items()} == {
+        "pid": "PID", "ts_fuzzy": "TS fuzzy", "g_controller": "G-controller"}
     for bad in ([], ["pid", "pid"], ["mpc"], "pid"):
         with pytest.raises(ConfigError, match=r"^config key x.controllers = .*: must be a list "
                                               r"of distinct names from pid, ts, g$"):
