@@ -20,6 +20,7 @@ run (docs/scenarios.md): plant randomisation, a payload change and an actuator f
 (`plants_jax.events`), latency, noise, dropouts and a rate limit (`gcjax.sensing`).
 Without it the loop is the one it always was; with neutral values it is bit-identical.
 """
+import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -107,11 +108,35 @@ def default_reference():
     return reference_derivs
 
 
+@dataclasses.dataclass(frozen=True)
+class Simulator:
+    """A built closed loop: call it, `simulate(plant_params, ctrl_params, scenario) ->
+    Trace`, or run it split in time through its carry (`start`, `advance`, `finish`; a
+    call is exactly these three), with the static structure it was built with. A frozen
+    dataclass, not a NamedTuple: `jax.jit` keeps weak references to what it compiles."""
+
+    start: Callable             # (pp, cp, scenario) -> Carry
+    advance: Callable           # (carry, pp, cp, scenario, n_blocks) -> (Carry, Records)
+    finish: Callable            # (carry, records) -> Trace
+    horizon_steps: int
+    dt: float
+    n_channels: int
+    record_every: int
+    n_blocks: int               # horizon_steps // record_every
+    max_latency: int
+
+    def __call__(self, plant_params, ctrl_params, scenario) -> "Trace":
+        c0 = self.start(plant_params, ctrl_params, scenario)
+        cT, rec = self.advance(c0, plant_params, ctrl_params, scenario, self.n_blocks)
+        return self.finish(cT, rec)
+
+
 def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: int = 1,
                    record_every: int = 1, checkpoint: bool = False,
                    reference_fn: Callable | None = None,
-                   diverge_bound: float = 1e6, max_latency: int = 0) -> Callable:
-    """Build `simulate(plant_params, ctrl_params, scenario) -> Trace` (static structure fixed here).
+                   diverge_bound: float = 1e6, max_latency: int = 0) -> Simulator:
+    """Build the closed loop, a `Simulator`: `simulate(plant_params, ctrl_params, scenario)
+    -> Trace` (static structure fixed here).
 
     horizon_steps: number of control steps; must be a multiple of `record_every`.
     dt: control (and plant) step, s; `n_sub` RK4 sub-steps per control step.
@@ -122,10 +147,10 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     max_latency: length of the sensing latency buffer (static; a scenario's latency is
       clipped to it). Only used by scenarios with sensing events.
 
-    The returned function carries `start(pp, cp, scenario) -> Carry`,
+    The `Simulator` also holds `start(pp, cp, scenario) -> Carry`,
     `advance(carry, pp, cp, scenario, n_blocks) -> (Carry, Records)` and
     `finish(carry, records) -> Trace` (records of several advances concatenated along
-    their time axis), plus `n_blocks = horizon_steps // record_every`.
+    their time axis), and `n_blocks = horizon_steps // record_every`.
     """
     horizon_steps = integer("horizon_steps", horizon_steps, lo=1)
     record_every = integer("record_every", record_every, lo=1)
@@ -253,21 +278,8 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         return Trace(*records, carry.sum_e2, carry.k, carry.max_abs_u, carry.diverged,
                      carry.ctrl, carry.plant, carry.sum_u2, carry.sense)
 
-    def simulate(plant_params, ctrl_params, scenario: Scenario) -> Trace:
-        c0 = start(plant_params, ctrl_params, scenario)
-        cT, rec = advance(c0, plant_params, ctrl_params, scenario, n_rec)
-        return finish(cT, rec)
-
-    simulate.horizon_steps = horizon_steps
-    simulate.dt = dt
-    simulate.n_channels = n_ch
-    simulate.record_every = record_every
-    simulate.n_blocks = n_rec
-    simulate.max_latency = max_latency
-    simulate.start = start
-    simulate.advance = advance
-    simulate.finish = finish
-    return simulate
+    return Simulator(start, advance, finish, horizon_steps, dt, n_ch, record_every, n_rec,
+                     max_latency)
 
 
 def check_dt(ctrl_params, dt):

@@ -144,6 +144,25 @@ def test_bad_build_arguments():
         loop.build_simulate(plant, pid.pid_controller(), horizon_steps=100, dt=0.0)
 
 
+def test_simulator_is_its_three_stages_and_holds_its_structure(setup):
+    """`build_simulate` returns a frozen `Simulator`: a call equals start + advance over all
+    blocks + finish, it records what it was built with, and it cannot be changed."""
+    import dataclasses
+    plant, pp, ctrl, gp, sc = setup
+    sim = loop.build_simulate(plant, ctrl, horizon_steps=12, dt=plant.dt, record_every=4)
+    assert isinstance(sim, loop.Simulator)
+    assert (sim.horizon_steps, sim.dt, sim.n_channels, sim.record_every, sim.n_blocks,
+            sim.max_latency) == (12, plant.dt, 1, 4, 3, 0)
+    one = jax.tree_util.tree_map(lambda x: x[0], sc)
+    whole = sim(pp, gp, one)
+    c, rec = sim.advance(sim.start(pp, gp, one), pp, gp, one, sim.n_blocks)
+    staged = sim.finish(c, rec)
+    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(staged)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sim.dt = 0.5
+
+
 def test_controller_params_at_another_dt_are_one_line(setup):
     """The loop owns dt: params made for another step (make_params' default 1e-3 in a
     10 ms loop) stop a concrete call with one line naming both; a matching channel does
