@@ -7,6 +7,7 @@ import platform
 import numpy as np
 
 from sweeps import controller_kinds, execution, montecarlo, studies
+from sweeps.scenario_classes import CLASS_KEYS
 
 LABEL = {n: k.label for n, k in controller_kinds.REGISTRY.items()}
 #: table.md columns: (metric, heading)
@@ -159,7 +160,6 @@ class Report:
 
 def describe(c):
     """The non-neutral keys of a checked class table, as one line."""
-    from sweeps.scenarios import CLASS_KEYS
     parts = []
     for k, default in CLASS_KEYS.items():
         v = c[k]
