@@ -550,9 +550,8 @@ def _row(w, steps, m, peak):
     batch = max(w.batch, 1)
     tps = batch * steps / m["run_s"]
     row = dict(group=w.group, batch=w.batch, capacity=w.capacity, g_mode=w.g_mode,
-               devices=(jax.device_count() if w.group in ("update", "fwmav_averaged",
-                        "fwmav_resolved", "hexacopter_loops") and w.batch % jax.device_count() == 0
-                        else 1),
+               devices=(jax.device_count() if w.group in ("update", *LOOP_GROUPS)
+                        and w.batch % jax.device_count() == 0 else 1),
                steps=steps, dtype=dtype, traj_steps_per_s=tps,
                cpu_traj_steps_per_s=batch * steps / m["run_cpu_s"],
                best_traj_steps_per_s=batch * steps / min(m["runs_s"]),
@@ -593,8 +592,7 @@ def run_matrix(workloads, quick, repeats, steps_override=None, say=print):
             m = bench_reference_update(w, steps, repeats, warmup=100 if quick else 500)
             rows.append({**_row(w, steps, m, peak), "workload": "update"})
             if (w.capacity, w.g_mode) == (16, "global"):
-                loops = ["fwmav_averaged"] + ([] if quick else ["fwmav_resolved",
-                                                                 "hexacopter_loops"])
+                loops = ["fwmav_averaged"] if quick else list(LOOP_GROUPS)
                 for g in loops:
                     st = steps_override or (100 if quick else 300)
                     m = bench_reference_loop(g, w, st, repeats, warmup=50 if quick else 200)

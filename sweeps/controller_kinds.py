@@ -12,7 +12,7 @@ from typing import Callable, Mapping, NamedTuple
 import gcjax
 from gcjax import loop, pid, ts_fuzzy
 from sweeps import build
-from sweeps.config import ConfigError
+from sweeps.config import ConfigError, check_choice
 
 _INF = math.inf
 
@@ -109,9 +109,7 @@ BY_COLUMN = MappingProxyType({k.column: k for k in REGISTRY.values()})
 
 def built(name, key) -> ControllerKind:
     """The entry of a kind built from its config section (one a study can sweep)."""
-    if name not in BUILT:
-        raise ConfigError(f"config key {key} = {name!r}: must be one of {', '.join(BUILT)}")
-    return REGISTRY[name]
+    return REGISTRY[check_choice(key, name, BUILT)]
 
 
 def check_names(names, key):

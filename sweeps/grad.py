@@ -23,7 +23,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from gcjax import loop
 from sweeps import controller_kinds, execution, studies
-from sweeps.config import ConfigError
+from sweeps.config import ConfigError, check_choice
 
 GRAD_SCHEMA = {
     "controller": "g",                              # a kind in controller_kinds.BUILT
@@ -74,9 +74,7 @@ def plan(cfg):
     gcfg = cfg["grad"]
     for key, allowed in (("cost", COSTS), ("optimizer", OPTIMIZERS),
                          ("line_search", LINE_SEARCHES)):
-        if gcfg[key] not in allowed:
-            raise ConfigError(f"config key grad.{key} = {gcfg[key]!r}: must be one of "
-                              f"{', '.join(allowed)}")
+        check_choice(f"grad.{key}", gcfg[key], allowed)
     for key in ("fd_floor", "fd_tol", "learning_rate"):
         if not gcfg[key] > 0:
             raise ConfigError(f"config key grad.{key} = {gcfg[key]!r}: must be > 0")

@@ -21,7 +21,7 @@ import numpy as np
 from gcjax import loop
 from plants_jax import wind as wind_model
 from sweeps import build, controller_kinds, execution, studies
-from sweeps.config import FREE, ConfigError
+from sweeps.config import FREE, ConfigError, check_choice
 
 MC_SCHEMA = {
     "seeds": 1000,                     # N wind keys
@@ -65,10 +65,7 @@ def draw_winds(mc, n, seed):
     d = {k: rng.uniform(lo, hi, size=n) for k, (lo, hi) in ranges.items()}
     az, el = np.deg2rad(d["gust_azimuth"]), np.deg2rad(d["gust_elevation"])
     direction = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
-    kind = mc["turbulence"]
-    if kind not in studies.TURBULENCE:
-        raise ConfigError(f"config key montecarlo.turbulence = {kind!r}: must be one of "
-                          f"{', '.join(studies.TURBULENCE)}")
+    kind = check_choice("montecarlo.turbulence", mc["turbulence"], studies.TURBULENCE)
     turb = {}
     if kind != "none":
         w20 = wind_model.W20_KNOTS[kind] * wind_model.KNOT

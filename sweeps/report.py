@@ -13,7 +13,7 @@ COND = {False: "", True: "_gust"}
 LABEL = {column: k.label for column, k in controller_kinds.BY_COLUMN.items()}
 
 
-def paper_table(name="bifw_table.csv"):
+def paper_table(name):
     """A paper's table (`sweeps/data/NAME`; {} for ""): {(reference, metric): {column: value
     or nan}}."""
     if not name:

@@ -32,7 +32,7 @@ import numpy as np
 from gcjax import metrics
 from plants_jax import wind as wind_model
 from sweeps import build, config, controller_kinds, execution, plotting
-from sweeps.config import FREE, ConfigError
+from sweeps.config import FREE, ConfigError, check_choice
 # a study's pieces, importable from here as one namespace
 from sweeps.paths import (EVENT_SECTIONS, SCENARIO_RANGES, ParamPath,
                           apply_paths, base_value, check_path, entries, max_latency,
@@ -133,10 +133,7 @@ def time_split(sims, inputs, finish) -> execution.TimeSplit:
 def scenario_wind(cfg):
     """The study's wind (section `wind` + `gust`): WindParams for every run."""
     w = cfg["wind"]
-    kind = w["turbulence"]
-    if kind not in TURBULENCE:
-        raise ConfigError(f"config key wind.turbulence = {kind!r}: must be one of "
-                          f"{', '.join(TURBULENCE)}")
+    kind = check_choice("wind.turbulence", w["turbulence"], TURBULENCE)
     over = {}
     if w["gust"]:
         g = build.wind_for(cfg["gust"], True)

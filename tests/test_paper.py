@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sweeps import config, paper, report
+from sweeps import config, paper, plant_kinds, report
 
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ def test_table_numbers_match_the_stored_table(small_run):
 
 
 def test_paper_table_is_packaged():
-    table = report.paper_table()
+    table = report.paper_table(plant_kinds.REGISTRY["fwmav"].paper_table)
     assert table[("const10", "rmse")]["ts_fuzzy"] == pytest.approx(0.5693)
     assert len({ref for ref, _ in table}) == 12
 
