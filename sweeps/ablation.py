@@ -18,12 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
-from plants_jax import wind as wind_model
 from sweeps import (ablation_report, build, controller_kinds, execution, lawtune, plant_kinds,
                     plotting)
-from sweeps.config import FREE, ConfigError, load, packaged
+from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
+from sweeps.config import FREE, load, packaged
 
-CONDITIONS = ("none", "gust", "dryden")
 SCHEMA = {
     "experiment": {**build.EXPERIMENT_SCHEMA, "quick_horizon": 20.0},
     "plant": FREE,
@@ -40,34 +39,6 @@ SCHEMA = {
     # the built controller kinds' sections: the learner (variant "g_full") and the baselines
     **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
 }
-#: the registry's tuned baselines: its built kinds that do not learn (each one a variant)
-BASELINES = tuple(n for n in controller_kinds.BUILT if not controller_kinds.REGISTRY[n].learns)
-LEARNER = next(n for n in controller_kinds.BUILT if controller_kinds.REGISTRY[n].learns)
-#: variant -> (family: learner | sliding | baseline, what), in table order
-VARIANTS = {
-    "g_full": ("learner", "the learner: γ tuned, every part learning, from the paper's "
-                          "initial state"),
-    "g_paper_laws": ("learner", "the print's laws (consequents on z, G without leak, |u_ARC| "
-                                "ramp without leak, no pruning), γ tuned the same way"),
-    "g_frozen_consequents": ("learner", "g_full with ω and G frozen"),
-    "g_frozen_alpha": ("learner", "g_full with α frozen at α_init"),
-    "g_frozen_structure": ("learner", "g_full with no rule after the first"),
-    "g_all_frozen": ("learner", "g_full with nothing learning: u_ARC at α_init"),
-    "fixed_law": ("sliding", "u_ARC alone, α tuned offline"),
-    "fixed_ff_fb": ("sliding", "u_ARC + fixed feedforward in ṙ, r̈: α and k_ff tuned offline"),
-    **{n: ("baseline", f"the {controller_kinds.REGISTRY[n].label} baseline, "
-                       f"{', '.join(controller_kinds.REGISTRY[n].gains)} tuned offline")
-       for n in BASELINES},
-    "oracle": ("sliding", "u_ARC with α tuned on each held-out reference itself (hindsight)"),
-}
-#: what "g_paper_laws" drops from the learner's params: the print has no leaks, no ERS
-#: utility and no ω decay under saturation (and its runs grew rules only: prune off)
-PAPER_DROP = ("x_scale", "g_leak", "nu", "omega_sat_leak", "prune_utility")
-LEARN = {"g_frozen_consequents": ("alpha", "structure"),
-         "g_frozen_alpha": ("consequents", "structure"),
-         "g_frozen_structure": ("consequents", "alpha"), "g_all_frozen": ()}
-
-
 def add_arguments(p):
     # the reference sets are altitude references: the flapping MAV's one loop
     p.add_argument("--plant", choices=plant_kinds.with_config("ablation"), default="fwmav")
@@ -79,99 +50,6 @@ def add_arguments(p):
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
-
-
-def _range(t, key):
-    if len(t[key]) != 2 or not 0 < t[key][0] < t[key][1]:
-        raise ConfigError(f"config key tune.{key} = {t[key]!r}: must be [lo, hi] with 0 < lo < hi")
-    return lawtune.log_center(*t[key])
-
-
-def prepare(cfg, quick=False):
-    """Every check and host-side input of the study (nothing compiles)."""
-    exp, ab, t = cfg["experiment"], cfg["ablation"], cfg["tune"]
-    plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    hkey = "experiment.quick_horizon" if quick else "experiment.horizon"
-    steps = build.horizon_steps({**exp, "record_every": 1}, dt,
-                                exp["quick_horizon"] if quick else None, key=hkey)
-    sets = {"train": list(ab["train"]), "heldout": list(ab["heldout"])}
-    for name, refs in sets.items():
-        if not refs:
-            raise ConfigError(f"config key ablation.{name} = []: must name at least one reference")
-        for i, r in enumerate(refs):
-            build.check_reference_id(r, f"ablation.{name}[{i}]")
-    shared = sorted(set(sets["train"]) & set(sets["heldout"]))
-    if shared:
-        raise ConfigError(f"config key ablation.heldout: {shared[0]!r} is also a training "
-                          f"reference (the sets must be disjoint)")
-    conds = list(ab["conditions"])
-    if not conds or len(set(conds)) != len(conds) or any(c not in CONDITIONS for c in conds):
-        raise ConfigError(f"config key ablation.conditions = {conds!r}: distinct names from "
-                          f"{', '.join(CONDITIONS)}")
-    if ab["turbulence"] not in ("light", "moderate", "severe"):
-        raise ConfigError(f"config key ablation.turbulence = {ab['turbulence']!r}: must be "
-                          f"light, moderate or severe")
-    tune_steps = steps if quick else build.horizon_steps(
-        {**exp, "record_every": 1}, dt, t["horizon"], key="tune.horizon")
-    window = build.horizon_steps({**exp, "record_every": 1}, dt, ab["window"],
-                                 key="ablation.window")
-    if steps % window:
-        raise ConfigError(f"config key ablation.window = {ab['window']!r}: must divide the "
-                          f"horizon ({steps * dt:g} s)")
-    late_after = min(ab["late_after"], 0.5 * steps * dt) if quick else ab["late_after"]
-    if not 0 <= late_after < steps * dt:
-        raise ConfigError(f"config key ablation.late_after = {ab['late_after']!r}: must be in "
-                          f"[0, horizon)")
-    variants = list(ab["variants"]) or list(VARIANTS)
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown or len(set(variants)) != len(variants):
-        raise ConfigError(f"config key ablation.variants = {ab['variants']!r}: distinct names "
-                          f"from {', '.join(VARIANTS)} ([] = all)")
-    for key in ("points", "rounds", "quick_points", "quick_rounds"):
-        build._int_at_least(f"tune.{key}", t[key], 1)
-    if not t["shrink"] >= 1:
-        raise ConfigError(f"config key tune.shrink = {t['shrink']!r}: must be >= 1")
-    ranges = {k: _range(t, k) for k in ("pid_range", "alpha_range", "ff_range", "gamma_range")}
-    if len(t["x_scale"]) != 2 or not all(x > 0 for x in t["x_scale"]):
-        raise ConfigError(f"config key tune.x_scale = {t['x_scale']!r}: must be 2 numbers > 0")
-    learner = controller_kinds.REGISTRY[LEARNER]
-    gcfg = cfg[LEARNER]
-    g_ctrl, g_params = learner.build(cfg, plant, dt)
-    variants_g = {"g_full": (g_ctrl, g_params)}
-    paper_cfg = {**gcfg, "spec": {**gcfg["spec"], "consequent_inputs": [], "g_law": "paper",
-                                  "alpha_law": "paper", "alpha_leak": "sigma", "prune": False},
-                 "params": {k: v for k, v in gcfg["params"].items() if k not in PAPER_DROP}}
-    variants_g["g_paper_laws"] = learner.build({**cfg, LEARNER: paper_cfg}, plant, dt)
-    for name, learn in LEARN.items():
-        variants_g[name] = learner.build(
-            {**cfg, LEARNER: {**gcfg, "spec": {**gcfg["spec"], "learn": list(learn)}}}, plant, dt)
-    baselines = {n: controller_kinds.REGISTRY[n].build(cfg, plant, dt) for n in BASELINES}
-    sl = loop.stack([sliding_law.make_sliding_params(
-        alpha=np.asarray(g_params.alpha_init)[c],
-        u_arc_max=float(np.asarray(g_params.u_arc_max)[c]),
-        x_scale=tuple(t["x_scale"]), dt=dt) for c in range(len(plant.channels))])
-    runs = [(s, r, c) for s in ("train", "heldout") for c in conds for r in sets[s]]
-    turb = wind_model.dryden(level=ab["turbulence"])
-    sc = _scenarios(plant, runs, cfg["gust"], turb, exp["seed"])
-    train_sc = _scenarios(plant, [("train", r, "none") for r in sets["train"]], cfg["gust"],
-                          turb, exp["seed"])
-    return dict(plant=plant, pp=pp, dt=dt, gust=cfg["gust"], late_after=late_after,
-                variants=[v for v in VARIANTS if v in variants],
-                tune_steps=tune_steps, steps=steps, window=window, sets=sets, conds=conds,
-                runs=runs, sc=sc, train_sc=train_sc, turb=turb, ranges=ranges,
-                variants_g=variants_g, baselines=baselines, sliding=sl,
-                points=t["quick_points"] if quick else t["points"],
-                rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"])
-
-
-def _scenarios(plant, runs, gust_cfg, turb, seed):
-    """Scenario batch of (set, reference, condition) runs; run i draws key seed + i."""
-    dtype = jnp.asarray(0.0).dtype
-    winds = {"none": wind_model.none(), "gust": build.wind_for(gust_cfg, True), "dryden": turb}
-    items = [loop.Scenario(build.reference_set(plant, {plant.channels[0]: ref}), winds[cond],
-                           jax.random.PRNGKey(seed + i), jnp.zeros((len(plant.channels),), dtype))
-             for i, (_, ref, cond) in enumerate(runs)]
-    return loop.stack(items)
 
 
 def _subset(sc, idx):
@@ -234,7 +112,7 @@ def _tune_oracle(p, fixed_cost, axes):
     t0 = time.perf_counter()
     oracle, n_total = {}, 0
     for ref in p["sets"]["heldout"]:
-        one = _scenarios(p["plant"], [("heldout", ref, "none")], p["gust"], p["turb"], 0)
+        one = scenarios(p["plant"], [("heldout", ref, "none")], p["gust"], p["turb"], 0)
         best, _, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, points=p["points"],
                                   rounds=p["rounds"], shrink=p["shrink"])
         oracle[ref] = lawtune.set_values(p["sliding"], axes, jnp.asarray(best))

@@ -125,8 +125,8 @@ def _md_table(header, body):
     return "\n".join(lines)
 
 
-def write(out, rows_, results, p, variants, floors=None):
-    """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json."""
+def _write_csv_npz(out, rows_, results, p):
+    """ablation.csv (one row per run and variant) and diagnostics.npz (window series)."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
     w.writeheader()
@@ -141,6 +141,44 @@ def write(out, rows_, results, p, variants, floors=None):
         arrays[f"{name}/run_index"] = np.asarray(res["idx"])
     execution.atomic_savez(out / "diagnostics.npz", arrays)
 
+
+def _set_section(rows_, variants, s):
+    """(markdown lines, table) of one reference set against `fixed_law`."""
+    body, tab = [], {}
+    for name in variants:
+        c = compare(rows_, name, "fixed_law", s)
+        late = compare(rows_, name, "fixed_law", s, key="rmse_late")
+        if c is None:
+            continue
+        tab[name] = dict(c, late=late["mean"])
+        div = sum(r["diverged"] for r in rows_ if r["variant"] == name and r["set"] == s)
+        body.append([f"`{name}`", f"{c['mean']:.4f}", f"{late['mean']:.4f}",
+                     f"{c['change_pct']:+.1f} %", f"{c['geo_change_pct']:+.1f} %",
+                     f"{late['change_pct']:+.1f} %", f"{100 * c['wins']:.0f} %",
+                     f"{100 * late['wins']:.0f} %", div])
+    return [f"\n## {s} set\n", _md_table(
+        ["variant", "mean RMSE", "mean late RMSE", "vs fixed_law (mean)",
+         "vs fixed_law (geo-mean of run ratios)", "late vs fixed_law", "runs won",
+         "runs won late", "diverged"], body)], tab
+
+
+def _heldout_runs(rows_, variants, floors):
+    """Markdown lines: every held-out run's RMSE per variant beside its physical floor."""
+    refs = sorted({(r["reference"], r["condition"]) for r in rows_ if r["set"] == "heldout"})
+    names = [n for n in variants if _by(rows_, n, "heldout")]
+    body = [[ref, cond, f"{floors[ref]:.3f}" if ref in floors else "-"]
+            + [f"{_by(rows_, n, 'heldout')[(ref, cond)]['rmse']:.4f}" for n in names]
+            for ref, cond in refs]
+    return ["\n## Held-out runs\n",
+            "`floor`: the lowest RMSE the vehicle's acceleration range allows on the reference "
+            "(gcjax.tracking_floor, no wind); a run near it is limited by physics, not by "
+            "its controller.\n",
+            _md_table(["reference", "condition", "floor"] + names, body)]
+
+
+def write(out, rows_, results, p, variants, floors=None):
+    """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json."""
+    _write_csv_npz(out, rows_, results, p)
     tables = {"sets": {}, "targets": targets(rows_)}
     md = [f"# Ablation: {p['plant'].name}, {len(p['runs'])} runs, "
           f"{p['steps'] * p['dt']:g} s each\n",
@@ -150,36 +188,12 @@ def write(out, rows_, results, p, variants, floors=None):
           "is dominated by the runs with the largest RMSE). Every law was tuned on the "
           "training set without wind only.\n"]
     for s in ("train", "heldout"):
-        body, tab = [], {}
-        for name in variants:
-            c = compare(rows_, name, "fixed_law", s)
-            late = compare(rows_, name, "fixed_law", s, key="rmse_late")
-            if c is None:
-                continue
-            tab[name] = dict(c, late=late["mean"])
-            div = sum(r["diverged"] for r in rows_ if r["variant"] == name and r["set"] == s)
-            body.append([f"`{name}`", f"{c['mean']:.4f}", f"{late['mean']:.4f}",
-                         f"{c['change_pct']:+.1f} %", f"{c['geo_change_pct']:+.1f} %",
-                         f"{late['change_pct']:+.1f} %", f"{100 * c['wins']:.0f} %",
-                         f"{100 * late['wins']:.0f} %", div])
-        tables["sets"][s] = tab
-        md += [f"\n## {s} set\n", _md_table(
-            ["variant", "mean RMSE", "mean late RMSE", "vs fixed_law (mean)",
-             "vs fixed_law (geo-mean of run ratios)", "late vs fixed_law", "runs won",
-             "runs won late", "diverged"], body)]
+        lines, tables["sets"][s] = _set_section(rows_, variants, s)
+        md += lines
     md += ["\n## Targets (held-out set)\n",
            _md_table(["target", "measured", "met"], _target_rows(tables["targets"]))]
-    refs = sorted({(r["reference"], r["condition"]) for r in rows_ if r["set"] == "heldout"})
-    names = [n for n in variants if _by(rows_, n, "heldout")]
     floors = floors or {}
-    body = [[ref, cond, f"{floors[ref]:.3f}" if ref in floors else "-"]
-            + [f"{_by(rows_, n, 'heldout')[(ref, cond)]['rmse']:.4f}" for n in names]
-            for ref, cond in refs]
-    md += ["\n## Held-out runs\n",
-           "`floor`: the lowest RMSE the vehicle's acceleration range allows on the reference "
-           "(gcjax.tracking_floor, no wind); a run near it is limited by physics, not by "
-           "its controller.\n",
-           _md_table(["reference", "condition", "floor"] + names, body)]
+    md += _heldout_runs(rows_, variants, floors)
     tables["floors"] = floors
     g = [r for r in rows_ if r["variant"] == "g_full"]
     md += [] if not g else ["\n## Structure of g_full\n",

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from sweeps import ledger
 from sweeps.config import ConfigError
 # the pieces a study's execution is made of, importable from here as one namespace
 from sweeps.devices import (abstract, add_distributed_arguments, batch_mesh, compile_once,
@@ -42,85 +43,6 @@ from sweeps.folders import (CHUNK_DIR, INDEX, acquire_lock, check_out_dir, check
 
 
 # --------------------------------------------------------------------------- chunks
-
-
-def _chunk_name(i):
-    return f"chunk_{i:05d}.npz"
-
-
-def _chunk_path(out_dir, i):
-    return os.path.join(out_dir, CHUNK_DIR, _chunk_name(i))
-
-
-_HINTS = {"chunk_rows": "chunk_rows = chunk_size x devices",
-          "n_segments": "n_segments = horizon / execution.time_chunk"}
-
-
-def _read_index(out_dir, expect):
-    """The index of a previous run of this study (checked against `expect`), or None.
-
-    A damaged index (not JSON) is reported and ignored: every chunk is recomputed.
-    """
-    path = os.path.join(out_dir, CHUNK_DIR, INDEX)
-    if not os.path.exists(path):
-        return None
-    try:
-        index = read_json_checked(path, "index")
-        if not isinstance(index.get("done", []), list):
-            raise ConfigError("done is not a list")
-    except ConfigError:
-        note(f"{os.path.join(CHUNK_DIR, INDEX)} in {out_dir}: damaged (not a valid index); "
-             f"recomputing every chunk")
-        return None
-    for key, value in expect.items():
-        # an index written before time segments existed ran whole horizons
-        found = index.get(key, 1 if key == "n_segments" else None)
-        if found != value:
-            hint = f"{_HINTS[key]}; " if key in _HINTS else ""
-            raise ConfigError(f"--resume {out_dir}: the study there has {key} = "
-                              f"{found!r}, this one {value!r} ({hint}use a new --out)")
-    return index
-
-
-def _damage(path, digest):
-    """Why a kept file cannot be used (missing, checksum mismatch, unreadable), or None."""
-    if not os.path.exists(path):
-        return "missing"
-    if digest is not None:
-        try:
-            ok = sha256_file(path) == digest
-        except OSError:
-            ok = False
-        return None if ok else "damaged (checksum mismatch)"
-    try:               # an index without checksums: the file must at least load
-        load_npz(path)
-    except Exception:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError, ...
-        return "damaged (unreadable)"
-    return None
-
-
-def _kept(out_dir, index, name, path):
-    """Whether an indexed file is intact; a bad one is named in one line (recomputed)."""
-    why = _damage(path, ((index or {}).get("sha256") or {}).get(name))
-    if why is not None:
-        note(f"{os.path.join(CHUNK_DIR, name)} in {out_dir}: {why}; recomputing it")
-    return why is None
-
-
-def _done_chunks(out_dir, index):
-    """The indexed chunks whose files are intact."""
-    done = set()
-    for i in (index or {}).get("done", []):
-        if isinstance(i, int) and _kept(out_dir, index, _chunk_name(i), _chunk_path(out_dir, i)):
-            done.add(i)
-    return done
-
-
-def _write_index(out_dir, expect, done, segments=None, sums=None):
-    extra = {"segments": {str(k): v for k, v in sorted(segments.items())}} if segments else {}
-    atomic_write_json(os.path.join(out_dir, CHUNK_DIR, INDEX),
-                      {**expect, "done": sorted(done), **extra,
-                       "sha256": dict(sorted((sums or {}).items()))})
 
 
 class TimeSplit(NamedTuple):
@@ -213,91 +135,25 @@ def _gather(out_dir, n_chunks, info, t_start):
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
         multihost_utils.sync_global_devices("sweeps chunks written")
-    parts = [load_npz(_chunk_path(out_dir, i)) for i in range(n_chunks)]
+    parts = [load_npz(ledger.chunk_path(out_dir, i)) for i in range(n_chunks)]
     results = {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
     info["wall_s"] = time.perf_counter() - t_start
     return results, info
-
-
-# --------------------------------------------------------------------------- time segments
-
-
-def _segment_path(out_dir, i, j):
-    return os.path.join(out_dir, CHUNK_DIR, _segment_name(i, j))
-
-
-def _save_segment(path, carry, records) -> str:
-    """The carry after a segment and that segment's records, as flat numbered leaves."""
-    arrays = {f"c{k:04d}": x for k, x in enumerate(jax.tree_util.tree_leaves(carry))}
-    arrays.update({f"r{k:04d}": x for k, x in enumerate(jax.tree_util.tree_leaves(records))})
-    return atomic_savez(path, arrays)
-
-
-def _load_segment(path, carry_def, records_def):
-    z = load_npz(path)
-    carry = [z[f"c{k:04d}"] for k in range(carry_def.num_leaves)]
-    records = [z[f"r{k:04d}"] for k in range(records_def.num_leaves)]
-    return (jax.tree_util.tree_unflatten(carry_def, carry),
-            jax.tree_util.tree_unflatten(records_def, records))
-
-
-def _segment_name(i, j):
-    return f"chunk_{i:05d}.seg_{j:04d}.npz"
-
-
-def _segments_on_disk(out_dir, index, i):
-    """How many leading segments of chunk i are indexed and have an intact file."""
-    try:
-        k = int(((index or {}).get("segments") or {}).get(str(i), 0))
-    except (TypeError, ValueError):
-        k = 0
-    for j in range(k):
-        if not _kept(out_dir, index, _segment_name(i, j), _segment_path(out_dir, i, j)):
-            return j
-    return k
 
 
 def _concat_time(parts):
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
 
-def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, shared, quiet,
-                desc, segments, segment_delay, chunk_delay, t_start):
-    """The chunk loop of `run_chunks`: every chunk's horizon in `segments` saved segments
-    (one: nothing saved but the chunk).
+class _Stages:
+    """The three stages of a split compiled once for a chunk's shape (start, advance
+    one segment, finish), with their trace counters and the carry and records layout."""
 
-    Three compiled functions, each traced once: start, advance (one segment's blocks),
-    finish (the whole records). The carry stays on the devices from segment to segment;
-    each segment's carry and records are fetched, written (atomically) and indexed
-    before the next starts, so a resumed chunk continues where it stopped.
-    """
-    n, n_dev, per_device, chunk_rows, n_chunks = _layout(batch, chunk_size)
-    seg_blocks = split.n_blocks // segments
-    expect = {"study_id": study_id, "n_rows": n, "chunk_rows": chunk_rows, "n_chunks": n_chunks,
-              "n_segments": segments}
-    index = _read_index(out_dir, expect)
-    done = _done_chunks(out_dir, index)
-    seg_done = {i: _segments_on_disk(out_dir, index, i) for i in range(n_chunks) if i not in done}
-    seg_done = {i: k for i, k in seg_done.items() if k}
-    old = (index or {}).get("sha256") or {}
-    sums = {_chunk_name(i): old.get(_chunk_name(i)) for i in done}
-    sums.update({_segment_name(i, j): old.get(_segment_name(i, j))
-                 for i, k in seg_done.items() for j in range(k)})
-    sums = {name: v for name, v in sums.items() if v}
-    todo = [i for i in range(n_chunks) if i not in done]
-    progress.note(out_dir, len(done), n_chunks, "chunks")
-
-    mesh = batch_mesh()
-    row_sh = NamedSharding(mesh, PartitionSpec("batch"))
-    rep_sh = NamedSharding(mesh, PartitionSpec())
-    seg_before = len(done) * segments + sum(seg_done.values())
-    info = {"n_rows": n, "rows_per_device": per_device, "chunk_rows": chunk_rows,
-            "n_chunks": n_chunks, "n_segments": segments, "blocks_per_segment": seg_blocks,
-            "chunks_done_before": len(done), "chunks_run": 0,
-            "segments_done_before": seg_before, "segments_run": 0, "n_devices": n_dev,
-            "traces": 0, "traces_by_fn": {"start": 0, "advance": 0, "finish": 0},
-            "compile_s": 0.0, "run_s": 0.0}
-    if todo:
+    def __init__(self, split, batch, shared, chunk_rows, segments, desc, info):
+        mesh = batch_mesh()
+        self.row_sh = row_sh = NamedSharding(mesh, PartitionSpec("batch"))
+        rep_sh = NamedSharding(mesh, PartitionSpec())
+        seg_blocks = split.n_blocks // segments
         example = abstract(pad_rows(rows(batch, 0, chunk_rows), chunk_rows), row_sh)
         shared_abs = abstract(shared, rep_sh)
 
@@ -311,82 +167,104 @@ def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, share
         full_abs = jax.tree_util.tree_map(
             lambda a: jax.ShapeDtypeStruct((a.shape[0], a.shape[1] * segments) + a.shape[2:],
                                            a.dtype, sharding=row_sh), rec_shape)
-        compiled, counters = {}, {}
+        self.compiled, self.counters = {}, {}
         for name, f, args, in_sh in (
                 ("start", split.start, (example, shared_abs), (row_sh, rep_sh)),
                 ("advance", advance, (carry_abs, example, shared_abs), (row_sh, row_sh, rep_sh)),
                 ("finish", split.finish, (carry_abs, full_abs, example, shared_abs),
                  (row_sh, row_sh, row_sh, rep_sh))):
-            compiled[name], counters[name], secs = compile_once(f, args, in_sh, row_sh,
-                                                                name=f"{desc}.{name}")
+            self.compiled[name], self.counters[name], secs = compile_once(
+                f, args, in_sh, row_sh, name=f"{desc}.{name}")
             info["compile_s"] += secs
-        info["memory_bytes"] = {name: memory_bytes(c) for name, c in compiled.items()}
-        carry_def = jax.tree_util.tree_structure(carry_shape)
-        rec_def = jax.tree_util.tree_structure(rec_shape)
-        shared_dev = jax.tree_util.tree_map(lambda x: to_global(x, rep_sh), shared)
-        os.makedirs(os.path.join(out_dir, CHUNK_DIR), exist_ok=True)
-        from tqdm import tqdm
-        bar = tqdm(total=n_chunks * segments, initial=seg_before, desc=desc,
-                   unit="chunk" if segments == 1 else "seg",
-                   disable=quiet or not is_writer(), file=sys.stderr, dynamic_ncols=True)
+        info["memory_bytes"] = {name: memory_bytes(c) for name, c in self.compiled.items()}
+        self.carry_def = jax.tree_util.tree_structure(carry_shape)
+        self.rec_def = jax.tree_util.tree_structure(rec_shape)
+        self.shared = jax.tree_util.tree_map(lambda x: to_global(x, rep_sh), shared)
 
-        def put(tree):
-            return jax.tree_util.tree_map(lambda x: to_global(x, row_sh), tree)
+    def put(self, tree):
+        return jax.tree_util.tree_map(lambda x: to_global(x, self.row_sh), tree)
 
-        t_run = time.perf_counter()
-        for i in todo:
-            lo, hi = i * chunk_rows, min((i + 1) * chunk_rows, n)
-            part = put(pad_rows(rows(batch, lo, hi), chunk_rows))
-            k = seg_done.get(i, 0)
-            records = [_load_segment(_segment_path(out_dir, i, j), carry_def, rec_def)[1]
-                       for j in range(k)]
-            if k:
-                carry = put(_load_segment(_segment_path(out_dir, i, k - 1), carry_def,
-                                          rec_def)[0])
-            else:
-                carry = compiled["start"](part, shared_dev)
-            for j in range(k, segments):
-                carry, rec = compiled["advance"](carry, part, shared_dev)
-                if segments > 1:    # one segment: its records stay on the devices
-                    host_carry, rec = to_host((carry, rec))
-                    if is_writer():
-                        sums[_segment_name(i, j)] = _save_segment(
-                            _segment_path(out_dir, i, j), host_carry, rec)
-                        seg_done[i] = j + 1
-                        _write_index(out_dir, expect, done, seg_done, sums)
-                records.append(rec)
-                info["segments_run"] += 1
-                elapsed = max(time.perf_counter() - t_run, 1e-9)
-                rate = info["segments_run"] * chunk_rows / segments / elapsed
-                bar.set_postfix(runs_per_s=f"{rate:.3g}")
-                bar.update(1)
-                if segment_delay:
-                    time.sleep(segment_delay)
-            whole = records[0] if segments == 1 else put(_concat_time(records))
-            out = to_host(compiled["finish"](carry, whole, part, shared_dev))
-            out = {key: v[: hi - lo] for key, v in out.items()}
-            if is_writer():
-                sums[_chunk_name(i)] = atomic_savez(_chunk_path(out_dir, i), out)
-                done.add(i)
-                seg_done.pop(i, None)
-                for j in range(segments):
-                    sums.pop(_segment_name(i, j), None)
-                _write_index(out_dir, expect, done, seg_done, sums)
-                for j in range(segments):   # the chunk file now holds what they fed
-                    try:
-                        os.remove(_segment_path(out_dir, i, j))
-                    except FileNotFoundError:
-                        pass
-            info["chunks_run"] += 1
-            progress.note(out_dir, len(done), n_chunks, "chunks")
-            if chunk_delay:
-                time.sleep(chunk_delay)
-        bar.close()
-        info["run_s"] = time.perf_counter() - t_run
-        for name, c in counters.items():
+    def check(self, desc, info):
+        for name, c in self.counters.items():
             c.check(f"{desc}.{name}")
             info["traces_by_fn"][name] = c.count
-        info["traces"] = max(c.count for c in counters.values())
+        info["traces"] = max(c.count for c in self.counters.values())
+
+
+def _run_chunk(st, book, i, part, segments, tick, segment_delay):
+    """Chunk i from its last saved segment (or its start) to its results (host arrays).
+    With several segments each one's carry and records are saved before the next; one
+    segment keeps its records on the devices."""
+    carry, records = book.saved_segments(i, st.carry_def, st.rec_def)
+    carry = st.compiled["start"](part, st.shared) if carry is None else st.put(carry)
+    for j in range(len(records), segments):
+        carry, rec = st.compiled["advance"](carry, part, st.shared)
+        if segments > 1:
+            host_carry, rec = to_host((carry, rec))
+            if is_writer():
+                book.add_segment(i, j, host_carry, rec)
+        records.append(rec)
+        tick()
+        if segment_delay:
+            time.sleep(segment_delay)
+    whole = records[0] if segments == 1 else st.put(_concat_time(records))
+    return to_host(st.compiled["finish"](carry, whole, part, st.shared))
+
+
+def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, shared, quiet,
+                desc, segments, segment_delay, chunk_delay, t_start):
+    """The chunk loop of `run_chunks`: every chunk's horizon in `segments` saved segments
+    (one: nothing saved but the chunk).
+
+    Three compiled functions, each traced once: start, advance (one segment's blocks),
+    finish (the whole records). The carry stays on the devices from segment to segment;
+    each segment's carry and records are fetched, written (atomically) and indexed
+    before the next starts, so a resumed chunk continues where it stopped.
+    """
+    n, n_dev, per_device, chunk_rows, n_chunks = _layout(batch, chunk_size)
+    expect = {"study_id": study_id, "n_rows": n, "chunk_rows": chunk_rows, "n_chunks": n_chunks,
+              "n_segments": segments}
+    book = ledger.Ledger.open(out_dir, expect, n_chunks)
+    todo = [i for i in range(n_chunks) if i not in book.done]
+    progress.note(out_dir, len(book.done), n_chunks, "chunks")
+    seg_before = len(book.done) * segments + sum(book.seg_done.values())
+    info = {"n_rows": n, "rows_per_device": per_device, "chunk_rows": chunk_rows,
+            "n_chunks": n_chunks, "n_segments": segments,
+            "blocks_per_segment": split.n_blocks // segments,
+            "chunks_done_before": len(book.done), "chunks_run": 0,
+            "segments_done_before": seg_before, "segments_run": 0, "n_devices": n_dev,
+            "traces": 0, "traces_by_fn": {"start": 0, "advance": 0, "finish": 0},
+            "compile_s": 0.0, "run_s": 0.0}
+    if not todo:
+        return _gather(out_dir, n_chunks, info, t_start)
+    st = _Stages(split, batch, shared, chunk_rows, segments, desc, info)
+    os.makedirs(os.path.join(out_dir, CHUNK_DIR), exist_ok=True)
+    from tqdm import tqdm
+    bar = tqdm(total=n_chunks * segments, initial=seg_before, desc=desc,
+               unit="chunk" if segments == 1 else "seg",
+               disable=quiet or not is_writer(), file=sys.stderr, dynamic_ncols=True)
+    t_run = time.perf_counter()
+
+    def tick():
+        info["segments_run"] += 1
+        rate = info["segments_run"] * chunk_rows / segments / max(time.perf_counter() - t_run,
+                                                                    1e-9)
+        bar.set_postfix(runs_per_s=f"{rate:.3g}")
+        bar.update(1)
+
+    for i in todo:
+        lo, hi = i * chunk_rows, min((i + 1) * chunk_rows, n)
+        out = _run_chunk(st, book, i, st.put(pad_rows(rows(batch, lo, hi), chunk_rows)),
+                         segments, tick, segment_delay)
+        if is_writer():
+            book.add_chunk(i, {key: v[: hi - lo] for key, v in out.items()}, segments)
+        info["chunks_run"] += 1
+        progress.note(out_dir, len(book.done), n_chunks, "chunks")
+        if chunk_delay:
+            time.sleep(chunk_delay)
+    bar.close()
+    info["run_s"] = time.perf_counter() - t_run
+    st.check(desc, info)
     return _gather(out_dir, n_chunks, info, t_start)
 
 

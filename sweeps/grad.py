@@ -22,7 +22,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from gcjax import loop
-from sweeps import controller_kinds, execution, studies
+from sweeps import controller_kinds, execution, grad_check, grad_tune, studies
 from sweeps.config import ConfigError, check_choice
 
 GRAD_SCHEMA = {
@@ -50,7 +50,6 @@ SCHEMA["execution"] = {**studies.EXECUTION_SCHEMA, "x64": True}
 COSTS = ("ise", "rmse", "weighted")
 OPTIMIZERS = ("adam", "sgd", "adamw", "rmsprop")
 LINE_SEARCHES = ("backtracking", "none")
-ARMIJO_C = 1e-4      # sufficient decrease: c(θ') <= c(θ) + ARMIJO_C · ∇c·(θ' - θ)
 
 def block_size(steps, block):
     """(steps, block): `block` steps per checkpointed block, a divisor of `steps`.
@@ -206,211 +205,6 @@ class Evaluator:
         return value, sig
 
 
-def fd_steps(theta0, scales, rel):
-    eps = np.finfo(np.asarray(jnp.asarray(0.0)).dtype).eps
-    rel = rel or eps ** (1.0 / 3.0)
-    return rel * scales
-
-
-def fd_check(ev, theta0, h, quiet):
-    """Central differences at h and h/2 for every entry, from the compiled forward.
-
-    Returns per-entry dicts (fd, fd_half, h, structure_same: the discrete structure of
-    every run equal at θ ± h to the base run's) and the base cost.
-    """
-    at = ev.forward
-
-    def same(a, b):
-        return all(np.array_equal(a[k], b[k]) for k in a)
-
-    from tqdm import tqdm
-    base_cost, base_sig = at(theta0)
-    out = []
-    for j in tqdm(range(len(theta0)), desc="fd", unit="param",
-                  disable=quiet or not execution.is_writer()):
-        vals, sigs = [], []
-        for step in (h[j], h[j] / 2):
-            for sign in (1.0, -1.0):
-                t = theta0.copy()
-                t[j] += sign * step
-                c, sig = at(t)
-                vals.append(c)
-                sigs.append(sig)
-        out.append({"fd": float((vals[0] - vals[1]) / (2 * h[j])),
-                    "fd_half": float((vals[2] - vals[3]) / h[j]), "h": float(h[j]),
-                    "structure_same": bool(same(base_sig, sigs[0]) and same(base_sig, sigs[1]))})
-    return out, base_cost
-
-
-def classify(g, fd, fd_half, structure_same, tol, g_scale):
-    """(relative error, status) of one entry's gradient against its central difference."""
-    denom = max(abs(g), abs(fd), 1e-3 * g_scale, 1e-300)
-    rel = abs(g - fd) / denom
-    consistent = abs(fd - fd_half) <= 10 * tol * max(abs(fd), abs(fd_half), 1e-3 * g_scale)
-    if not structure_same:
-        status = "structure changed within ±h"
-    elif not consistent:
-        status = "non-smooth (FD at h and h/2 disagree)"
-    elif rel <= tol:
-        status = "ok"
-    else:
-        status = "MISMATCH"
-    return rel, status
-
-
-def project(setup, ents, theta, where):
-    """Clip θ into each field's box (open ends nudged inside), α_init into
-    [alpha_min, alpha_max]; then check the point with the components' validators."""
-    out = theta.copy()
-    for j, e in enumerate(ents):
-        kind = controller_kinds.REGISTRY.get(e.section)
-        if kind is not None and e.field in kind.coupled_bounds:
-            lo_f, hi_f = kind.coupled_bounds[e.field]
-            lo_v = np.asarray(getattr(setup.ctrl_params, lo_f))[..., e.index].max()
-            hi_v = np.asarray(getattr(setup.ctrl_params, hi_f))[..., e.index].min()
-            out[j] = np.clip(out[j], lo_v, hi_v)
-            continue
-        b = None if kind is None else kind.bounds.get(e.field)
-        if b is None:
-            continue
-        lo, hi, lo_open, hi_open = b
-        tiny = 1e-9
-        lo_v = lo + tiny * max(1.0, abs(lo)) if lo_open else lo
-        hi_v = hi - tiny * max(1.0, abs(hi)) if hi_open and math.isfinite(hi) else hi
-        out[j] = np.clip(out[j], lo_v, hi_v)
-    studies.validate_point(setup, _point(ents, out), where)
-    return out
-
-
-def _point(ents, theta):
-    """{ParamPath: value} for validation; entries of one vector field stay separate paths."""
-    return {e: float(v) for e, v in zip(ents, theta)}
-
-
-def _backtrack(setup, ents, theta0, scales, ev, theta, loss, g_phi, update, n_max, where):
-    """(θ', c(θ')) of the first of φ + s·update, s = 1, 1/2, ... (n_max halvings),
-    projected, whose cost shows a sufficient decrease; (θ, c(θ)) if none does."""
-    phi = (theta - theta0) / scales
-    s = 1.0
-    for _ in range(n_max + 1):
-        cand = project(setup, ents, theta0 + (phi + s * update) * scales, where)
-        slope = float(np.dot(g_phi, (cand - theta) / scales))
-        if slope < 0:
-            c, _ = ev.forward(cand)
-            if c <= loss + ARMIJO_C * slope:
-                return cand, c
-        s = s / 2
-    return theta, loss
-
-
-def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
-    """K optimiser steps on φ = (θ - θ0) / scale, projected after each step, the state
-    saved after every step (atomic), so an interrupted tuning resumes where it stopped.
-
-    With `line_search = "backtracking"` the optimiser's update is a direction: the step
-    along it is halved until the (forward) cost decreases, so the loss curve never
-    rises. Every step starts from the full update: where the cost jumps (rule
-    decisions), a step that failed says little about the next one, and a scale carried
-    over shrinks until the tuning stalls (docs/studies.md, "Tuning").
-    """
-    import optax
-    gcfg = study.cfg["grad"]
-    K = gcfg["tune_steps"]
-    search = gcfg.get("line_search", "none") == "backtracking"
-    n_max = gcfg.get("max_backtracks", 0)
-    opt = getattr(optax, gcfg["optimizer"])(gcfg["learning_rate"])
-    phi = jnp.zeros_like(jnp.asarray(theta0))
-    state = opt.init(phi)
-    leaves, treedef = jax.tree_util.tree_flatten(state)
-    path = os.path.join(study.out_dir, "tune_state.npz")
-    losses, thetas = [], [theta0.copy()]
-    step, pending = 0, None
-    if os.path.exists(path):
-        try:
-            z = execution.load_npz(path)
-            step = int(z["step"])
-            phi = jnp.asarray(z["phi"])
-            state = jax.tree_util.tree_unflatten(
-                treedef, [jnp.asarray(z[f"leaf{i}"]) for i in range(len(leaves))])
-            losses, thetas = list(z["losses"]), [t for t in z["thetas"]]
-            if phi.shape != np.shape(theta0) or not 0 <= step <= K or len(thetas) != step + 1:
-                raise ValueError("tuning state of another shape")
-        except Exception:  # noqa: BLE001 - BadZipFile, a missing leaf, a wrong shape
-            execution.note(f"{path}: damaged (unreadable); the tuning starts again")
-            phi, state, losses, thetas, step = (jnp.zeros_like(jnp.asarray(theta0)),
-                                                opt.init(jnp.zeros_like(jnp.asarray(theta0))),
-                                                [], [theta0.copy()], 0)
-    execution.progress.note(study.out_dir, step, K, "tuning steps")
-    from tqdm import tqdm
-    bar = tqdm(total=K, initial=step, desc="tune", unit="step", disable=quiet or not
-               execution.is_writer())
-    sc = jnp.asarray(scales)
-    t0 = time.perf_counter()
-    while step < K:
-        theta = theta0 + np.asarray(phi) * scales
-        loss, g = ev.value_and_grad(theta)
-        g_phi = jnp.asarray(g) * sc
-        updates, state = opt.update(g_phi, state, phi)
-        where = f"grad tuning step {step + 1}"
-        if search:
-            theta_new, pending = _backtrack(setup, ents, theta0, scales, ev, theta, loss,
-                                            np.asarray(g_phi), np.asarray(updates), n_max,
-                                            where)
-        else:
-            phi_new = optax.apply_updates(phi, updates)
-            theta_new = project(setup, ents, theta0 + np.asarray(phi_new) * scales, where)
-        phi = jnp.asarray((theta_new - theta0) / scales)
-        losses.append(loss)
-        thetas.append(theta_new)
-        step += 1
-        if execution.is_writer():
-            leaves = jax.tree_util.tree_leaves(state)
-            execution.atomic_savez(path, {"step": np.asarray(step), "phi": np.asarray(phi),
-                                          "losses": np.asarray(losses),
-                                          "thetas": np.asarray(thetas),
-                                          **{f"leaf{i}": np.asarray(x)
-                                             for i, x in enumerate(leaves)}})
-        execution.progress.note(study.out_dir, step, K, "tuning steps")
-        bar.set_postfix(loss=f"{losses[-1]:.5g}")
-        bar.update(1)
-        if step_delay:
-            time.sleep(step_delay)
-    bar.close()
-    final_loss = pending if pending is not None else ev.forward(thetas[-1])[0]
-    losses_all = list(losses) + [final_loss]
-    return np.asarray(thetas), np.asarray(losses_all), time.perf_counter() - t0
-
-
-def fragment(setup, ents, theta, header):
-    """A TOML fragment with the tuned values (full vectors for vector fields)."""
-    sections = {**{n: f"{n}.params" for n in controller_kinds.BUILT}, "plant": "plant"}
-    fields = {}
-    for e, v in zip(ents, theta):
-        if e.section not in sections:
-            continue
-        key = (sections[e.section], e.field)
-        if key not in fields:
-            base = np.asarray(getattr(studies.params_of(setup, e.section), e.field))
-            if e.section in controller_kinds.BUILT:
-                base = base[0]
-            fields[key] = np.array(base, dtype=float)
-        if e.index is None:
-            fields[key][...] = v
-        else:
-            fields[key][e.index] = v
-    lines = [f"# {line}" for line in header] + [""]
-    for sec in dict.fromkeys(k[0] for k in fields):
-        lines.append(f"[{sec}]")
-        for (s, f), arr in fields.items():
-            if s != sec:
-                continue
-            val = (f"[{', '.join(repr(float(x)) for x in arr)}]" if arr.ndim
-                   else repr(float(arr)))
-            lines.append(f"{f} = {val}")
-        lines.append("")
-    return "\n".join(lines)
-
-
 def _best_time(fn, repeats=3):
     """(result, fastest of `repeats` timed calls after one warm-up call)."""
     out = fn()
@@ -425,30 +219,91 @@ def _best_time(fn, repeats=3):
 def prepare(cfg):
     """The study's entries, base point, runs and wind, checked on the host (no compile)."""
     setup, ents, theta0, scales = plan(cfg)
-    studies.validate_point(setup, _point(ents, theta0), "grad.params (base values)")
+    studies.validate_point(setup, grad_tune.as_point(ents, theta0), "grad.params (base values)")
     refs, runs = _runs(cfg, setup, cfg["grad"])
     return {"setup": setup, "ents": ents, "theta0": theta0, "scales": scales, "refs": refs,
             "runs": runs, "wind_params": studies.scenario_wind(cfg)}
 
 
-def run_study(study, quiet=False, chunk_delay=0.0):
-    t0 = time.perf_counter()
-    cfg = study.cfg
-    gcfg = cfg["grad"]
-    pl = study.plan if study.plan is not None else prepare(cfg)
-    setup, ents, theta0, scales = pl["setup"], pl["ents"], pl["theta0"], pl["scales"]
-    refs, runs, wind_params = pl["refs"], pl["runs"], pl["wind_params"]
+def _gradient_rows(ev, ents, theta0, scales, g, gcfg, dtype, quiet):
+    """One row per entry (path, value, gradient; with `grad.fd` its central differences
+    and status), the FD base cost and the FD time (None without the check)."""
+    if not gcfg["fd"]:
+        return ([{"path": e.text, "value": float(theta0[j]), "grad": float(g[j])}
+                 for j, e in enumerate(ents)], None, None)
+    g_scale = float(np.max(np.abs(g))) if g.size else 0.0
+    t_fd = time.perf_counter()
+    h = grad_check.fd_steps(theta0, scales, gcfg["fd_rel_step"])
+    fds, base_cost = grad_check.fd_check(ev, theta0.astype(dtype), h, quiet)
+    rows = []
+    for j, e in enumerate(ents):
+        rel, status = grad_check.classify(g[j], fds[j]["fd"], fds[j]["fd_half"],
+                                          fds[j]["structure_same"], gcfg["fd_tol"], g_scale)
+        rows.append({"path": e.text, "value": float(theta0[j]), "grad": float(g[j]),
+                     **fds[j], "rel_err": float(rel), "status": status})
+    return rows, base_cost, time.perf_counter() - t_fd
+
+
+def _tuned(gcfg, ents, thetas, losses, t_tune):
+    """The tuning's summary entry; the reported point is the best iterate (the cost is
+    rough where rule decisions move; under the backtracking line search, whose losses
+    never rise, the last one)."""
+    best = int(np.argmin(losses))
+    return {"steps": int(gcfg["tune_steps"]), "optimizer": gcfg["optimizer"],
+            "learning_rate": gcfg["learning_rate"], "line_search": gcfg["line_search"],
+            "losses": losses.tolist(),
+            "best_step": best, "best_loss": float(losses[best]),
+            "theta": {e.text: float(v) for e, v in zip(ents, thetas[best])},
+            "theta_last": {e.text: float(v) for e, v in zip(ents, thetas[-1])},
+            "tune_s": t_tune}
+
+
+def _write_tables(study, setup, ents, rows, tuned, thetas):
+    """gradient.csv; with a tuning, loss.csv, tuned.toml and the loss plot."""
+    out, gcfg = study.out_dir, study.cfg["grad"]
+    cols = {k: np.asarray([r.get(k, "") for r in rows], object) for k in rows[0]}
+    studies.write_csv(os.path.join(out, "gradient.csv"), cols)
+    if tuned is None:
+        return
+    studies.write_csv(os.path.join(out, "loss.csv"),
+                      {"step": np.arange(len(tuned["losses"])),
+                       "loss": np.asarray(tuned["losses"]),
+                       **{e.text: thetas[:, j] for j, e in enumerate(ents)}})
+    best = tuned["best_step"]
+    header = [f"tuned by `python -m sweeps grad` ({tuned['steps']} {tuned['optimizer']} "
+              f"steps, learning rate {tuned['learning_rate']}, line search "
+              f"{tuned['line_search']}, cost {gcfg['cost']})",
+              f"the best iterate (step {best}): loss {tuned['losses'][0]:.6g} -> "
+              f"{tuned['best_loss']:.6g} (last step {tuned['losses'][-1]:.6g})",
+              "paste into a config (values apply to every channel)"]
+    execution.atomic_write_text(os.path.join(out, "tuned.toml"),
+                                grad_tune.fragment(setup, ents, thetas[best], header))
+    if studies.plots_enabled(study):
+        plot_loss(out, tuned["losses"], gcfg["cost"])
+
+
+def _evaluator(study, pl):
+    """The compiled gradient (and, where a check, timing or tuning needs it, forward)."""
+    cfg, gcfg, setup = study.cfg, study.cfg["grad"], pl["setup"]
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((len(setup.channels),), dtype))
     sim = studies.simulator(setup, checkpoint=gcfg["checkpoint"])
-    batch_eval = make_batch_eval(setup, ents, sim, gcfg["cost"], gcfg["effort_weight"],
-                                 wind_params)
+    batch_eval = make_batch_eval(setup, pl["ents"], sim, gcfg["cost"], gcfg["effort_weight"],
+                                 pl["wind_params"])
     need_fwd = gcfg["fd"] or gcfg["timing"] or gcfg["tune_steps"] > 0
-    ev = Evaluator(batch_eval, runs, shared, cfg["execution"]["chunk_size"], dtype, len(ents),
-                   forward=need_fwd)
+    return Evaluator(batch_eval, pl["runs"], shared, cfg["execution"]["chunk_size"], dtype,
+                     len(pl["ents"]), forward=need_fwd), dtype
+
+
+def run_study(study, quiet=False, chunk_delay=0.0):
+    t0 = time.perf_counter()
+    gcfg = study.cfg["grad"]
+    pl = study.plan if study.plan is not None else prepare(study.cfg)
+    setup, ents, theta0, scales = pl["setup"], pl["ents"], pl["theta0"], pl["scales"]
+    ev, dtype = _evaluator(study, pl)
     mem = ev.vg.memory_analysis()
-    mem_fwd = ev.fwd.memory_analysis() if need_fwd else None
-    value_f = t_forward = t_grad = None
+    mem_fwd = ev.fwd.memory_analysis() if ev.fwd is not None else None
+    value_f = t_forward = None
     if gcfg["timing"]:        # best of 3 after a warm-up: other jobs share the machine
         value_f, t_forward = _best_time(lambda: ev.forward(theta0)[0])
         (value, g), t_grad = _best_time(lambda: ev.value_and_grad(theta0))
@@ -456,70 +311,26 @@ def run_study(study, quiet=False, chunk_delay=0.0):
         tg = time.perf_counter()
         value, g = ev.value_and_grad(theta0)
         t_grad = time.perf_counter() - tg
-
-    rows_out = []
-    g_scale = float(np.max(np.abs(g))) if g.size else 0.0
-    t_fd = None
-    if gcfg["fd"]:
-        t_fd = time.perf_counter()
-        h = fd_steps(theta0, scales, gcfg["fd_rel_step"])
-        fds, base_cost = fd_check(ev, theta0.astype(dtype), h, quiet)
-        for j, e in enumerate(ents):
-            rel, status = classify(g[j], fds[j]["fd"], fds[j]["fd_half"],
-                                   fds[j]["structure_same"], gcfg["fd_tol"], g_scale)
-            rows_out.append({"path": e.text, "value": float(theta0[j]), "grad": float(g[j]),
-                             **fds[j], "rel_err": float(rel), "status": status})
-        t_fd = time.perf_counter() - t_fd
-    else:
-        base_cost = None
-        rows_out = [{"path": e.text, "value": float(theta0[j]), "grad": float(g[j])}
-                    for j, e in enumerate(ents)]
-
-    tuned = None
+    rows, base_cost, t_fd = _gradient_rows(ev, ents, theta0, scales, g, gcfg, dtype, quiet)
+    tuned = thetas = None
     if gcfg["tune_steps"] > 0:
-        thetas, losses, t_tune = tune(study, setup, ents, theta0, scales, ev, quiet,
-                                      step_delay=chunk_delay)
-        # the cost is rough where rule decisions move: the best iterate (the last one
-        # under the backtracking line search, whose losses never rise)
-        best = int(np.argmin(losses))
-        tuned = {"steps": int(gcfg["tune_steps"]), "optimizer": gcfg["optimizer"],
-                 "learning_rate": gcfg["learning_rate"], "line_search": gcfg["line_search"],
-                 "losses": losses.tolist(),
-                 "best_step": best, "best_loss": float(losses[best]),
-                 "theta": {e.text: float(v) for e, v in zip(ents, thetas[best])},
-                 "theta_last": {e.text: float(v) for e, v in zip(ents, thetas[-1])},
-                 "tune_s": t_tune}
+        thetas, losses, t_tune = grad_tune.tune(study, setup, ents, theta0, scales, ev, quiet,
+                                                step_delay=chunk_delay)
+        tuned = _tuned(gcfg, ents, thetas, losses, t_tune)
     if not execution.is_writer():
         return None
-    out = study.out_dir
-    cols = {k: np.asarray([r.get(k, "") for r in rows_out], object) for k in rows_out[0]}
-    studies.write_csv(os.path.join(out, "gradient.csv"), cols)
-    if tuned is not None:
-        studies.write_csv(os.path.join(out, "loss.csv"),
-                          {"step": np.arange(len(tuned["losses"])),
-                           "loss": np.asarray(tuned["losses"]),
-                           **{e.text: thetas[:, j] for j, e in enumerate(ents)}})
-        header = [f"tuned by `python -m sweeps grad` ({tuned['steps']} {tuned['optimizer']} "
-                  f"steps, learning rate {tuned['learning_rate']}, line search "
-                  f"{tuned['line_search']}, cost {gcfg['cost']})",
-                  f"the best iterate (step {best}): loss {tuned['losses'][0]:.6g} -> "
-                  f"{tuned['best_loss']:.6g} (last step {tuned['losses'][-1]:.6g})",
-                  "paste into a config (values apply to every channel)"]
-        execution.atomic_write_text(os.path.join(out, "tuned.toml"),
-                                    fragment(setup, ents, thetas[best], header))
-        if studies.plots_enabled(study):
-            plot_loss(out, tuned["losses"], gcfg["cost"])
+    _write_tables(study, setup, ents, rows, tuned, thetas)
     results = {
         "cost": gcfg["cost"], "value": value, "value_forward": value_f,
-        "value_fd_base": base_cost, "gradient": rows_out, "horizon_steps": setup.horizon_steps,
+        "value_fd_base": base_cost, "gradient": rows, "horizon_steps": setup.horizon_steps,
         "block": setup.record_every, "checkpoint": gcfg["checkpoint"],
-        "references": refs, "seeds": gcfg["seeds"],
+        "references": pl["refs"], "seeds": gcfg["seeds"],
         "memory_bytes": {"grad_temp": int(mem.temp_size_in_bytes),
                          "grad_argument": int(mem.argument_size_in_bytes),
                          "forward_temp": int(mem_fwd.temp_size_in_bytes) if mem_fwd else None},
         "grad_over_forward": t_grad / t_forward if t_forward else None,
         "tuned": tuned,
-        "fd_all_ok": (all(r["status"] == "ok" for r in rows_out) if gcfg["fd"] else None),
+        "fd_all_ok": (all(r["status"] == "ok" for r in rows) if gcfg["fd"] else None),
     }
     timings = {"compile_grad": ev.t_compile_grad, "compile_forward": ev.t_compile_fwd,
                "forward": t_forward, "grad": t_grad, "fd": t_fd, "wall": time.perf_counter() - t0}

@@ -99,6 +99,41 @@ def write_tables(out, rows, paper, controllers, metrics, paper_metric, floors=No
     return n_ok, len(agree)
 
 
+def _tracking_plot(plt, fname, results, i, plant, title):
+    """Reference and every controller's output of run i, one panel per plotted channel."""
+    chans = plant_kinds.plotted_channels(plant)
+    fig, axes = plt.subplots(len(chans), 1, figsize=(8, 2.6 * len(chans)), squeeze=False)
+    for ax, c in zip(axes[:, 0], chans):
+        tr = next(iter(results.values()))[0]
+        ax.plot(np.asarray(tr.t[i]), np.asarray(tr.r[i, :, c]), "k--", lw=1, label="reference")
+        for ctrl in results:
+            tr = results[ctrl][0]
+            ax.plot(np.asarray(tr.t[i]), np.asarray(tr.y[i, :, c]), lw=1, label=LABEL[ctrl])
+        ax.set_ylabel(plant.channels[c])
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_title(title)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(fname, dpi=110)
+    plt.close(fig)
+
+
+def _rules_plot(plt, fname, tr, i, plant, title):
+    """The rule count of run i per channel."""
+    fig, ax = plt.subplots(figsize=(8, 2.6))
+    for c, ch in enumerate(plant.channels):
+        ax.step(np.asarray(tr.t[i]), np.asarray(tr.n_rules[i, :, c]), where="post", label=ch)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("rules")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(fname, dpi=110)
+    plt.close(fig)
+
+
 def paper_plots(out, results, run_names, conditions, pcfg, plant):
     """Tracking and rule-count figures; returns the list of files written."""
     try:
@@ -108,61 +143,30 @@ def paper_plots(out, results, run_names, conditions, pcfg, plant):
     except ImportError:
         return []
     out = Path(out)
-    n = len(run_names)
     files = []
 
     def index(name, gust):
-        if name not in run_names or gust not in conditions:
+        if not name or name not in run_names or gust not in conditions:
             return None
-        return conditions.index(gust) * n + run_names.index(name)
+        return conditions.index(gust) * len(run_names) + run_names.index(name)
 
-    def tracking(name, gust):
+    wanted = [(name, False) for name in pcfg["tracking_plots"]]
+    wanted += [(pcfg["gust_plot"], True)] if pcfg["gust_plot"] else []
+    for name, gust in wanted:
         i = index(name, gust)
-        if i is None:
-            return
-        chans = plant_kinds.plotted_channels(plant)
-        fig, axes = plt.subplots(len(chans), 1, figsize=(8, 2.6 * len(chans)), squeeze=False)
-        for ax, c in zip(axes[:, 0], chans):
-            tr = next(iter(results.values()))[0]
-            ax.plot(np.asarray(tr.t[i]), np.asarray(tr.r[i, :, c]), "k--", lw=1, label="reference")
-            for ctrl in results:
-                tr = results[ctrl][0]
-                ax.plot(np.asarray(tr.t[i]), np.asarray(tr.y[i, :, c]), lw=1, label=LABEL[ctrl])
-            ax.set_ylabel(plant.channels[c])
-            ax.grid(alpha=0.3)
-        axes[0, 0].set_title(f"{plant.name}: {name}{' with gust' if gust else ''}")
-        axes[0, 0].legend(fontsize=8)
-        axes[-1, 0].set_xlabel("t [s]")
-        fname = out / f"tracking_{_safe(name)}{COND[gust]}.png"
-        fig.tight_layout()
-        fig.savefig(fname, dpi=110)
-        plt.close(fig)
-        files.append(fname.name)
-
-    for name in pcfg["tracking_plots"]:
-        if name:
-            tracking(name, False)
-    if pcfg["gust_plot"]:
-        tracking(pcfg["gust_plot"], True)
+        if i is not None:
+            fname = out / f"tracking_{_safe(name)}{COND[gust]}.png"
+            _tracking_plot(plt, fname, results, i, plant,
+                           f"{plant.name}: {name}{' with gust' if gust else ''}")
+            files.append(fname.name)
     learning = [k for k in controller_kinds.REGISTRY.values() if k.learns and k.column in results]
-    for name in pcfg["rule_plots"]:
+    for name in pcfg["rule_plots"] if learning else ():
         i = index(name, False)
-        if not name or i is None or not learning:
-            continue
-        tr = results[learning[0].column][0]
-        fig, ax = plt.subplots(figsize=(8, 2.6))
-        for c, ch in enumerate(plant.channels):
-            ax.step(np.asarray(tr.t[i]), np.asarray(tr.n_rules[i, :, c]), where="post", label=ch)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("rules")
-        ax.set_title(f"{learning[0].label} rules: {name}")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fname = out / f"rules_{_safe(name)}.png"
-        fig.tight_layout()
-        fig.savefig(fname, dpi=110)
-        plt.close(fig)
-        files.append(fname.name)
+        if i is not None:
+            fname = out / f"rules_{_safe(name)}.png"
+            _rules_plot(plt, fname, results[learning[0].column][0], i, plant,
+                        f"{learning[0].label} rules: {name}")
+            files.append(fname.name)
     return files
 
 

@@ -43,6 +43,8 @@ TARGETS = {
     # the time-segmented chunk loop is held by test_time_chunks.py
     "sweeps/execution.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
                             "tests/test_time_chunks.py"),
+    "sweeps/ledger.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
+                         "tests/test_time_chunks.py"),
     "sweeps/files.py": ("tests/test_folder_faults.py", "tests/test_execution.py"),
     "sweeps/folders.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
                           "tests/test_bad_inputs.py"),

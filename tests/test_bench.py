@@ -4,7 +4,8 @@ import json
 import jax
 import pytest
 
-from sweeps import bench
+from sweeps import bench, bench_timing
+from sweeps.bench_workloads import Workload
 from sweeps.cli import main
 
 
@@ -63,7 +64,7 @@ def test_numba_peer_rows_and_ratios(result):
 
 
 def test_machine_peak_is_cores_lanes_fma_clock():
-    p = bench.machine_peak()
+    p = bench_timing.machine_peak()
     assert p["peak_flops_f32"] == pytest.approx(
         p["cores"] * p["simd_lanes_f32"] * p["flops_per_lane_cycle"] * p["clock_hz"])
 
@@ -89,9 +90,9 @@ class _Clock:
 
 def test_median_time_takes_the_median_of_scripted_clock_readings(monkeypatch):
     # three calls lasting 1, 3, 2 s of wall time and 2, 6, 4 s of CPU time
-    monkeypatch.setattr(bench, "time", _Clock([0, 1, 10, 13, 20, 22], [0, 2, 5, 11, 20, 24]))
+    monkeypatch.setattr(bench_timing, "time", _Clock([0, 1, 10, 13, 20, 22], [0, 2, 5, 11, 20, 24]))
     calls = []
-    med, runs, cpu = bench._median_time(lambda: calls.append(1), 3)
+    med, runs, cpu = bench_timing.median_time(lambda: calls.append(1), 3)
     assert (med, runs, cpu, len(calls)) == (2, [1, 3, 2], 4, 3)
 
 
@@ -100,7 +101,7 @@ def test_row_arithmetic_on_a_hand_built_measurement():
     m = dict(compile_s=1.0, compile_cpu_s=1.5, run_s=0.5, runs_s=[0.5, 0.4, 0.6],
              run_cpu_s=1.0, flops=2000.0, bytes=800.0, peak_bytes=64)
     peak = {"peak_flops_f32": 1e6, "peak_flops_f64": 5e5}
-    r = bench._row(bench.Workload("update", 4), 100, m, peak)
+    r = bench._row(Workload("update", 4), 100, m, peak)
     dev = r["devices"]
     assert dev == (jax.device_count() if 4 % jax.device_count() == 0 else 1)
     assert r["traj_steps_per_s"] == pytest.approx(800.0)          # 4 * 100 / 0.5
@@ -112,7 +113,7 @@ def test_row_arithmetic_on_a_hand_built_measurement():
     assert r["dtype"] == ("float64" if x64 else "float32")
     assert r["fraction_of_peak"] == pytest.approx((0.8 if x64 else 0.4) * dev)  # 500*800/peak
     assert r["bytes_per_traj_step"] == pytest.approx(200.0 * dev)
-    ref = bench._row(bench.Workload("reference", 0), 100, m, peak)  # one trajectory, float64
+    ref = bench._row(Workload("reference", 0), 100, m, peak)  # one trajectory, float64
     assert ref["dtype"] == "float64" and ref["traj_steps_per_s"] == pytest.approx(200.0)
     assert ref["fraction_of_peak"] == pytest.approx(2000.0 * 200.0 / 5e5)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from study_files import same_chunks, same_tables, summary
-from sweeps import cli, devices, execution, files, folders
+from sweeps import cli, devices, execution, files, folders, ledger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -395,10 +395,10 @@ def test_a_resume_keeps_the_checksums_of_the_chunks_done_before(tmp_path):
     kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(3.0),
               quiet=True)
     execution.run_chunks(fn, batch, **kw)
-    os.remove(execution._chunk_path(str(tmp_path), 1))
+    os.remove(ledger.chunk_path(str(tmp_path), 1))
     _, info = execution.run_chunks(fn, batch, **kw)
     assert info["chunks_run"] == 1 and info["chunks_done_before"] == 2
     with open(os.path.join(str(tmp_path), execution.CHUNK_DIR, execution.INDEX)) as f:
         sums = json.load(f)["sha256"]
-    assert sums == {execution._chunk_name(i): execution.sha256_file(
-        execution._chunk_path(str(tmp_path), i)) for i in range(3)}
+    assert sums == {ledger.chunk_name(i): execution.sha256_file(
+        ledger.chunk_path(str(tmp_path), i)) for i in range(3)}

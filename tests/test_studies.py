@@ -243,20 +243,20 @@ class _Quadratic:
 
 
 def test_tuning_resumes_where_it_stopped(tmp_path):
-    from sweeps import grad
+    from sweeps import grad, grad_tune
     cfg = _cfg(grad.SCHEMA, "grad_pid_small.toml",
                ["grad.tune_steps=6", 'grad.params=["pid.kp", "pid.kd"]'])
     setup, ents, theta0, scales = grad.plan(cfg)
     target = theta0 * 1.3
     whole = studies.Study(cfg, str(tmp_path / "a"), False, "x")
     os.makedirs(whole.out_dir)
-    th_a, loss_a, _ = grad.tune(whole, setup, ents, theta0, scales, _Quadratic(target), True)
+    th_a, loss_a, _ = grad_tune.tune(whole, setup, ents, theta0, scales, _Quadratic(target), True)
     cut = studies.Study(cfg, str(tmp_path / "b"), True, "x")
     os.makedirs(cut.out_dir)
     with pytest.raises(KeyboardInterrupt):
-        grad.tune(cut, setup, ents, theta0, scales, _Quadratic(target, crash_after=2), True)
+        grad_tune.tune(cut, setup, ents, theta0, scales, _Quadratic(target, crash_after=2), True)
     ev = _Quadratic(target)
-    th_b, loss_b, _ = grad.tune(cut, setup, ents, theta0, scales, ev, True)
+    th_b, loss_b, _ = grad_tune.tune(cut, setup, ents, theta0, scales, ev, True)
     assert ev.calls == 6 - 2                        # the two saved steps are not redone
     np.testing.assert_array_equal(th_a, th_b)
     np.testing.assert_array_equal(loss_a, loss_b)
@@ -284,7 +284,7 @@ class _Rough(_Quadratic):
 
 @pytest.mark.parametrize("search", ["backtracking", "none"])
 def test_backtracking_tuning_never_raises_the_cost(tmp_path, search):
-    from sweeps import grad
+    from sweeps import grad, grad_tune
     cfg = _cfg(grad.SCHEMA, "grad_pid_small.toml",
                ["grad.tune_steps=12", 'grad.params=["pid.kp", "pid.kd"]', 'grad.optimizer="adam"',
                 "grad.learning_rate=0.3", f'grad.line_search="{search}"'])
@@ -294,7 +294,7 @@ def test_backtracking_tuning_never_raises_the_cost(tmp_path, search):
     ev = _Rough(target, pitch=0.07 * theta0, height=0.3 * scale)
     study = studies.Study(cfg, str(tmp_path / search), False, "x")
     os.makedirs(study.out_dir)
-    _, losses, _ = grad.tune(study, setup, ents, theta0, scales, ev, True)
+    _, losses, _ = grad_tune.tune(study, setup, ents, theta0, scales, ev, True)
     rises = np.diff(losses) > 0
     if search == "backtracking":
         assert not rises.any(), losses

@@ -16,7 +16,7 @@ import gcjax
 from gcjax import loop, references
 from plants_jax import fwmav, small, wind
 from study_files import same_chunks, same_tables, summary
-from sweeps import cli, execution
+from sweeps import cli, execution, ledger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -180,17 +180,17 @@ def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch):
     ref, _ = _toy(tmp_path / "ref", 4)
     out = tmp_path / "crash"
     calls = {"n": 0}
-    save = execution._save_segment
+    save = ledger.save_segment
 
     def crash_after_six(*args):
         if calls["n"] == 6:                         # chunk 1, after 2 of its 4 segments
             raise KeyboardInterrupt
         calls["n"] += 1
         save(*args)
-    monkeypatch.setattr(execution, "_save_segment", crash_after_six)
+    monkeypatch.setattr(ledger, "save_segment", crash_after_six)
     with pytest.raises(KeyboardInterrupt):
         _toy(out, 4)
-    monkeypatch.setattr(execution, "_save_segment", save)
+    monkeypatch.setattr(ledger, "save_segment", save)
     index = json.load(open(out / "chunks" / "index.json"))
     assert index["done"] == [0] and index["segments"] == {"1": 2}
     res, info = _toy(out, 4)
@@ -200,8 +200,8 @@ def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch):
         np.testing.assert_array_equal(ref[k], res[k], err_msg=k)
     # the index keeps every chunk's checksum, the one done before the crash included
     sums = json.load(open(out / "chunks" / "index.json"))["sha256"]
-    assert sums == {execution._chunk_name(i): execution.sha256_file(
-        execution._chunk_path(str(out), i)) for i in range(3)}
+    assert sums == {ledger.chunk_name(i): execution.sha256_file(
+        ledger.chunk_path(str(out), i)) for i in range(3)}
     # finished: a resume runs and compiles nothing
     _, info = _toy(out, 4)
     assert info["segments_run"] == 0 and info["compile_s"] == info["run_s"] == 0.0
