@@ -279,3 +279,55 @@ def test_options_reach_their_branches():
         ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
         pruned[u] = ref.n_pruned
     assert 0 < pruned[0.3] < pruned[1.0], pruned
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
+def test_growth_on_a_tie_of_the_density_test(mode):
+    """k_fs = 1: the first rule and a grown one both have Σ⁻¹ = I, log volume 0, so the
+    new rule's density share is DS = 1 / (1 + 1) = 1/2 exactly; with g = 1/2 the tie
+    `DS >= g` grows the second rule (case II), one ulp above it does not."""
+    spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode)
+    for g, grows in ((0.5, True), (float(np.nextafter(0.5, 1.0)), False)):
+        pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "k_fs": 1.0, "g": g, "z_scale": (1.0, 1.0)}
+        spec = gcjax.GSpec(**spec_kw)
+        params = gcjax.make_params(spec, **pkw)
+        ctrl = gcjax.g_controller(spec)
+        ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
+        state = ctrl.init(params)
+        for e, de in TWO_RULES:
+            state, u_j, info_j = ctrl.update(state, _obs(e, de), params)
+            u_r, info_r = ref.step(e, de)
+            np.testing.assert_allclose(float(u_j), u_r, **TOL)
+        assert info_r["case"] == int(info_j["case"]) == 2
+        assert bool(info_r["grew"]) == bool(info_j["grew"]) == grows, g
+        assert len(ref.rules) == int(info_j["n_rules"]) == 1 + grows
+
+
+@pytest.mark.parametrize("mode", ("global", "local"))
+def test_merge_on_a_tie_of_similarity_at_threshold_one(mode):
+    """Two rules with one centre: the winner (count 4, Σ⁻¹ = I) sees a sample at that
+    centre (case I: centre unchanged, Σ⁻¹ / (1 - 1/5)) and its partner was given that
+    very Σ⁻¹, so their similarity is S = exp(0) = 1, the largest merge_threshold: the
+    tie `S >= merge_threshold` merges them into one rule."""
+    spec = gcjax.GSpec(capacity=4, features=("e", "edot"), g_mode=mode, merge=True)
+    params = gcjax.make_params(spec, **{**BASE, "rho_a": 0.5, "rho_b": 0.9, "g": 1e-3,
+                                        "z_scale": (1.0, 1.0), "merge_threshold": 1.0})
+    ctrl = gcjax.g_controller(spec)
+    state = ctrl.init(params)
+    for e, de in TWO_RULES:
+        state, _, info = ctrl.update(state, _obs(e, de), params)
+    assert int(info["n_rules"]) == 2
+    act = np.asarray(state.active)
+    first = np.asarray(state.born) == np.asarray(state.born)[act].min()
+    centre = np.asarray(state.center)[first][0]
+    eye = np.eye(2)
+    prec = np.where(first[:, None, None], eye, eye / (1.0 - 1.0 / 5.0))
+    state = state._replace(center=jnp.where(jnp.asarray(act)[:, None], jnp.asarray(centre),
+                                            state.center),
+                           prec=jnp.where(jnp.asarray(act)[:, None, None], jnp.asarray(prec),
+                                          state.prec),
+                           count=jnp.where(jnp.asarray(act), jnp.where(jnp.asarray(first),
+                                                                       4.0, 1.0), state.count))
+    z = centre * np.asarray(params.z_scale)
+    state, _, info = ctrl.update(state, _obs(float(z[0]), float(z[1])), params)
+    assert int(info["case"]) == 1 and bool(info["merged"]) and int(info["n_rules"]) == 1
