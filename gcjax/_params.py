@@ -3,14 +3,14 @@
 All fields are arrays of the default float dtype, so changing a value never
 recompiles and a batch of params can be vmapped (prune_min_count included).
 """
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gcjax._spec import GSpec
-from plants_jax.validate import fail, finite, in_range, known_fields, nonnegative, positive
+from gcjax.validate import fail, finite, in_range, known_fields, nonnegative, positive
 
 
 class GParams(NamedTuple):
@@ -71,7 +71,7 @@ def _scalar(field, value):
     return arr
 
 
-def make_params(spec: GSpec, **overrides) -> GParams:
+def make_params(spec: GSpec, **overrides: Any) -> GParams:
     """Default hyperparameters with `overrides`, checked on the host (one-line ValueError)."""
     if not isinstance(spec, GSpec):
         fail("spec", type(spec).__name__, "a GSpec")

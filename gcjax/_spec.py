@@ -5,7 +5,7 @@ float hyperparameter (in `GParams`) must not.
 """
 from dataclasses import dataclass
 
-from plants_jax.validate import choice, fail, integer
+from gcjax.validate import choice, fail, integer
 
 #: Features a rule can see, in the order `update` builds them from an `Obs`.
 FEATURES = ("e", "edot", "int_e", "y", "r")
@@ -114,12 +114,12 @@ class GSpec:
         return len(self.consequent_index) + 1
 
     @property
-    def consequent_index(self) -> tuple:
+    def consequent_index(self) -> tuple[int, ...]:
         """Positions of the consequent inputs in CONSEQUENT_INPUTS."""
         names = self.features if self.consequent_inputs is None else self.consequent_inputs
         return tuple(CONSEQUENT_INPUTS.index(c) for c in names)
 
     @property
-    def feature_index(self) -> tuple:
+    def feature_index(self) -> tuple[int, ...]:
         """Positions of the features in (e, edot, int_e, y, r)."""
         return tuple(FEATURES.index(f) for f in self.features)

@@ -2,6 +2,7 @@
 from typing import Any, Callable, NamedTuple
 
 import jax
+from jax.typing import ArrayLike
 
 
 class Obs(NamedTuple):
@@ -22,7 +23,9 @@ class Obs(NamedTuple):
     rddot: Any = None
 
 
-def make_obs(e, edot, y=0.0, r=0.0, saturated=False, rdot=0.0, rddot=0.0) -> Obs:
+def make_obs(e: ArrayLike, edot: ArrayLike, y: ArrayLike = 0.0, r: ArrayLike = 0.0,
+             saturated: ArrayLike = False, rdot: ArrayLike = 0.0,
+             rddot: ArrayLike = 0.0) -> Obs:
     """An `Obs` from plain numbers or arrays (y, r, rdot, rddot default to 0, not
     saturated), every field of the default float dtype (an int `e` is not kept)."""
     import jax.numpy as jnp

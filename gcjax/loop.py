@@ -17,10 +17,15 @@ five loops; the flapping MAV's single altitude loop has `n_ch = 1`).
 
 `Scenario.events` (optional, `ScenarioEvents`) adds what a robustness study varies per
 run (docs/scenarios.md): plant randomisation, a payload change and an actuator fault
-(`plants_jax.events`), latency, noise, dropouts and a rate limit (`gcjax.sensing`).
+(the physics' `events`), latency, noise, dropouts and a rate limit (`gcjax.sensing`).
 Without it the loop is the one it always was; with neutral values it is bit-identical.
+
+The world around the plant is passed in (`physics`, a `Physics`: the disturbance model,
+the integrator, the event model), so this package needs nothing of `plants_jax`;
+`plants_jax.physics` is that package's world (its wind, RK4, its events).
 """
 import dataclasses
+from collections.abc import Sequence
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -28,11 +33,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import sensing
-from gcjax._types import Obs
-from plants_jax import events as plant_events
-from plants_jax import integrate
-from plants_jax import wind as wind_model
-from plants_jax.validate import fail, integer
+from gcjax._types import Controller, Obs
+from gcjax.validate import fail, integer
+
+
+class Physics(NamedTuple):
+    """What the loop needs of the world besides the plant and the controller.
+
+    disturbance: `init(key, params) -> state`, `step(state, t, dt, params) -> (state,
+      v_air (3,) world frame)`; its params are the scenario's `wind`.
+    integrator: `(plant, state, actuator, v_air, params, dt, n_sub) -> state`, one
+      control step of the plant with actuator and air velocity held.
+    events: `randomised(params, plant_events)` and `at(t, plant_events)` (the inputs of
+      `Plant.dynamics_ev`), or None for a world without plant events.
+
+    Any object with these three attributes serves (`plants_jax.physics` is a module).
+    """
+
+    disturbance: Any
+    integrator: Callable
+    events: Any = None
 
 
 class Scenario(NamedTuple):
@@ -103,7 +123,7 @@ class Carry(NamedTuple):
     sense: Any = None     # gcjax.sensing.SenseState when the scenario has sensing events
 
 
-def default_reference():
+def default_reference() -> Callable[..., tuple[jax.Array, jax.Array, jax.Array]]:
     from gcjax.references import reference_derivs
     return reference_derivs
 
@@ -125,19 +145,24 @@ class Simulator:
     n_blocks: int               # horizon_steps // record_every
     max_latency: int
 
-    def __call__(self, plant_params, ctrl_params, scenario) -> "Trace":
+    def __call__(self, plant_params: Any, ctrl_params: Any, scenario: Scenario) -> "Trace":
         c0 = self.start(plant_params, ctrl_params, scenario)
         cT, rec = self.advance(c0, plant_params, ctrl_params, scenario, self.n_blocks)
         return self.finish(cT, rec)
 
 
-def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: int = 1,
-                   record_every: int = 1, checkpoint: bool = False,
+def build_simulate(plant: Any, controller: Controller, *, physics: Physics,
+                   horizon_steps: int, dt: float,
+                   n_sub: int = 1, record_every: int = 1, checkpoint: bool = False,
                    reference_fn: Callable | None = None,
                    diverge_bound: float = 1e6, max_latency: int = 0) -> Simulator:
     """Build the closed loop, a `Simulator`: `simulate(plant_params, ctrl_params, scenario)
     -> Trace` (static structure fixed here).
 
+    plant: a plants_jax.Plant; controller: a `Controller`, one per channel (vmapped over
+      the leading [n_ch] of its params and state).
+    physics: the disturbance model, integrator and event model (`Physics`;
+      `plants_jax.physics` for this project's plants).
     horizon_steps: number of control steps; must be a multiple of `record_every`.
     dt: control (and plant) step, s; `n_sub` RK4 sub-steps per control step.
     record_every: stride of the recorded samples; accumulators see every step.
@@ -167,6 +192,12 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
     ev_plant = None if plant.dynamics_ev is None else plant._replace(
         dynamics=lambda s, a, w, p: plant.dynamics_ev(s, a, w, p[0], p[1]))
 
+    def _event_model():
+        if physics.events is None:
+            raise ValueError("physics.events = None: a scenario with plant events needs a "
+                             "physics with an event model (plants_jax.physics has one)")
+        return physics.events
+
     def _parts(sc):
         ev = sc.events
         return (None, None) if ev is None else (ev.plant, ev.sensing)
@@ -178,12 +209,12 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         if ev_plant is None:
             raise ValueError(f"plant {plant.name!r} has no payload or actuator-fault model "
                              f"(Plant.dynamics_ev); its scenario events must be sensing only")
-        return ev_plant, (pp, plant_events.at(t, pev))
+        return ev_plant, (pp, _event_model().at(t, pev))
 
     def _run_params(pp, sc):
         """The run's plant params: randomised (once, outside the time loop) with events."""
         pev = _parts(sc)[0]
-        return pp if pev is None else plant_events.randomised(pp, pev)
+        return pp if pev is None else _event_model().randomised(pp, pev)
 
     def one_step(c: Carry, pp, cp, sc: Scenario):
         dtype = c.sum_e2.dtype
@@ -209,8 +240,8 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         act, sat = plant.actuator(u_act, pp)
         if sev is not None:
             sat = sat | limited
-        wstate, w = wind_model.step(c.wind, t, dt, sc.wind)
-        new_plant = integrate.step(dyn_plant, c.plant, act, w, dyn_params, dt, n_sub)
+        wstate, w = physics.disturbance.step(c.wind, t, dt, sc.wind)
+        new_plant = physics.integrator(dyn_plant, c.plant, act, w, dyn_params, dt, n_sub)
         leaves = jax.tree_util.tree_leaves(new_plant)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
         big = jnp.any(jnp.stack([jnp.any(jnp.abs(x) > diverge_bound) for x in leaves]))
@@ -255,7 +286,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
         dtype = jnp.asarray(jax.tree_util.tree_leaves(pstate)[0]).dtype
         cstate = jax.vmap(controller.init)(ctrl_params)
         key, k_wind = jax.random.split(scenario.key)
-        wstate = wind_model.init(k_wind, scenario.wind)
+        wstate = physics.disturbance.init(k_wind, scenario.wind)
         zeros = jnp.zeros((n_ch,), dtype)
         sense = None
         if sev is not None:
@@ -282,7 +313,7 @@ def build_simulate(plant, controller, *, horizon_steps: int, dt: float, n_sub: i
                      max_latency)
 
 
-def check_dt(ctrl_params, dt):
+def check_dt(ctrl_params: Any, dt: float) -> None:
     """One line where the controller params step at another dt than the loop (a params
     `dt` field, any channel). Concrete params only: under jit or vmap the params are traced
     and whoever built them answers for their dt (the sweeps give every controller the
@@ -300,7 +331,7 @@ def check_dt(ctrl_params, dt):
              f"the loop's dt = {dt:g} s (make the controller's params with dt={dt:g})")
 
 
-def stack(trees):
+def stack(trees: Sequence[Any]) -> Any:
     """Stack a list of pytrees (e.g. per-channel params) along a new leading axis."""
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 

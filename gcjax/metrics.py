@@ -10,10 +10,15 @@ Failed runs never read as good ones: a run whose plant diverged (the loop froze 
 has NaN for every error and time metric, and `diverged_at` says when it froze; a run
 whose RMSE exceeds `BLOWUP_FACTOR` times the reference's scale is `blown_up`.
 """
+from collections.abc import Mapping, Sequence
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from gcjax import references
+from gcjax.loop import Trace
 
 
 #: a channel is "blown up" when its RMSE exceeds this multiple of its reference's scale,
@@ -26,7 +31,7 @@ DIVERGED_NAN = ("rmse", "rmse_late", "rise_time", "settling_time", "t10", "t90",
 LATE_AFTER = 20.0
 
 
-def frozen_since(t, y):
+def frozen_since(t: jax.Array, y: jax.Array) -> jax.Array:
     """Time of the first recorded sample from which `y` [T, n_ch] stays at its final
     value: where the loop froze a diverged plant, to within one recording stride."""
     same = jnp.all(y == y[-1:], axis=-1)
@@ -35,14 +40,14 @@ def frozen_since(t, y):
     return t[jnp.minimum(last + 1, y.shape[0] - 1)]
 
 
-def blown_up(rmse_value, r, axis=0):
+def blown_up(rmse_value: ArrayLike, r: ArrayLike, axis: int = 0) -> jax.Array:
     """RMSE above `BLOWUP_FACTOR` x the reference's scale (NaN RMSE: False)."""
     scale = jnp.maximum(jnp.max(r, axis=axis) - jnp.min(r, axis=axis),
                         jnp.max(jnp.abs(r), axis=axis))
     return (scale > 0) & (rmse_value > BLOWUP_FACTOR * scale)
 
 
-def rmse(r, y, mask=None):
+def rmse(r: ArrayLike, y: ArrayLike, mask: ArrayLike | None = None) -> jax.Array:
     """Root mean square of `r - y` over the trace, or over the samples where `mask` is True
     (NaN if the mask selects nothing)."""
     e2 = jnp.square(r - y)
@@ -66,7 +71,7 @@ def _first_crossing(t, y, level, direction):
     return jnp.where(jnp.any(reached), t_cross, jnp.nan)
 
 
-def settling_time(t, err, band):
+def settling_time(t: jax.Array, err: jax.Array, band: ArrayLike) -> jax.Array:
     """Time from `t[0]` after which `err` stays <= `band` to the end (interpolated entry).
 
     0 if it never leaves the band; NaN if it is outside at the last sample (never settles)
@@ -84,8 +89,9 @@ def settling_time(t, err, band):
     return jnp.where(out[-1] | ~(band > 0), jnp.nan, t_in - t[0])
 
 
-def step_info(t, y, y_init, y_final, settle_ref=None, settle_frac=0.02,
-              rise_limits=(0.1, 0.9)):
+def step_info(t: ArrayLike, y: ArrayLike, y_init: ArrayLike, y_final: ArrayLike,
+              settle_ref: ArrayLike | None = None, settle_frac: ArrayLike = 0.02,
+              rise_limits: tuple[float, float] = (0.1, 0.9)) -> dict[str, jax.Array]:
     """MATLAB-`stepinfo`-style rise and settling times of a response `y[T]` at times `t[T]`.
 
     rise_time: first crossing of `y_init + hi Δ` minus first crossing of `y_init + lo Δ`,
@@ -113,14 +119,16 @@ def step_info(t, y, y_init, y_final, settle_ref=None, settle_frac=0.02,
             "t90": jnp.where(defined, t_hi - t[0], nan)}
 
 
-def rules_at(t, n_rules, times):
+def rules_at(t: jax.Array, n_rules: jax.Array,
+             times: ArrayLike | Sequence[float]) -> jax.Array:
     """Rule count at each of `times` (the last sample at or before it; the first sample
     before t[0])."""
     idx = jnp.searchsorted(t, jnp.asarray(times, t.dtype), side="right") - 1
     return n_rules[jnp.clip(idx, 0, t.shape[0] - 1)]
 
 
-def step_targets(y, r, ref_params):
+def step_targets(y: jax.Array, r: jax.Array,
+                 ref_params: references.RefParams) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(y_init, y_final, settle_ref) for `summarize`'s rise/settling rule.
 
     Step kinds (const and steps): y_final = the final reference value, settling to it
@@ -134,8 +142,10 @@ def step_targets(y, r, ref_params):
     return y_init, y_final, settle_ref
 
 
-def summarize(t, y, r, u, n_rules, ref_params, info=None, settle_frac=0.02,
-              rise_limits=(0.1, 0.9)):
+def summarize(t: ArrayLike, y: ArrayLike, r: ArrayLike, u: ArrayLike, n_rules: ArrayLike,
+              ref_params: references.RefParams, info: Mapping[str, ArrayLike] | None = None,
+              settle_frac: ArrayLike = 0.02,
+              rise_limits: tuple[float, float] = (0.1, 0.9)) -> dict[str, jax.Array]:
     """Scalars of one channel's run: traces t, y, r, u, n_rules of shape [T].
 
     Keys: rmse, rmse_late (after LATE_AFTER s; the whole run if shorter), rise_time,
@@ -165,7 +175,8 @@ def summarize(t, y, r, u, n_rules, ref_params, info=None, settle_frac=0.02,
     return out
 
 
-def summarize_trace(trace, ref_params, **kw):
+def summarize_trace(trace: Trace, ref_params: references.RefParams,
+                    **kw: Any) -> dict[str, jax.Array]:
     """`summarize` per channel of a loop trace (fields t [T], y, r, u, n_rules [T, n_ch];
     ref_params with a leading [n_ch]); returns a dict of [n_ch] arrays.
 

@@ -10,6 +10,7 @@ wheel.
 Step numbers in the comments refer to "One step, in order" in docs/controller.md.
 """
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -155,7 +156,7 @@ class RefController:
         self.n_merge_into_partner = 0   # diagnostic: merges kept in the partner's slot
 
     # ----------------------------------------------------------------- helpers
-    def counters(self):
+    def counters(self) -> dict[str, int]:
         return dict(n_grown=self.n_grown, n_pruned=self.n_pruned,
                     n_merged=self.n_merged, n_overflow=self.n_overflow,
                     n_repairs=self.n_repairs)
@@ -379,7 +380,9 @@ class RefController:
         self.n_merged += 1
         return True
 
-    def step(self, e, edot, y=0.0, r=0.0, saturated=False, rdot=0.0, rddot=0.0):
+    def step(self, e: float, edot: float, y: float = 0.0, r: float = 0.0,
+             saturated: bool = False, rdot: float = 0.0,
+             rddot: float = 0.0) -> tuple[float, dict[str, float | int | bool]]:
         """One controller step (docs/controller.md order). Returns (u, info).
 
         A sample with a non-finite field is held: nothing changes but n_bad_obs,
@@ -447,7 +450,13 @@ class RefController:
         self.n_steps += 1
         return u, info
 
-    def run(self, e, edot, saturated=None, y=None, r=None, rdot=None, rddot=None):
+    def run(self, e: Sequence[float] | np.ndarray, edot: Sequence[float] | np.ndarray,
+            saturated: Sequence[bool] | np.ndarray | None = None,
+            y: Sequence[float] | np.ndarray | None = None,
+            r: Sequence[float] | np.ndarray | None = None,
+            rdot: Sequence[float] | np.ndarray | None = None,
+            rddot: Sequence[float] | np.ndarray | None = None
+            ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Step over whole sequences; returns (u[T], dict of info arrays)."""
         T = len(e)
         zeros = np.zeros(T)

@@ -11,13 +11,14 @@ is the last output (`u_last`, 0 before the first step). The next finite sample t
 continues exactly as if the bad samples had not arrived.
 """
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from gcjax._types import Controller, Obs
-from plants_jax.validate import checked_fields, fail, finite, nonnegative, positive
+from gcjax.validate import checked_fields, fail, finite, nonnegative, positive
 
 
 class PIDParams(NamedTuple):
@@ -36,7 +37,7 @@ class PIDState(NamedTuple):
     n_bad_obs: jax.Array  # int32: observations held for a non-finite field
 
 
-def check_limit(field, value):
+def check_limit(field: str, value: ArrayLike) -> float:
     """u_max-like limits: > 0, +inf allowed (no clip). Returns the float value."""
     try:
         v = float(value)
@@ -48,7 +49,9 @@ def check_limit(field, value):
 
 
 @checked_fields("PIDParams")
-def make_pid_params(kp=1.0, ki=0.0, kd=0.0, dt=1e-3, tau_d=0.0, u_max=math.inf) -> PIDParams:
+def make_pid_params(kp: ArrayLike = 1.0, ki: ArrayLike = 0.0, kd: ArrayLike = 0.0,
+                    dt: ArrayLike = 1e-3, tau_d: ArrayLike = 0.0,
+                    u_max: ArrayLike = math.inf) -> PIDParams:
     """Validated PID params (scalars), in the default float dtype."""
     vals = dict(kp=finite("kp", kp), ki=finite("ki", ki), kd=finite("kd", kd),
                 dt=positive("dt", dt), tau_d=nonnegative("tau_d", tau_d),
@@ -60,7 +63,7 @@ def make_pid_params(kp=1.0, ki=0.0, kd=0.0, dt=1e-3, tau_d=0.0, u_max=math.inf) 
     return PIDParams(**{k: jnp.asarray(float(v), fdt) for k, v in vals.items()})
 
 
-def baseline_info(u, n_rules):
+def baseline_info(u: jax.Array, n_rules: ArrayLike) -> dict[str, jax.Array]:
     """The shared info dict for rule-free / fixed-rule baselines (u_arc = u, u_g = 0)."""
     false = jnp.asarray(False)
     return {"u_arc": u, "u_g": jnp.zeros_like(u), "n_rules": jnp.asarray(n_rules, jnp.int32),
@@ -68,7 +71,7 @@ def baseline_info(u, n_rules):
             "rising": false}
 
 
-def bad_obs(*fields):
+def bad_obs(*fields: ArrayLike) -> jax.Array:
     """True where any of the observation fields a controller reads is non-finite."""
     ok = jnp.asarray(True)
     for f in fields:
@@ -76,7 +79,7 @@ def bad_obs(*fields):
     return ~ok
 
 
-def hold(bad, old, new):
+def hold(bad: jax.Array, old: Any, new: Any) -> Any:
     """`old` where the step is held (`bad`), else `new`: leaf by leaf, branch-free."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b.astype(a.dtype)), old, new)
 

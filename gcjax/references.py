@@ -19,13 +19,15 @@ under one `vmap`. Conventions (see docs/experiments.md):
           outside the knots; rdot = the segment's slope (0 outside).
 """
 import math
-from typing import NamedTuple
+from collections.abc import Iterable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
-from plants_jax.validate import fail, finite, in_range, known_fields, positive, shape
+from gcjax.validate import fail, finite, in_range, known_fields, positive, shape
 
 KIND_STEP, KIND_SQUARE, KIND_SAW, KIND_SINE, KIND_PWL = range(5)
 KINDS = {"step": KIND_STEP, "square": KIND_SQUARE, "saw": KIND_SAW,
@@ -155,7 +157,7 @@ def _pad_knots(kt, kr):
     return kt, kr
 
 
-def make_reference(name: str, **overrides) -> RefParams:
+def make_reference(name: str, **overrides: Any) -> RefParams:
     """A validated `RefParams`: a preset id (BIFW_REFERENCES, HEXA_REFERENCES) or a bare
     kind name ("step", "square", "saw", "sine", "pwl"), with field overrides."""
     if name in PRESETS:
@@ -186,7 +188,7 @@ def make_reference(name: str, **overrides) -> RefParams:
                      knots_r=jnp.asarray(kr, fdt), **vals)
 
 
-def stack_references(params) -> RefParams:
+def stack_references(params: Iterable[RefParams | str]) -> RefParams:
     """Stack `RefParams` (or preset ids) along a new leading axis, for `vmap`."""
     params = [make_reference(p) if isinstance(p, str) else p for p in params]
     if not params:
@@ -194,7 +196,7 @@ def stack_references(params) -> RefParams:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params)
 
 
-def scale_reference(p: RefParams, factor) -> RefParams:
+def scale_reference(p: RefParams, factor: ArrayLike) -> RefParams:
     """Multiply every level (offset, amp, step sizes, knot values) by `factor`; times unchanged."""
     return p._replace(offset=p.offset * factor, amp=p.amp * factor, a1=p.a1 * factor,
                       a2=p.a2 * factor, knots_r=p.knots_r * factor, amp2=p.amp2 * factor,
@@ -213,7 +215,7 @@ def _pwl(t, kt, kr):
     return r, rdot
 
 
-def reference(t, p: RefParams):
+def reference(t: ArrayLike, p: RefParams) -> tuple[jax.Array, jax.Array]:
     """(r, rdot) at time(s) `t` (any shape) for one `RefParams`; vmap over a stacked batch."""
     r, rdot, _ = reference_derivs(t, p)
     return r, rdot
@@ -234,7 +236,7 @@ def _sines(tau, p):
     return r, d, dd
 
 
-def reference_derivs(t, p: RefParams):
+def reference_derivs(t: ArrayLike, p: RefParams) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(r, rdot, rddot) at time(s) `t`; rddot is the sine kind's (0 for the others,
     whose jumps have no finite second derivative)."""
     dtype = jnp.result_type(t, p.amp)
@@ -266,7 +268,7 @@ def reference_derivs(t, p: RefParams):
     return r.astype(dtype), rdot.astype(dtype), rddot.astype(dtype)
 
 
-def excursion_level(p: RefParams):
+def excursion_level(p: RefParams) -> jax.Array:
     """The level that defines a non-step reference's Δ (its maximum amplitude):
     offset + amp for square/saw/sine; for pwl, the knot value farthest from the first."""
     far = p.knots_r[jnp.argmax(jnp.abs(p.knots_r - p.knots_r[0]))]

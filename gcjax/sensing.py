@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike, DTypeLike
 
 
 class SensingParams(NamedTuple):
@@ -38,7 +39,7 @@ class SenseState(NamedTuple):
     n_limited: jax.Array   # [n_ch] int32: steps whose output the rate limit changed
 
 
-def neutral(n_ch, dtype=jnp.float32) -> SensingParams:
+def neutral(n_ch: int, dtype: DTypeLike = jnp.float32) -> SensingParams:
     """Sensing that changes nothing."""
     z = jnp.zeros((n_ch,), dtype)
     return SensingParams(jnp.asarray(0.0, dtype), jnp.asarray(0, jnp.int32), z,
@@ -46,7 +47,7 @@ def neutral(n_ch, dtype=jnp.float32) -> SensingParams:
                          jnp.full((n_ch,), jnp.inf, dtype))
 
 
-def init(y0, ydot0, max_latency: int) -> SenseState:
+def init(y0: jax.Array, ydot0: jax.Array, max_latency: int) -> SenseState:
     """Buffers filled with the initial outputs (the sensor was on before t = 0)."""
     n = max_latency + 1
     i0 = jnp.asarray(0, jnp.int32)
@@ -56,7 +57,9 @@ def init(y0, ydot0, max_latency: int) -> SenseState:
                       jnp.zeros(y0.shape, jnp.int32))
 
 
-def measure(ss: SenseState, sp: SensingParams, k, t, y, ydot, key, max_latency: int):
+def measure(ss: SenseState, sp: SensingParams, k: ArrayLike, t: ArrayLike, y: jax.Array,
+            ydot: jax.Array, key: jax.Array,
+            max_latency: int) -> tuple[SenseState, jax.Array, jax.Array]:
     """(state, y seen, ydot seen) at step k (time t) from the sensor's sample y, ydot."""
     on = t >= sp.t_on
     k_noise, k_drop = jax.random.fold_in(key, 1), jax.random.fold_in(key, 2)
@@ -78,7 +81,8 @@ def measure(ss: SenseState, sp: SensingParams, k, t, y, ydot, key, max_latency: 
     return ss._replace(buf_y=buf_y, buf_ydot=buf_ydot), buf_y[i_r], buf_ydot[i_r]
 
 
-def rate_limit(ss: SenseState, sp: SensingParams, k, t, u, dt):
+def rate_limit(ss: SenseState, sp: SensingParams, k: ArrayLike, t: ArrayLike, u: jax.Array,
+               dt: ArrayLike) -> tuple[SenseState, jax.Array, jax.Array]:
     """(state, u applied, limited [n_ch] bool): |u - u_prev| <= rate_limit dt from the second
     step on (the first output passes as commanded)."""
     du = u - ss.u_prev

@@ -12,10 +12,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from gcjax._types import Controller, Obs
 from gcjax.pid import bad_obs, baseline_info, hold
-from plants_jax.validate import checked_fields, fail, finite, positive
+from gcjax.validate import checked_fields, fail, finite, positive
 
 
 class SlidingParams(NamedTuple):
@@ -33,8 +34,11 @@ class SlidingState(NamedTuple):
 
 
 @checked_fields("SlidingParams")
-def make_sliding_params(alpha=(1.0, 0.0, 0.0), u_arc_max=10.0, k_ff=(0.0, 0.0),
-                        x_scale=(1.0, 1.0), dt=1e-3) -> SlidingParams:
+def make_sliding_params(alpha: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
+                        u_arc_max: ArrayLike = 10.0,
+                        k_ff: ArrayLike | tuple[float, ...] = (0.0, 0.0),
+                        x_scale: ArrayLike | tuple[float, ...] = (1.0, 1.0),
+                        dt: ArrayLike = 1e-3) -> SlidingParams:
     """Validated parameters (one channel), in the default float dtype."""
     fdt = jnp.asarray(0.0).dtype
     out = {}

@@ -8,6 +8,7 @@ free initial position and velocity (so it bounds any window of a run from below)
 accelerated projected gradient on the accelerations. Host-side NumPy: a report tool.
 """
 import numpy as np
+import numpy.typing as npt
 
 
 def _positions(acc, y0, v0, dt):
@@ -15,7 +16,8 @@ def _positions(acc, y0, v0, dt):
     return y0 + dt * np.concatenate([[0.0], np.cumsum(v[:-1])])
 
 
-def rmse_floor(r, dt, acc_min, acc_max, iters=4000):
+def rmse_floor(r: npt.ArrayLike, dt: float, acc_min: float, acc_max: float,
+               iters: int = 4000) -> tuple[float, np.ndarray]:
     """(floor RMSE, the optimal y) for samples r of step dt (acc_min < 0 < acc_max)."""
     r = np.asarray(r, float)
     n = r.size
@@ -45,7 +47,8 @@ def rmse_floor(r, dt, acc_min, acc_max, iters=4000):
     return float(np.sqrt(np.mean(d ** 2))), r + d
 
 
-def rmse_floor_windows(r, dt, acc_min, acc_max, window_steps=250, iters=4000):
+def rmse_floor_windows(r: npt.ArrayLike, dt: float, acc_min: float, acc_max: float,
+                       window_steps: int = 250, iters: int = 4000) -> float:
     """A lower bound on a whole run's RMSE: √(mean of the window floors²) over windows of
     `window_steps` samples, each with its own free initial state (any trajectory of the
     run is feasible in every window, so each window's floor bounds its share)."""

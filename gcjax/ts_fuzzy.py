@@ -23,10 +23,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from gcjax._types import Controller, Obs
 from gcjax.pid import bad_obs, baseline_info, check_limit, hold
-from plants_jax.validate import (checked_fields, choice, fail, finite, integer, nonnegative,
+from gcjax.validate import (checked_fields, choice, fail, finite, integer, nonnegative,
                                  positive, shape)
 
 FEATURES = ("e", "edot", "int_e")
@@ -56,8 +57,10 @@ def _check_inputs(n_rules, n_inputs):
 
 
 @checked_fields("TSParams")
-def make_ts_params(n_rules=5, n_inputs=2, centers=None, sigmas=None, conseq=None,
-                   z_scale=None, dt=1e-3, u_max=math.inf) -> TSParams:
+def make_ts_params(n_rules: int = 5, n_inputs: int = 2, centers: ArrayLike | None = None,
+                   sigmas: ArrayLike | None = None, conseq: ArrayLike | None = None,
+                   z_scale: ArrayLike | None = None, dt: ArrayLike = 1e-3,
+                   u_max: ArrayLike = math.inf) -> TSParams:
     """Validated TS params. Defaults (untrained): centres evenly on the diagonal of
     [-1, 1]^k, widths of half the spacing, zero consequents (u = 0), z_scale = 1."""
     R, k = _check_inputs(n_rules, n_inputs)
@@ -85,38 +88,38 @@ def make_ts_params(n_rules=5, n_inputs=2, centers=None, sigmas=None, conseq=None
                       for v in (centers, sigmas, conseq, z_scale, float(dt), u_max)))
 
 
-def normalise(z_raw, z_scale, clip=True):
+def normalise(z_raw: jax.Array, z_scale: ArrayLike, clip: bool = True) -> jax.Array:
     """One sample's inputs [k] in normalised units."""
     z = z_raw / z_scale
     return jnp.clip(z, -1.0, 1.0) if clip else z
 
 
-def firing(z, centers, sigmas):
+def firing(z: jax.Array, centers: jax.Array, sigmas: jax.Array) -> jax.Array:
     """Normalised firing strengths λ [R] of one normalised input z [k]."""
     d = (z[None, :] - centers) / sigmas
     return jax.nn.softmax(-0.5 * jnp.sum(d * d, axis=-1))
 
 
-def regressor(z, centers, sigmas):
+def regressor(z: jax.Array, centers: jax.Array, sigmas: jax.Array) -> jax.Array:
     """ψ = vec(λ ⊗ [1, z]) of length R (k+1), so that u = ψ · vec(conseq)."""
     lam = firing(z, centers, sigmas)
     xe = jnp.concatenate([jnp.ones((1,), z.dtype), z])
     return (lam[:, None] * xe[None, :]).reshape(-1)
 
 
-def ts_output(z_raw, params: TSParams, clip=True):
+def ts_output(z_raw: jax.Array, params: TSParams, clip: bool = True) -> jax.Array:
     """Unclipped TS output for one raw input vector z_raw [k]."""
     z = normalise(z_raw, params.z_scale, clip)
     return jnp.dot(regressor(z, params.centers, params.sigmas), params.conseq.reshape(-1))
 
 
 @partial(jax.jit, static_argnames=("clip",))
-def predict(params: TSParams, z_data, clip=True):
+def predict(params: TSParams, z_data: ArrayLike, clip: bool = True) -> jax.Array:
     """TS outputs [N] for raw inputs z_data [N, k] (no output clip)."""
     return jax.vmap(ts_output, in_axes=(0, None, None))(jnp.asarray(z_data), params, clip)
 
 
-def ts_controller(n_rules=5, n_inputs=2, clip=True) -> Controller:
+def ts_controller(n_rules: int = 5, n_inputs: int = 2, clip: bool = True) -> Controller:
     """The TS fuzzy controller (static: rule count, inputs, input clipping)."""
     R, k = _check_inputs(n_rules, n_inputs)
 
@@ -198,9 +201,11 @@ def _fit_core(z_raw, u, z_scale, ridge, width_factor, min_width, *, n_rules, n_i
     return centers, sigmas, theta.reshape(n_rules, k + 1), err
 
 
-def fit_ts(z_data, u_data, n_rules=5, *, z_scale=None, n_iter=50, ridge=1e-6,
-           width_factor=1.0, min_width=0.05, clip=True, consequents="local", dt=1e-3,
-           u_max=math.inf):
+def fit_ts(z_data: ArrayLike, u_data: ArrayLike, n_rules: int = 5, *,
+           z_scale: ArrayLike | None = None, n_iter: int = 50, ridge: float = 1e-6,
+           width_factor: float = 1.0, min_width: float = 0.05, clip: bool = True,
+           consequents: str = "local", dt: ArrayLike = 1e-3,
+           u_max: ArrayLike = math.inf) -> tuple[TSParams, float]:
     """Train a TS controller offline on (z_data [N, k], u_data [N]) -> (TSParams, fit RMSE).
 
     z_data columns are the controller's raw inputs [e, ė(, ∫e)] in physical units;

@@ -1,11 +1,11 @@
 """Parameters of the four-wing flapping MAV: defaults with their sources, and host-side checks."""
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from plants_jax import validate as v
+from gcjax import validate as v
 
 _DEG = math.pi / 180.0
 
@@ -88,7 +88,7 @@ DEFAULTS = dict(
 )
 
 
-def make_params(**overrides) -> FwmavParams:
+def make_params(**overrides: Any) -> FwmavParams:
     """Defaults merged with overrides, each checked on the host (one-line ValueError)."""
     v.known_fields("fwmav", FwmavParams._fields, overrides)
     vals = {**DEFAULTS, **overrides}

@@ -6,13 +6,13 @@ rotors_description/urdf/firefly.xacro). Moving-mass figures follow the spec (abo
 mmcuav.base.urdf.xacro: mm_mass 0.208 kg, mm_ver_offset 0). Everything marked
 "ours" is an engineering choice documented in docs/plant_hexacopter.md.
 """
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plants_jax import validate as v
+from gcjax import validate as v
 
 _K_F = 8.54858e-6      # N/(rad/s)^2, Firefly motor_constant
 _OMEGA_MAX = 838.0     # rad/s, Firefly max_rot_velocity
@@ -102,7 +102,7 @@ _NONNEG = ("omega_min", "drag_lin", "drag_quad", "gravity", "kp_rate", "ki_rate"
            "kp_att", "thrust_min")
 
 
-def make_params(**overrides) -> HexaParams:
+def make_params(**overrides: Any) -> HexaParams:
     """Defaults + overrides, validated on the host (one-line ValueError naming the field)."""
     v.known_fields("hexacopter", HexaParams._fields, overrides)
     vals = {**_DEFAULTS, **{k: val for k, val in overrides.items()}}

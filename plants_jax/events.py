@@ -13,6 +13,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
+
+from plants_jax._interface import Plant
 
 
 class PlantEvents(NamedTuple):
@@ -33,12 +36,12 @@ class EventInputs(NamedTuple):
     payload_pos: jax.Array   # (3,) m
 
 
-def supports(plant) -> bool:
+def supports(plant: Plant) -> bool:
     """Whether the plant has a payload and actuator-fault model (`Plant.events`)."""
     return plant.dynamics_ev is not None and plant.events is not None
 
 
-def neutral(plant, params) -> PlantEvents:
+def neutral(plant: Plant, params: Any) -> PlantEvents:
     """Events that change nothing (host arrays in the params' dtype)."""
     if not supports(plant):
         raise ValueError(f"plant {plant.name!r}: no payload or actuator-fault model "
@@ -50,13 +53,13 @@ def neutral(plant, params) -> PlantEvents:
                        np.ones((plant.events.n_actuators,), dtype))
 
 
-def randomised(params, ev: PlantEvents):
+def randomised(params: Any, ev: PlantEvents) -> Any:
     """The params the run starts with: every leaf times its factor."""
     return jax.tree_util.tree_map(lambda p, s: p * jnp.asarray(s, jnp.asarray(p).dtype),
                                   params, ev.scale)
 
 
-def at(t, ev: PlantEvents) -> EventInputs:
+def at(t: ArrayLike, ev: PlantEvents) -> EventInputs:
     """The EventInputs in force at control time t (traced; branch-free). The randomised
     params (`randomised`) are made once per run, outside the time loop: loop-invariant like
     the nominal params, so XLA compiles what depends on them alike (bit-identity at scale 1)."""
@@ -66,14 +69,14 @@ def at(t, ev: PlantEvents) -> EventInputs:
     return EventInputs(gain, mass, jnp.asarray(ev.payload_pos))
 
 
-def triangle_defect(inertia):
+def triangle_defect(inertia: ArrayLike) -> float:
     """max over the axes of (I_c - I_a - I_b) / I_c (<= 0: the triangle inequalities hold)."""
     i = np.asarray(inertia, float)
     return float(max((i[c] - i[a] - i[b]) / i[c] for a, b, c in ((0, 1, 2), (0, 2, 1),
                                                                  (1, 2, 0))))
 
 
-def principal_inertia(plant, params):
+def principal_inertia(plant: Plant, params: Any) -> np.ndarray:
     """(3,) principal inertia of the airframe the randomisation may change."""
     return np.asarray(plant.events.principal_inertia(params), float)
 

@@ -16,8 +16,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
-from plants_jax import validate as v
+from gcjax import validate as v
 from plants_jax._fwmav_aero import COEFFICIENTS, wing_force
 from plants_jax._fwmav_params import DEFAULTS, FwmavParams, make_params
 from plants_jax._interface import EventModel, Plant
@@ -52,7 +53,8 @@ def _const(values, dtype):
     return jnp.asarray(values, dtype)
 
 
-def actuator_from_wings(amplitudes, phases, params) -> FwmavActuator:
+def actuator_from_wings(amplitudes: ArrayLike, phases: ArrayLike,
+                        params: FwmavParams) -> FwmavActuator:
     """Drive the four wings individually: amplitudes (4,), phases (4,), rad."""
     dtype = params.mass.dtype
     amp = jnp.broadcast_to(jnp.asarray(amplitudes, dtype), (4,))
@@ -90,8 +92,10 @@ def _attitude_hold(dcm, omega, act, p):
     return FwmavActuator(amp, act.phase + _const(WING_DIAG, dtype) * d_yaw)
 
 
-def forces_and_moments(state, act, wind, params, fidelity="averaged", coefficients="wang",
-                       n_phase=16, dcm=None):
+def forces_and_moments(state: RigidState, act: FwmavActuator, wind: ArrayLike,
+                       params: FwmavParams, fidelity: str = "averaged",
+                       coefficients: str = "wang", n_phase: int = 16,
+                       dcm: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Aerodynamic force and moment about the CG (body frame, (3,) each) of the four wings.
 
     resolved: at the state's time; averaged: the mean over a wingbeat with the body
@@ -121,7 +125,7 @@ def forces_and_moments(state, act, wind, params, fidelity="averaged", coefficien
     return (jnp.stack([jnp.sum(x) for x in f]), jnp.stack([jnp.sum(x) for x in m]))
 
 
-def payload_params(p, mass, pos):
+def payload_params(p: FwmavParams, mass: ArrayLike, pos: jax.Array) -> FwmavParams:
     """Params with a point payload `mass` (kg) at body position `pos` (3,) on board: total
     mass, CG (moments act about it) and the principal inertias about the new CG by the
     parallel-axis theorem (products of inertia dropped: exact for an offset along one
@@ -229,8 +233,9 @@ def _hover_state(params):
     return rigid_state(pos=(0.0, 0.0, 0.0), dtype=params.mass.dtype)
 
 
-def mean_vertical_force(amplitude, params, fidelity="averaged", coefficients="wang",
-                        n_phase=16, n_beats=4, steps_per_beat=64):
+def mean_vertical_force(amplitude: ArrayLike, params: FwmavParams, fidelity: str = "averaged",
+                        coefficients: str = "wang", n_phase: int = 16, n_beats: int = 4,
+                        steps_per_beat: int = 64) -> jax.Array:
     """Wingbeat-mean vertical force (N, world z) at hover with all four amplitudes equal.
 
     averaged: the frozen-body quadrature at rest. resolved: the body is released at rest
@@ -257,8 +262,8 @@ def mean_vertical_force(amplitude, params, fidelity="averaged", coefficients="wa
     return p.mass * ((s1.vel[2] - s0.vel[2]) / (n_beats * period) + p.gravity)
 
 
-def hover_trim(params, fidelity="averaged", coefficients="wang", n_phase=16, n_beats=4,
-               n_iter=6):
+def hover_trim(params: FwmavParams, fidelity: str = "averaged", coefficients: str = "wang",
+               n_phase: int = 16, n_beats: int = 4, n_iter: int = 6) -> jax.Array:
     """Collective amplitude (rad) whose wingbeat-mean vertical force equals m g.
 
     fidelity: "averaged" (frozen-body quadrature) or "resolved" (n_beats simulated

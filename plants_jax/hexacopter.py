@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plants_jax import validate as v
+from gcjax import validate as v
 from plants_jax._hexa_model import derivative, total_mass
 from plants_jax._hexa_params import HexaParams, make_params
 from plants_jax._interface import EventModel, Plant
@@ -50,12 +50,12 @@ class HexaCommand(NamedTuple):
     mass: jax.Array    # (2,) mass position commands (x_1, y_2), m, body frame
 
 
-def hover_omega(params):
+def hover_omega(params: HexaParams) -> jax.Array:
     """Rotor speed that hovers the whole vehicle: (m_body + Σ m_j) g = 6 k_f ω²."""
     return jnp.sqrt(total_mass(params) * params.gravity / (6.0 * params.k_f))
 
 
-def hover_trim(params):
+def hover_trim(params: HexaParams) -> jax.Array:
     """u (5,) that hovers level with the masses centred: thrust = (m_body + Σ m_j) g."""
     u_z = (total_mass(params) * params.gravity - params.thrust_0) / params.thrust_gain
     return jnp.concatenate([jnp.reshape(u_z, (1,)), jnp.zeros((4,), u_z.dtype)])

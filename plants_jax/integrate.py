@@ -1,13 +1,18 @@
 """Fixed-step RK4 over pytree states."""
+from typing import Any, Callable
+
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from plants_jax._interface import Plant
 
 # Stage i evaluates f at s + A_i h k_(i-1); the step adds (h/6) Σ W_i k_i.
 _A = (0.0, 0.5, 0.5, 1.0)
 _W = (1.0, 2.0, 2.0, 1.0)
 
 
-def rk4_step(f, state, dt, n_sub=1):
+def rk4_step(f: Callable[[Any], Any], state: Any, dt: ArrayLike, n_sub: int = 1) -> Any:
     """Advance `state` by `dt` with `n_sub` RK4 sub-steps of the autonomous `f(state)`.
 
     The four stages run as one `lax.scan`, so `f` is traced and compiled once instead
@@ -35,7 +40,8 @@ def rk4_step(f, state, dt, n_sub=1):
     return jax.lax.scan(one, state, None, length=n_sub)[0]
 
 
-def step(plant, state, actuator, wind, params, dt, n_sub=1):
+def step(plant: Plant, state: Any, actuator: Any, wind: ArrayLike, params: Any, dt: ArrayLike,
+         n_sub: int = 1) -> Any:
     """One plant step: actuator and wind held over `dt`, then `plant.normalize`."""
     wind = jnp.asarray(wind)
     s = rk4_step(lambda x: plant.dynamics(x, actuator, wind, params), state, dt, n_sub)

@@ -5,10 +5,11 @@ Frames: world z up (gravity along -z), body x forward, y left, z up. The quatern
 body angular rate. Euler angles are ZYX (yaw, pitch, roll), returned as
 (roll, pitch, yaw).
 """
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike, DTypeLike
 
 
 class RigidState(NamedTuple):
@@ -19,14 +20,17 @@ class RigidState(NamedTuple):
     omega: jax.Array  # (3,) body angular rate, rad/s
 
 
-def rigid_state(pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0),
-                omega=(0.0, 0.0, 0.0), t=0.0, dtype=None) -> RigidState:
+def rigid_state(pos: ArrayLike | tuple[float, ...] = (0.0, 0.0, 0.0),
+                vel: ArrayLike | tuple[float, ...] = (0.0, 0.0, 0.0),
+                quat: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0, 0.0),
+                omega: ArrayLike | tuple[float, ...] = (0.0, 0.0, 0.0), t: ArrayLike = 0.0,
+                dtype: DTypeLike | None = None) -> RigidState:
     dtype = dtype or jnp.asarray(0.0).dtype
     a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     return RigidState(a(t), a(pos), a(vel), a(quat), a(omega))
 
 
-def quat_to_dcm(q):
+def quat_to_dcm(q: jax.Array) -> jax.Array:
     """Body->world rotation matrix of a unit quaternion (w, x, y, z)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     return jnp.stack([
@@ -36,7 +40,7 @@ def quat_to_dcm(q):
     ])
 
 
-def quat_to_euler(q):
+def quat_to_euler(q: jax.Array) -> jax.Array:
     """(roll, pitch, yaw), ZYX convention, of a unit quaternion."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
@@ -45,7 +49,7 @@ def quat_to_euler(q):
     return jnp.stack([roll, pitch, yaw])
 
 
-def euler_to_quat(roll, pitch, yaw):
+def euler_to_quat(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> jax.Array:
     """Unit quaternion (w, x, y, z) of ZYX Euler angles."""
     cr, sr = jnp.cos(roll / 2), jnp.sin(roll / 2)
     cp, sp = jnp.cos(pitch / 2), jnp.sin(pitch / 2)
@@ -58,7 +62,7 @@ def euler_to_quat(roll, pitch, yaw):
     ])
 
 
-def euler_rates(q, omega):
+def euler_rates(q: jax.Array, omega: jax.Array) -> jax.Array:
     """(roll_dot, pitch_dot, yaw_dot) from the body rate (singular at pitch = ±90°)."""
     roll, pitch, _ = quat_to_euler(q)
     sr, cr = jnp.sin(roll), jnp.cos(roll)
@@ -67,7 +71,7 @@ def euler_rates(q, omega):
     return jnp.stack([p + (qq * sr + r * cr) * tp, qq * cr - r * sr, (qq * sr + r * cr) / cp])
 
 
-def quat_derivative(q, omega):
+def quat_derivative(q: jax.Array, omega: jax.Array) -> jax.Array:
     """dq/dt = ½ q ⊗ (0, ω) for a body rate ω."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     p, qq, r = omega[0], omega[1], omega[2]
@@ -79,8 +83,9 @@ def quat_derivative(q, omega):
     ])
 
 
-def rigid_body_derivative(state: RigidState, force_body, torque_body, mass, inertia,
-                          gravity=9.81, force_world=None) -> RigidState:
+def rigid_body_derivative(state: RigidState, force_body: ArrayLike, torque_body: ArrayLike,
+                          mass: ArrayLike, inertia: ArrayLike, gravity: ArrayLike = 9.81,
+                          force_world: ArrayLike | None = None) -> RigidState:
     """Newton-Euler: body-frame force and torque about the CG, gravity added here.
 
     `inertia` is the 3x3 body inertia about the CG; `force_world` is an optional extra
@@ -97,7 +102,7 @@ def rigid_body_derivative(state: RigidState, force_body, torque_body, mass, iner
                       quat_derivative(state.quat, state.omega), omega_dot)
 
 
-def normalize_quat(state):
+def normalize_quat(state: Any) -> Any:
     """Renormalise the quaternion of any NamedTuple state with a `quat` field."""
     q = state.quat
     return state._replace(quat=q / jnp.linalg.norm(q))

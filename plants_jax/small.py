@@ -13,8 +13,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
-from plants_jax import validate as v
+from gcjax import validate as v
 from plants_jax._interface import Plant
 
 
@@ -75,7 +76,7 @@ _VM_DEFAULTS = dict(mass=0.5, gravity=9.81, drag=0.05, k_thrust=2 * 0.5 * 9.81, 
                     k_u=1.0, a_min=0.0, a_max=1.0, z0=0.0, zdot0=0.0)
 
 
-def vertical_mass_hover_trim(params):
+def vertical_mass_hover_trim(params: VerticalMassParams) -> tuple[jax.Array, jax.Array]:
     """(throttle a_h, controller output u_h) that hover: k_thrust a_h^2 = m g."""
     a_h = jnp.sqrt(params.mass * params.gravity / params.k_thrust)
     return a_h, (a_h - params.a0) / params.k_u
@@ -148,7 +149,7 @@ _PD_DEFAULTS = dict(mass=0.2, length=0.3, gravity=9.81, damping=0.05, tau_motor=
                     torque_0=0.0, k_u=1.0, torque_min=-0.5, torque_max=0.5, z0=0.0, zdot0=0.0)
 
 
-def pendulum_trim(z_ref, params):
+def pendulum_trim(z_ref: ArrayLike, params: PendulumParams) -> tuple[jax.Array, jax.Array]:
     """(torque, u) that hold the pendulum at angle z_ref (rad): torque = m g l sin z_ref."""
     torque = params.mass * params.gravity * params.length * jnp.sin(z_ref)
     return torque, (torque - params.torque_0) / params.k_u

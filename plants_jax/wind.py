@@ -14,13 +14,15 @@ turbulence filters to `t + dt` with an exact discretisation, so the turbulence
 statistics do not depend on `dt`. Derivation and parameters: docs/wind.md.
 """
 import math
-from typing import NamedTuple
+from collections.abc import Iterable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
-from plants_jax import validate as v
+from gcjax import validate as v
 
 FT = 0.3048                 # m per ft
 KNOT = 1852.0 / 3600.0      # m/s per knot
@@ -100,7 +102,7 @@ def _check_field(name, value):
     return arr
 
 
-def make_params(**overrides) -> WindParams:
+def make_params(**overrides: Any) -> WindParams:
     """Defaults (no wind) with `overrides`, validated; one-line ValueError naming the field.
 
     Fields may carry a common leading batch shape (scalars `(B,)`, vectors `(B, 3)`;
@@ -124,13 +126,15 @@ def make_params(**overrides) -> WindParams:
     return WindParams(**out)
 
 
-def none(**overrides) -> WindParams:
+def none(**overrides: Any) -> WindParams:
     """No wind (all disturbances off)."""
     return make_params(**overrides)
 
 
-def gust(amplitude=40.0, direction=(1.0, 0.0, 0.0), start=2.0, ramp_up=1.0, hold=2.0,
-         ramp_down=None, **overrides) -> WindParams:
+def gust(amplitude: ArrayLike = 40.0,
+         direction: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
+         start: ArrayLike = 2.0, ramp_up: ArrayLike = 1.0, hold: ArrayLike = 2.0,
+         ramp_down: ArrayLike | None = None, **overrides: Any) -> WindParams:
     """A 1-cosine gust; defaults are the paper's case: peak 40 m/s along world x after 2 s.
 
     The gust starts at `start`, reaches the peak after `ramp_up`, holds it for `hold`
@@ -142,8 +146,9 @@ def gust(amplitude=40.0, direction=(1.0, 0.0, 0.0), start=2.0, ramp_up=1.0, hold
                        **overrides)
 
 
-def dryden(level="light", w20=None, altitude=10.0, airspeed=None, heading=0.0,
-           **overrides) -> WindParams:
+def dryden(level: str = "light", w20: ArrayLike | None = None, altitude: ArrayLike = 10.0,
+           airspeed: ArrayLike | None = None, heading: ArrayLike = 0.0,
+           **overrides: Any) -> WindParams:
     """MIL-F-8785C low-altitude Dryden turbulence.
 
     level: "light" / "moderate" / "severe" (W20 = 15 / 30 / 45 knots), ignored when
@@ -162,7 +167,7 @@ def dryden(level="light", w20=None, altitude=10.0, airspeed=None, heading=0.0,
                        **overrides)
 
 
-def stack(params_seq) -> WindParams:
+def stack(params_seq: Iterable[WindParams]) -> WindParams:
     """Stack WindParams of equal shapes along a new leading axis (e.g. to mix kinds under vmap)."""
     params_seq = list(params_seq)
     if not params_seq:
@@ -178,7 +183,7 @@ def _ramp(x):
     return 0.5 * (1.0 - jnp.cos(jnp.pi * jnp.clip(x, 0.0, 1.0)))
 
 
-def gust_factor(t, p: WindParams):
+def gust_factor(t: ArrayLike, p: WindParams) -> jax.Array:
     """1-cosine gust profile in [0, 1] at time t (JSBSim's CosineGustProfile, time-based)."""
     tau = t - p.gust_start
     t_end = p.gust_ramp_up + p.gust_hold + p.gust_ramp_down
@@ -189,7 +194,7 @@ def gust_factor(t, p: WindParams):
 # --- Dryden -----------------------------------------------------------------------------
 
 
-def dryden_scales(p: WindParams):
+def dryden_scales(p: WindParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """MIL-F-8785C low altitude: (σ_u = σ_v, σ_w, L_u = L_v, L_w), m/s and m."""
     h_ft = p.altitude / FT
     base = 0.177 + 0.000823 * h_ft
@@ -252,7 +257,7 @@ def _dtype(p):
     return jnp.asarray(p.w20).dtype
 
 
-def init(key, p: WindParams) -> WindState:
+def init(key: jax.Array, p: WindParams) -> WindState:
     """Filter states drawn from their stationary distribution, so σ is right from t = 0."""
     k_state, k0 = jax.random.split(key)
     eta = jax.random.normal(k0, (5,), _dtype(p))
@@ -260,7 +265,7 @@ def init(key, p: WindParams) -> WindState:
     return WindState(k_state, eta[0], chol @ eta[1:3], chol @ eta[3:5])
 
 
-def turbulence(ws: WindState, p: WindParams):
+def turbulence(ws: WindState, p: WindParams) -> jax.Array:
     """Dryden air velocity (world frame) for the current filter states."""
     sigma_u, sigma_w, _, _ = dryden_scales(p)
     u = sigma_u * ws.xu
@@ -270,7 +275,7 @@ def turbulence(ws: WindState, p: WindParams):
     return jnp.stack([c * u - s * vv, s * u + c * vv, w])
 
 
-def step(ws: WindState, t, dt, p: WindParams):
+def step(ws: WindState, t: ArrayLike, dt: ArrayLike, p: WindParams) -> tuple[WindState, jax.Array]:
     """Wind air velocity (world frame, (3,)) at time t, and the filters advanced to t + dt.
 
     The value is meant to be held over [t, t + dt) (sample-and-hold).

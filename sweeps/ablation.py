@@ -10,14 +10,17 @@ paper's). The hindsight oracle is the fixed law tuned on each held-out reference
 itself: reported, never used for a choice. Writes ablation.csv, ablation.md,
 diagnostics.npz, summary.json and plots (docs/learning.md).
 """
+import argparse
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
+import plants_jax
 from sweeps import (ablation_report, build, controller_kinds, execution, lawtune, plant_kinds,
                     plotting)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
@@ -39,12 +42,12 @@ SCHEMA = {
     # the built controller kinds' sections: the learner (variant "g_full") and the baselines
     **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
 }
-def add_arguments(p):
+def add_arguments(p: argparse.ArgumentParser) -> None:
     # the reference sets are altitude references: the flapping MAV's one loop
     p.add_argument("--plant", choices=plant_kinds.with_config("ablation"), default="fwmav")
     p.add_argument("--config", default=None,
                    help="TOML config (default: configs/ablation_PLANT.toml)")
-    p.add_argument("--out", default=None, help="output folder (default: out/ablation-PLANT)")
+    p.add_argument("--out", default=None, help="output folder (default: runs/ablation_PLANT)")
     p.add_argument("--quick", action="store_true",
                    help="short horizon and a small tuning grid (a smoke run)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -68,7 +71,8 @@ def _tune_law(p, cost_fn, base, axes, scenarios, name, info, say):
     return lawtune.set_values(base, axes, jnp.asarray(best))
 
 
-def tune_all(p, say):
+def tune_all(p: dict[str, Any],
+             say: Callable[..., Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Tuned params of the chosen variants' laws, on the training runs without wind (the
     oracle: per held-out reference). Returns ({variant: params}, {variant: record})."""
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["tune_steps"]
@@ -121,7 +125,7 @@ def _tune_oracle(p, fixed_cost, axes):
                     "evaluations": n_total, "wall_s": round(time.perf_counter() - t0, 2)}
 
 
-def with_sums(ctrl):
+def with_sums(ctrl: Controller) -> Controller:
     """`ctrl` whose state also sums u_ARC², u_g², u² (per-window RMS diagnostics)."""
     def init(params):
         return ctrl.init(params), jnp.zeros((3,), jnp.asarray(0.0).dtype)
@@ -165,12 +169,15 @@ def _diag(state):
     return out
 
 
-def evaluate(p, ctrl, params, sc, counter, per_run=False):
+def evaluate(p: dict[str, Any], ctrl: Controller, params: Any, sc: loop.Scenario,
+             counter: execution.TraceCounter, per_run: bool = False
+             ) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
     """One vmapped batch (`params` shared, or one per run with `per_run`): per-run RMSE,
     divergence, the error trace and per-window diagnostics; `counter` (an
     execution.TraceCounter) counts its traces."""
     plant, pp, dt, steps, window = p["plant"], p["pp"], p["dt"], p["steps"], p["window"]
-    sim = loop.build_simulate(plant, with_sums(ctrl), horizon_steps=steps, dt=dt)
+    sim = loop.build_simulate(plant, with_sums(ctrl), physics=plants_jax.physics,
+                              horizon_steps=steps, dt=dt)
     n_win = steps // window
 
     def one(cp, s):
@@ -203,7 +210,9 @@ def _kind_ctrl(p, name):
             "sliding": sliding_law.sliding_controller}[family]()
 
 
-def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):
+def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: bool = True,
+              say: Callable[..., Any] = print, config_file: Path | str = "",
+              prepared: dict[str, Any] | None = None) -> dict[str, Any]:
     """Tune, evaluate every variant, write the outputs; return the summary."""
     t_start = time.perf_counter()
     p = prepared if prepared is not None else prepare(cfg, quick)
@@ -252,11 +261,11 @@ def run_study(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     return summary
 
 
-def run(args):
+def run(args: argparse.Namespace) -> int:
     path = args.config or packaged(f"ablation_{args.plant}.toml")
     cfg = load(SCHEMA, path, args.set)
     build.check_plant_matches(cfg, args.plant)
-    out = Path(args.out or f"out/ablation-{args.plant}")
+    out = Path(args.out or f"runs/ablation_{args.plant}")
     prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
     summary = run_study(cfg, out, quick=args.quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,

@@ -6,6 +6,9 @@ against it, and the learning targets of docs/learning.md on the held-out set.
 """
 import csv
 import io
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -15,7 +18,7 @@ COLUMNS = ("variant", "reference", "set", "condition", "rmse", "rmse_late", "div
            "final_rules", "n_grown", "n_pruned", "max_prunes_per_100s_late")
 
 
-def window_series(diag, window_s):
+def window_series(diag: Mapping[str, np.ndarray], window_s: float) -> dict[str, np.ndarray]:
     """Per-window series from cumulative snapshots: RMS of u_ARC, u_g, u; u_g's share."""
     out = {}
     for key in ("u_arc", "u_g", "u"):
@@ -44,7 +47,8 @@ def _late_prune_rate(diag, window_s, late_s):
     return np.max(np.stack(rates, 1), axis=1) if rates else np.zeros(pr.shape[0])
 
 
-def rows(results, runs, window_s=10.0, late_s=20.0):
+def rows(results: dict[str, dict[str, Any]], runs: Sequence[tuple[str, str, str]],
+         window_s: float = 10.0, late_s: float = 20.0) -> list[dict[str, Any]]:
     out = []
     for name, res in results.items():
         d = res["diag"]
@@ -65,7 +69,8 @@ def _by(rows_, variant, set_):
             if r["variant"] == variant and r["set"] == set_}
 
 
-def compare(rows_, variant, against, set_, key="rmse"):
+def compare(rows_: list[dict[str, Any]], variant: str, against: str, set_: str,
+            key: str = "rmse") -> dict[str, int | float] | None:
     """(mean of variant, mean of `against`, % change, share of runs won) on common runs."""
     a, b = _by(rows_, variant, set_), _by(rows_, against, set_)
     common = sorted(set(a) & set(b))
@@ -81,7 +86,7 @@ def compare(rows_, variant, against, set_, key="rmse"):
                 runs=len(common))
 
 
-def targets(rows_):
+def targets(rows_: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """The learning targets on the held-out set (docs/learning.md, "Targets"), those the
     study's variants allow."""
     t = {}
@@ -176,7 +181,9 @@ def _heldout_runs(rows_, variants, floors):
             _md_table(["reference", "condition", "floor"] + names, body)]
 
 
-def write(out, rows_, results, p, variants, floors=None):
+def write(out: Path, rows_: list[dict[str, Any]], results: dict[str, dict[str, Any]],
+          p: dict[str, Any], variants: Sequence[str],
+          floors: dict[str, float] | None = None) -> dict[str, Any]:
     """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json."""
     _write_csv_npz(out, rows_, results, p)
     tables = {"sets": {}, "targets": targets(rows_)}
@@ -205,7 +212,7 @@ def write(out, rows_, results, p, variants, floors=None):
     return tables
 
 
-def plots(out, results, p):
+def plots(out: Path, results: dict[str, dict[str, Any]], p: dict[str, Any]) -> list[str]:
     """diagnostics.png (learners on the held-out runs) and rmse.png; [] without matplotlib."""
     try:
         import matplotlib

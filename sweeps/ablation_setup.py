@@ -3,11 +3,15 @@ config (reference sets disjoint, names known, horizons that divide), the learner
 as configured, under the paper's laws and with each learning part frozen, and the
 scenario batch of (set, reference, condition) runs. Nothing here compiles.
 """
+from collections.abc import Sequence
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop, sliding_law
+from plants_jax import Plant
 from plants_jax import wind as wind_model
 from sweeps import build, controller_kinds, lawtune
 from sweeps.config import ConfigError, check_choice
@@ -122,7 +126,7 @@ def _learner_variants(cfg, plant, dt):
     return variants_g
 
 
-def prepare(cfg, quick=False):
+def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
     """Every check and host-side input of the study (nothing compiles)."""
     exp, ab, t = cfg["experiment"], cfg["ablation"], cfg["tune"]
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
@@ -151,7 +155,8 @@ def prepare(cfg, quick=False):
                 rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"])
 
 
-def scenarios(plant, runs, gust_cfg, turb, seed):
+def scenarios(plant: Plant, runs: Sequence[tuple[str, str, str]], gust_cfg: dict[str, Any],
+              turb: wind_model.WindParams, seed: int) -> loop.Scenario:
     """Scenario batch of (set, reference, condition) runs; run i draws key seed + i."""
     dtype = jnp.asarray(0.0).dtype
     winds = {"none": wind_model.none(), "gust": build.wind_for(gust_cfg, True), "dryden": turb}

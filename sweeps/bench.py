@@ -27,11 +27,14 @@ This module is the command: the run over the matrix, the rows, their ratios and 
 table. The workloads are in sweeps/bench_workloads.py, the NumPy and Numba peers in
 sweeps/bench_peers.py, the timing and XLA cost helpers in sweeps/bench_timing.py.
 """
+import argparse
 import math
 import os
 import time
+from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +43,7 @@ import numpy as np
 from sweeps.bench_peers import (NUMBA_THREADS, bench_numba, bench_reference_loop,
                                 bench_reference_update, numba_module)
 from sweeps.bench_timing import machine_peak
-from sweeps.bench_workloads import (LOOP_GROUPS, bench_grad, bench_loop, bench_update,
+from sweeps.bench_workloads import (LOOP_GROUPS, Workload, bench_grad, bench_loop, bench_update,
                                     default_steps, matrix)
 
 GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter_loops", "reference", "grad",
@@ -77,7 +80,9 @@ def _row(w, steps, m, peak):
     return row
 
 
-def run_matrix(workloads, quick, repeats, steps_override=None, say=print):
+def run_matrix(workloads: Sequence[Workload], quick: bool, repeats: int,
+               steps_override: int | None = None, say: Callable[..., Any] = print
+               ) -> tuple[list[dict[str, Any]], dict[str, int | float]]:
     """Time every workload (its peers too), one line each to `say`: (rows, machine peak)."""
     peak = machine_peak()
     rows = []
@@ -178,7 +183,7 @@ HEADER = ("| workload | B | R | G | T | traj-steps/s | per CPU-s | µs/traj-step
           "| compile s (cpu s) | peak MiB | GFLOP/s | % peak | load |")
 
 
-def markdown(rows):
+def markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as the markdown table of docs/performance.md."""
     out = [HEADER, "|" + "---|" * (HEADER.count("|") - 1)]
     for r in rows:
@@ -199,7 +204,7 @@ def markdown(rows):
     return "\n".join(out)
 
 
-def add_arguments(p):
+def add_arguments(p: argparse.ArgumentParser) -> None:
     """The command's flags (`python -m sweeps bench --help`)."""
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
     p.add_argument("--quick", action="store_true", help="a small subset (smoke run)")
@@ -216,7 +221,7 @@ def add_arguments(p):
 
 def _int_list(field, text):
     """A comma list of positive integers, or a one-line input error naming `field`."""
-    from plants_jax.validate import fail
+    from gcjax.validate import fail
 
     try:
         vals = tuple(int(x) for x in text.split(",") if x.strip())
@@ -229,7 +234,7 @@ def _int_list(field, text):
 
 def _use_devices(n):
     """Ask XLA for `n` host devices; only possible before the CPU backend starts."""
-    from plants_jax.validate import fail
+    from gcjax.validate import fail
 
     if n is None:
         return
@@ -243,9 +248,9 @@ def _use_devices(n):
              f"set XLA_FLAGS={flag if n > 1 else ''} before JAX starts")
 
 
-def run(args):
+def run(args: argparse.Namespace) -> int:
     """Check the flags, run the matrix, print the table, write the JSON: exit status 0."""
-    from plants_jax.validate import fail
+    from gcjax.validate import fail
     from sweeps import execution
 
     only = tuple(g.strip() for g in args.only.split(",") if g.strip())

@@ -5,19 +5,21 @@ port (sweeps/numba_peer.py, the `bench` extra), one trajectory and a `prange` ba
 import copy
 import statistics
 import time
-from typing import NamedTuple
+from types import ModuleType
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 import gcjax
 from gcjax import loop
 from plants_jax import integrate
 from plants_jax import wind as wind_model
 from sweeps.bench_timing import median_time
-from sweeps.bench_workloads import (DT_UPDATE, g_for, g_params_overrides, loop_setup,
-                                    scripted_signal, tiled_scenarios)
+from sweeps.bench_workloads import (DT_UPDATE, Setup, Workload, g_for, g_params_overrides,
+                                    loop_setup, scripted_signal, tiled_scenarios)
 
 NUMBA_THREADS = (1, 2)
 NUMBA_SERIAL_COPIES = 64    # the single-trajectory row runs this many copies back to back
@@ -40,7 +42,8 @@ def _ref_kwargs(spec_kw, params):
     return {**spec_kw, **{k: (v if v.ndim else float(v)) for k, v in vals.items()}}
 
 
-def bench_reference_update(w, steps, repeats, warmup):
+def bench_reference_update(w: Workload, steps: int, repeats: int,
+                           warmup: int) -> dict[str, Any]:
     """RefController.step over the scripted signal: `warmup` untimed steps, then `steps`."""
     ref = _reference_module()
     spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
@@ -64,7 +67,7 @@ def bench_reference_update(w, steps, repeats, warmup):
 
 
 # ------------------------------------------------------------------ the Numba peer
-def numba_module():
+def numba_module() -> ModuleType | None:
     """sweeps.numba_peer where numba is installed, else None."""
     from sweeps import numba_peer
     return numba_peer if numba_peer.numba is not None else None
@@ -141,7 +144,9 @@ def _numba_batch(nbp, kw, w, steps, repeats, say):
     return batch_rows
 
 
-def bench_numba(w, steps, repeats, warmup, ref_steps, say=print):
+def bench_numba(w: Workload, steps: int, repeats: int, warmup: int, ref_steps: int,
+                say: Callable[..., Any] = print
+                ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The Numba peer: (single-trajectory row, [prange rows at NUMBA_THREADS]), both
     timed after the kernels are compiled; the compile time goes on the single row."""
     nbp = numba_module()
@@ -165,7 +170,9 @@ class _Env(NamedTuple):
     k: jax.Array
 
 
-def make_env(setup, scenario):
+def make_env(setup: Setup, scenario: loop.Scenario
+             ) -> tuple[Callable[[], tuple[Any, jax.Array]],
+                        Callable[[Any, ArrayLike], tuple[Any, jax.Array]]]:
     """One jitted single-trajectory step of everything but the controller:
     `env(c, u) -> (c', obs')`, obs = [e, edot, y, r, saturated] per channel."""
     plant, pp, dt = setup.plant, setup.pp, setup.dt
@@ -200,7 +207,8 @@ def make_env(setup, scenario):
     return jax.jit(init), jax.jit(env)
 
 
-def bench_reference_loop(group, w, steps, repeats, warmup):
+def bench_reference_loop(group: str, w: Workload, steps: int, repeats: int,
+                         warmup: int) -> dict[str, Any]:
     """RefController per channel + the jitted environment step, one trajectory."""
     ref = _reference_module()
     setup = loop_setup(group)

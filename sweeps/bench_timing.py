@@ -5,13 +5,15 @@ import math
 import os
 import statistics
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, Callable
 
 import jax
 import numpy as np
 
 
-def machine_peak():
+def machine_peak() -> dict[str, int | float]:
     """Float32 peak FLOP/s estimate: cores x SIMD lanes x 2 (FMA) x clock, from /proc/cpuinfo.
 
     Assumes one FMA pipe per core at the widest vector width the flags advertise; a core
@@ -58,7 +60,7 @@ def _memory(compiled):
         return None
 
 
-def shard_batch(args, batched):
+def shard_batch(args: tuple[Any, ...], batched: Sequence[bool]) -> tuple[Any, ...]:
     """Place the `batched` args (leading batch axis) split over every device, the rest
     replicated: `jax.jit` then runs one SPMD program, each device on its own slice.
     A batch the devices do not divide stays on the default device."""
@@ -73,7 +75,8 @@ def shard_batch(args, batched):
     return tuple(jax.device_put(a, split if b else rep) for a, b in zip(args, batched))
 
 
-def measure(fn, args, repeats):
+def measure(fn: Callable[..., Any], args: Sequence[Any],
+            repeats: int) -> tuple[Any, dict[str, Any]]:
     """Compile `jax.jit(fn)` for `args`, run it once, then `repeats` timed runs.
 
     Returns (result, dict of compile_s, compile_cpu_s, run_s (median), runs_s, flops,
@@ -89,7 +92,7 @@ def measure(fn, args, repeats):
                      run_cpu_s=cpu_s, flops=flops, bytes=nbytes, peak_bytes=_memory(compiled))
 
 
-def median_time(fn, repeats):
+def median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float], float]:
     """(median wall s, every wall s, median process CPU s) of `repeats` calls of `fn`.
 
     The CPU time counts every thread of the process (XLA may use a second core)."""

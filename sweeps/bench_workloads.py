@@ -3,7 +3,8 @@ signal and the paper setups that every peer flies too, and the timed JAX program
 (`bench_update`, `bench_loop`, `bench_grad`), each returning its measurement dict."""
 import copy
 import math
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +13,7 @@ import numpy as np
 import gcjax
 from gcjax import loop
 from gcjax._types import Obs
+import plants_jax
 from sweeps.bench_timing import measure, shard_batch
 
 DT_UPDATE = 0.02            # s, the paper's control step for the scripted-signal workloads
@@ -27,7 +29,7 @@ class Workload(NamedTuple):
 
 
 # --------------------------------------------------------------------- the matrix
-def matrix(quick=False, batches=None):
+def matrix(quick: bool = False, batches: Sequence[int] | None = None) -> list[Workload]:
     """The workloads: batch sweep at capacity 16 / global, capacity x G mode at 1,024,
     and the references at every (capacity, G mode) that a JAX workload uses."""
     W = Workload
@@ -56,7 +58,7 @@ def matrix(quick=False, batches=None):
     return rows
 
 
-def default_steps(group, batch, quick):
+def default_steps(group: str, batch: int, quick: bool) -> int:
     """Control steps per run: long enough to time, bounded so a big batch stays short."""
     if group == "update":
         lo, hi, budget = (100, 500, 2 ** 16) if quick else (250, 4000, 2 ** 19)
@@ -68,7 +70,8 @@ def default_steps(group, batch, quick):
 
 
 # ------------------------------------------------------------------ the setups
-def scripted_signal(steps, dt=DT_UPDATE):
+def scripted_signal(steps: int,
+                    dt: float = DT_UPDATE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(e, edot, saturated) of the update workloads: two sines, saturated every 97th step.
 
     With the paper's parameters it grows ~7 rules in 60 s (both G modes)."""
@@ -90,7 +93,7 @@ LOOP_GROUPS = {"fwmav_averaged": ("paper_fwmav_pid_seeded.toml", {}),
 UPDATE_CONFIG = LOOP_GROUPS["fwmav_averaged"][0]
 
 
-def paper_config(name):
+def paper_config(name: str) -> dict[str, Any]:
     """The bench's packaged paper config `name`, checked against the paper job's schema."""
     from sweeps import paper
     from sweeps.config import load, packaged
@@ -98,7 +101,7 @@ def paper_config(name):
     return load(paper.SCHEMA, packaged(name), [])
 
 
-def g_params_overrides():
+def g_params_overrides() -> dict[str, Any]:
     """The G parameters of UPDATE_CONFIG, for the scripted-signal workloads."""
     return dict(paper_config(UPDATE_CONFIG)["g"]["params"])
 
@@ -113,7 +116,7 @@ class Setup(NamedTuple):
     gust: dict
 
 
-def loop_setup(group):
+def loop_setup(group: str) -> Setup:
     """Plant, params, step and the paper's scenario list for a closed-loop group."""
     from sweeps import build, paper
 
@@ -126,7 +129,8 @@ def loop_setup(group):
     return Setup(plant, pp, dt, cfg["g"], runs, cfg["gust"])
 
 
-def g_for(setup, capacity, g_mode):
+def g_for(setup: Setup, capacity: int,
+          g_mode: str) -> tuple[gcjax.Controller, gcjax.GParams]:
     """(controller, params stacked over channels) of the setup's G at this capacity, mode."""
     from sweeps import build
 
@@ -135,7 +139,7 @@ def g_for(setup, capacity, g_mode):
     return build.build_g(gcfg, setup.plant, setup.dt)
 
 
-def tiled_scenarios(setup, batch):
+def tiled_scenarios(setup: Setup, batch: int) -> loop.Scenario:
     """The setup's scenarios repeated to `batch`, each with its own PRNG key."""
     from sweeps import build
 
@@ -151,7 +155,7 @@ def _tree_batch(tree, batch):
 
 
 # ------------------------------------------------------------------ workloads
-def bench_update(w, steps, repeats):
+def bench_update(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     """The controller update alone: vmap over the batch of a scan over the signal."""
     spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
     ctrl = gcjax.g_controller(spec)
@@ -179,11 +183,12 @@ def bench_update(w, steps, repeats):
     return m
 
 
-def bench_loop(w, steps, repeats):
+def bench_loop(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     """The closed loop, jit(vmap(simulate)) over the tiled scenarios, params shared."""
     setup = loop_setup(w.group)
     ctrl, cp = g_for(setup, w.capacity, w.g_mode)
-    sim = loop.build_simulate(setup.plant, ctrl, horizon_steps=steps, dt=setup.dt)
+    sim = loop.build_simulate(setup.plant, ctrl, physics=plants_jax.physics,
+                              horizon_steps=steps, dt=setup.dt)
     sc = tiled_scenarios(setup, w.batch)
     fn = jax.vmap(sim, in_axes=(None, None, 0))
     trace, m = measure(fn, shard_batch((setup.pp, cp, sc), (False, False, True)), repeats)
@@ -192,14 +197,15 @@ def bench_loop(w, steps, repeats):
     return m
 
 
-def bench_grad(w, steps, repeats):
+def bench_grad(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     """d(mean RMSE)/d(alpha_init) through a checkpointed simulate vs the forward run."""
     setup = loop_setup("fwmav_averaged")
     ctrl, cp = g_for(setup, w.capacity, w.g_mode)
     every = max(1, int(round(math.sqrt(steps))))
     while steps % every:
         every -= 1
-    sim = loop.build_simulate(setup.plant, ctrl, horizon_steps=steps, dt=setup.dt,
+    sim = loop.build_simulate(setup.plant, ctrl, physics=plants_jax.physics,
+                              horizon_steps=steps, dt=setup.dt,
                               record_every=every, checkpoint=True)
     sc = tiled_scenarios(setup, w.batch)
 

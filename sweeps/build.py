@@ -4,6 +4,8 @@ Shared by every command. The config sections it reads (schemas below) are the sa
 in the paper experiment and the studies, so a study config can reuse a paper config.
 """
 import math
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -11,8 +13,8 @@ import numpy as np
 
 import gcjax
 from gcjax import loop, pid, references, ts_fuzzy
-from plants_jax import integrate, wind
-from plants_jax.validate import InputError
+from plants_jax import Plant, integrate, wind
+from gcjax.validate import InputError
 from sweeps import plant_kinds
 from sweeps.config import FREE, ConfigError, check_choice
 
@@ -66,7 +68,7 @@ def _int_at_least(key, value, lo, hi=None):
     return value
 
 
-def check_experiment(exp, where="experiment"):
+def check_experiment(exp: dict[str, Any], where: str = "experiment") -> None:
     """The experiment table's ranges (types and finiteness are the schema's)."""
     _int_at_least(f"{where}.seed", exp["seed"], 0, SEED_MAX)
     _int_at_least(f"{where}.n_sub", exp["n_sub"], 1)
@@ -79,7 +81,7 @@ def check_experiment(exp, where="experiment"):
                           f"(0 = plant default)")
 
 
-def check_ts(tcfg, need_train=False):
+def check_ts(tcfg: dict[str, Any], need_train: bool = False) -> gcjax.Controller:
     """The TS table: inputs, rule count, ridge, consequents, training references; returns
     its controller (so nothing about it fails after the PID batch has run)."""
     inputs = tuple(tcfg["inputs"])
@@ -99,7 +101,7 @@ def check_ts(tcfg, need_train=False):
     return ts_fuzzy.ts_controller(n_rules=tcfg["n_rules"], n_inputs=len(inputs))
 
 
-def check_reference_id(name, key):
+def check_reference_id(name: Any, key: str) -> str:
     """A reference id that `references.make_reference` knows."""
     if not isinstance(name, str) or not name:
         raise ConfigError(f"config key {key} = {name!r}: must be a reference id")
@@ -112,14 +114,15 @@ def check_reference_id(name, key):
     return name
 
 
-def check_plant_matches(cfg, plant_flag):
+def check_plant_matches(cfg: dict[str, Any], plant_flag: str) -> None:
     """A config run with `--plant X` must be for plant X."""
     if cfg["experiment"]["plant"] != plant_flag:
         raise ConfigError(f"config key experiment.plant = {cfg['experiment']['plant']!r}: "
                           f"must match --plant {plant_flag}")
 
 
-def build_plant(exp, plant_overrides):
+def build_plant(exp: dict[str, Any],
+                plant_overrides: dict[str, Any]) -> tuple[Plant, Any, float]:
     """(plant, plant_params, dt) from the experiment table and the `plant` table."""
     check_experiment(exp)
     plant = plant_kinds.build(exp)
@@ -130,7 +133,8 @@ def build_plant(exp, plant_overrides):
     return plant, pp, float(dt)
 
 
-def horizon_steps(exp, dt, horizon=None, key="experiment.horizon"):
+def horizon_steps(exp: dict[str, Any], dt: float, horizon: float | None = None,
+                  key: str = "experiment.horizon") -> int:
     """Number of control steps: the horizon must be a whole number of steps of `dt`, and
     that number a multiple of record_every (nothing is rounded away silently)."""
     m = _int_at_least("experiment.record_every", exp["record_every"], 1)
@@ -156,7 +160,7 @@ def _per_channel(table, channels, where):
     return [dict(table.get(ch, {})) for ch in channels]
 
 
-def g_spec(gcfg):
+def g_spec(gcfg: dict[str, Any]) -> gcjax.GSpec:
     s = gcfg["spec"]
     return _prefixed("g.spec", gcjax.GSpec, capacity=s["capacity"], features=tuple(s["features"]),
                      g_mode=s["g_mode"], prune=s["prune"], merge=s["merge"],
@@ -166,7 +170,8 @@ def g_spec(gcfg):
                      learn=tuple(s["learn"]))
 
 
-def build_g(gcfg, plant, dt):
+def build_g(gcfg: dict[str, Any], plant: Plant,
+            dt: float) -> tuple[gcjax.Controller, gcjax.GParams]:
     """(controller, params stacked over the plant's channels) of the G-controller."""
     spec = g_spec(gcfg)
     chans = _per_channel(gcfg["channels"], plant.channels, "g.channels")
@@ -176,7 +181,8 @@ def build_g(gcfg, plant, dt):
     return gcjax.g_controller(spec), loop.stack(params)
 
 
-def build_pid(pcfg, plant, dt):
+def build_pid(pcfg: dict[str, Any], plant: Plant,
+              dt: float) -> tuple[gcjax.Controller, pid.PIDParams]:
     """(controller, params stacked over channels) of the PID baseline."""
     chans = _per_channel(pcfg["channels"], plant.channels, "pid.channels")
     params = [_prefixed(f"pid.channels.{ch}" if over else "pid.params", pid.make_pid_params,
@@ -185,7 +191,7 @@ def build_pid(pcfg, plant, dt):
     return pid.pid_controller(), loop.stack(params)
 
 
-def wind_for(gust_cfg, with_gust):
+def wind_for(gust_cfg: dict[str, Any], with_gust: bool) -> wind.WindParams:
     """The paper's gust (from the `gust` table) or no wind."""
     if not with_gust:
         return wind.none()
@@ -196,7 +202,7 @@ def wind_for(gust_cfg, with_gust):
                      start=g["start"], ramp_up=g["ramp_up"], hold=g["hold"])
 
 
-def reference_set(plant, run_refs):
+def reference_set(plant: Plant, run_refs: Mapping[str, str]) -> references.RefParams:
     """Per-channel RefParams for one run: `run_refs` maps channel -> reference id.
 
     Channels not named follow their `reference_alias` (the hexacopter's CG loops: their
@@ -211,7 +217,8 @@ def reference_set(plant, run_refs):
     return loop.stack(out)
 
 
-def scenarios(plant, runs, gust_cfg, seed=0):
+def scenarios(plant: Plant, runs: Sequence[tuple[Mapping[str, str], bool]],
+              gust_cfg: dict[str, Any], seed: int = 0) -> loop.Scenario:
     """A batched Scenario from a list of (run_refs, with_gust)."""
     dtype = jnp.asarray(0.0).dtype
     n_ch = len(plant.channels)
@@ -221,7 +228,7 @@ def scenarios(plant, runs, gust_cfg, seed=0):
     return loop.stack(items)
 
 
-def acceleration_range(plant, pp, dt):
+def acceleration_range(plant: Plant, pp: Any, dt: float) -> tuple[float, float]:
     """(lowest, highest) first-channel acceleration from rest at the actuator's two limits
     (what bounds the references a vehicle can follow: gcjax.tracking_floor)."""
     s0 = plant.init_state(pp)
@@ -234,7 +241,8 @@ def acceleration_range(plant, pp, dt):
     return tuple(out)
 
 
-def fit_ts_from_traces(tcfg, traces, dt, channel=0):
+def fit_ts_from_traces(tcfg: dict[str, Any], traces: loop.Trace, dt: float,
+                       channel: int = 0) -> tuple[gcjax.Controller, ts_fuzzy.TSParams, float]:
     """Train the TS baseline on a PID batch's recorded (e, ė(, ∫e)) -> u (record_every = 1)."""
     check_ts(tcfg)
     inputs = tuple(tcfg["inputs"])

@@ -8,8 +8,9 @@ status 130 and one line saying what was kept and how to resume.
 import argparse
 import importlib
 import sys
+from collections.abc import Sequence
 
-from plants_jax.validate import InputError
+from gcjax.validate import InputError
 
 #: command -> (module, help)
 COMMANDS = {
@@ -57,7 +58,7 @@ def _one_line(exc):
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     args = _parser(chosen if chosen in COMMANDS else None).parse_args(argv)

@@ -13,10 +13,12 @@ import copy
 import math
 import os
 import tomllib
+from collections.abc import Iterable, Sequence
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
-from plants_jax.validate import InputError
+from gcjax.validate import InputError
 
 FREE = "__free__"
 
@@ -25,7 +27,7 @@ class ConfigError(InputError):
     """A bad config: the message is one line naming the key."""
 
 
-def check_choice(key, value, allowed):
+def check_choice(key: str, value: Any, allowed: Sequence[str]) -> str:
     """`value` must be one of `allowed` (one-line ConfigError naming `key`)."""
     if value not in allowed:
         raise ConfigError(f"config key {key} = {value!r}: must be one of {', '.join(allowed)}")
@@ -82,7 +84,8 @@ def _defaults(schema):
     return copy.deepcopy(schema)
 
 
-def merge(schema, user, prefix=""):
+def merge(schema: dict[str, Any] | str, user: dict[str, Any],
+          prefix: str = "") -> dict[str, Any]:
     """Return schema defaults updated by `user`, rejecting unknown keys and wrong types."""
     if schema == FREE:
         if not isinstance(user, dict):
@@ -104,7 +107,7 @@ def merge(schema, user, prefix=""):
     return out
 
 
-def parse_set(item):
+def parse_set(item: str) -> tuple[list[str], Any]:
     """'a.b.c=value' -> (['a','b','c'], value); the value is read as TOML (bare words as
     strings)."""
     if "=" not in item:
@@ -123,12 +126,13 @@ def parse_set(item):
     return [p.strip() for p in key.split(".")], value
 
 
-def packaged(name):
+def packaged(name: str) -> Path:
     """Path of a config shipped with the package: configs/NAME (the package `sweeps.configs`)."""
     return Path(str(resources.files("sweeps.configs").joinpath(name)))
 
 
-def load(schema, path=None, sets=(), text=None):
+def load(schema: dict[str, Any] | str, path: Path | str | None = None,
+         sets: Iterable[str] = (), text: str | None = None) -> dict[str, Any]:
     """Defaults <- TOML file (or `text`) <- `--set` overrides, all checked against `schema`."""
     user = {}
     if path is not None:
@@ -138,7 +142,7 @@ def load(schema, path=None, sets=(), text=None):
     return merge(schema, apply_sets(user, sets))
 
 
-def read_toml(path):
+def read_toml(path: Path | str) -> dict[str, Any]:
     """The tables of a TOML file; a missing, unreadable or invalid file is one line.
 
     A bare file name that is not in the working folder names a packaged config
@@ -169,7 +173,7 @@ def _table_at(user, keys):
     return isinstance(node, dict)
 
 
-def apply_sets(user, sets):
+def apply_sets(user: dict[str, Any], sets: Iterable[str]) -> dict[str, Any]:
     """The user's tables with each `dotted.key=value` of `sets` written in (unchecked);
     a `--set` that would replace a whole table is refused."""
     for item in sets:
@@ -195,7 +199,7 @@ def _deep_update(base, patch):
     return out
 
 
-def get_path(cfg, dotted):
+def get_path(cfg: dict[str, Any], dotted: str) -> Any:
     """Value at 'a.b.c' in a nested dict."""
     node = cfg
     for part in dotted.split("."):

@@ -7,7 +7,8 @@ controller's name (tests/test_kinds.py greps for that).
 """
 import math
 from types import MappingProxyType
-from typing import Callable, Mapping, NamedTuple
+from collections.abc import Iterable
+from typing import Any, Callable, Mapping, NamedTuple
 
 import gcjax
 from gcjax import loop, pid, ts_fuzzy
@@ -107,12 +108,12 @@ BUILT = tuple(n for n, k in REGISTRY.items() if k.build is not None)
 BY_COLUMN = MappingProxyType({k.column: k for k in REGISTRY.values()})
 
 
-def built(name, key) -> ControllerKind:
+def built(name: str, key: str) -> ControllerKind:
     """The entry of a kind built from its config section (one a study can sweep)."""
     return REGISTRY[check_choice(key, name, BUILT)]
 
 
-def check_names(names, key):
+def check_names(names: Any, key: str) -> list[str]:
     """A non-empty list of distinct registered names."""
     if (not isinstance(names, list) or not names or any(c not in REGISTRY for c in names)
             or len(set(names)) != len(names)):
@@ -121,7 +122,7 @@ def check_names(names, key):
     return names
 
 
-def needs(names):
+def needs(names: Iterable[str]) -> list[str]:
     """The built kinds the named ones fly on: themselves, or the kind they are fitted on."""
     out = []
     for n in names:
@@ -132,7 +133,7 @@ def needs(names):
     return [n for n in BUILT if n in out]
 
 
-def fit_info(fitted):
+def fit_info(fitted: Mapping[str, Any]) -> dict[str, Any]:
     """{fitted kind: its fit info, or None where it did not run} for a summary."""
     return {n: fitted.get(n) for n, k in REGISTRY.items() if k.fitted_on}
 

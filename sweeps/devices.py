@@ -1,12 +1,17 @@
 """Devices and compiles of a study: `jax.distributed` set-up, the batch mesh of every
 visible device, global arrays from host rows, padding a batch to whole chunks, trace
 counts and one-compile checks."""
+import argparse
 import os
 import time
+from collections.abc import Sequence
+from typing import Any, Callable
 
 import jax
 import numpy as np
-from jax.sharding import Mesh
+from jax.sharding import Mesh, Sharding
+from jax.stages import Compiled
+from jax.typing import ArrayLike
 
 from sweeps.config import ConfigError
 
@@ -14,7 +19,7 @@ from sweeps.config import ConfigError
 # --------------------------------------------------------------------------- devices
 
 
-def add_distributed_arguments(parser):
+def add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("multi-host (docs/scaling.md)")
     g.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize before anything runs")
@@ -36,7 +41,7 @@ def _env_int(name):
         raise ConfigError(f"environment {name} = {raw!r}: must be an integer") from None
 
 
-def initialize_distributed(args):
+def initialize_distributed(args: argparse.Namespace) -> None:
     """`jax.distributed.initialize` from flags, then the usual environment variables; what is
     still unset is left to JAX's cluster auto-detection (SLURM, Open MPI, ...)."""
     if not getattr(args, "distributed", False):
@@ -64,7 +69,7 @@ def batch_mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), ("batch",))
 
 
-def to_global(x, sharding):
+def to_global(x: ArrayLike, sharding: Sharding) -> jax.Array:
     """A host array (the same on every process) as a global array with `sharding`."""
     x = np.asarray(x)
     if jax.process_count() == 1:
@@ -72,7 +77,7 @@ def to_global(x, sharding):
     return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
 
-def to_host(tree):
+def to_host(tree: Any) -> Any:
     """Fetch a (possibly multi-process) result to host numpy on every process."""
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -90,18 +95,21 @@ class TraceCounter:
     def __init__(self):
         self.count = 0
 
-    def wrap(self, fn):
+    def wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         def traced(*args):
             self.count += 1
             return fn(*args)
         return traced
 
-    def check(self, name, limit=1):
+    def check(self, name: str, limit: int = 1) -> None:
         if self.count > limit:
             raise RuntimeError(f"{name} was traced {self.count} times (at most {limit} allowed)")
 
 
-def compile_once(fn, example_args, in_shardings, out_shardings, name="fn"):
+def compile_once(fn: Callable[..., Any], example_args: Sequence[Any],
+                 in_shardings: Sharding | tuple[Sharding, ...] | None,
+                 out_shardings: Sharding | tuple[Sharding, ...] | None,
+                 name: str = "fn") -> tuple[Compiled, TraceCounter, float]:
     """Trace and compile `fn` ahead of time for `example_args` (arrays or ShapeDtypeStructs).
 
     Returns (compiled, counter, seconds). The compiled object never retraces; the
@@ -116,7 +124,7 @@ def compile_once(fn, example_args, in_shardings, out_shardings, name="fn"):
     return compiled, counter, seconds
 
 
-def memory_bytes(compiled) -> dict:
+def memory_bytes(compiled: Compiled) -> dict:
     """XLA's memory analysis of a compiled function, bytes (per device): arguments,
     outputs, temporaries; empty where the backend does not report it."""
     try:
@@ -129,7 +137,7 @@ def memory_bytes(compiled) -> dict:
             "temp": int(m.temp_size_in_bytes)}
 
 
-def abstract(tree, sharding):
+def abstract(tree: Any, sharding: Sharding) -> Any:
     """ShapeDtypeStructs of `tree`'s leaves with `sharding`."""
     return jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sharding), tree)
@@ -138,11 +146,11 @@ def abstract(tree, sharding):
 # --------------------------------------------------------------------------- chunks
 
 
-def rows(tree, start, stop):
+def rows(tree: Any, start: int, stop: int) -> Any:
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[start:stop], tree)
 
 
-def pad_rows(tree, n):
+def pad_rows(tree: Any, n: int) -> Any:
     """Pad the leading axis to `n` rows by repeating the last row (valid values, dropped later)."""
     def pad(x):
         x = np.asarray(x)
@@ -153,7 +161,7 @@ def pad_rows(tree, n):
     return jax.tree_util.tree_map(pad, tree)
 
 
-def n_rows_of(tree) -> int:
+def n_rows_of(tree: Any) -> int:
     sizes = {np.shape(x)[0] for x in jax.tree_util.tree_leaves(tree)}
     if len(sizes) != 1:
         raise ValueError(f"batch leaves have different leading sizes {sorted(sizes)}")

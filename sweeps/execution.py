@@ -23,7 +23,7 @@ import math
 import os
 import sys
 import time
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -62,7 +62,7 @@ class TimeSplit(NamedTuple):
     n_blocks: int
 
 
-def whole_run(fn) -> TimeSplit:
+def whole_run(fn: Callable[[Any, Any], dict[str, Any]]) -> TimeSplit:
     """A chunk function `fn(batch, shared) -> dict` as a `TimeSplit` of one block that
     carries and records nothing and computes `fn` at the finish: the one chunk loop runs
     it like any split (its only time segment is the whole horizon)."""
@@ -78,7 +78,7 @@ def whole_run(fn) -> TimeSplit:
     return TimeSplit(start, advance, finish, 1)
 
 
-def check_segments(split: TimeSplit, time_segments) -> int:
+def check_segments(split: TimeSplit, time_segments: int) -> int:
     if (isinstance(time_segments, bool) or not isinstance(time_segments, int)
             or time_segments < 1 or split.n_blocks % time_segments):
         raise ConfigError(f"time segments = {time_segments!r}: must be a whole divisor of the "
@@ -98,8 +98,11 @@ def _layout(batch, chunk_size):
     return n, n_dev, per_device, chunk_rows, int(math.ceil(n / chunk_rows))
 
 
-def run_chunks(fn, batch, *, out_dir, chunk_size, study_id, shared=None, quiet=False,
-               desc="chunks", chunk_delay=0.0, time_segments=1, segment_delay=0.0):
+def run_chunks(fn: TimeSplit | Callable[[Any, Any], dict[str, Any]], batch: Any, *,
+               out_dir: str, chunk_size: int, study_id: str, shared: Any = None,
+               quiet: bool = False, desc: str = "chunks", chunk_delay: float = 0.0,
+               time_segments: int = 1,
+               segment_delay: float = 0.0) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run `fn(batch_rows, shared) -> dict[str, array]` over `batch` in fixed-size chunks.
 
     fn: a `TimeSplit` (compiled as its three stages), or a chunk function (run as

@@ -8,6 +8,7 @@ import os
 import platform
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
@@ -36,7 +37,7 @@ def _fsync_dir(path):
         os.close(fd)
 
 
-def atomic_write(path, write: Callable[[Any], None], mode="wb"):
+def atomic_write(path: Path | str, write: Callable[[Any], Any], mode: str = "wb") -> None:
     """Write `path` through `write(file)` into a temporary file in the same folder, then
     `os.replace` it into place: readers see the old file or the whole new one."""
     folder = os.path.dirname(os.path.abspath(path))
@@ -57,15 +58,15 @@ def atomic_write(path, write: Callable[[Any], None], mode="wb"):
     _fsync_dir(folder)
 
 
-def atomic_write_text(path, text):
+def atomic_write_text(path: Path | str, text: str) -> None:
     atomic_write(path, lambda f: f.write(text), mode="w")
 
 
-def atomic_write_json(path, obj):
+def atomic_write_json(path: Path | str, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
-def atomic_savez(path, arrays: dict) -> str:
+def atomic_savez(path: Path | str, arrays: dict) -> str:
     """Save `arrays` as an .npz atomically; returns the file's SHA-256 (for the index)."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -74,7 +75,7 @@ def atomic_savez(path, arrays: dict) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def sha256_file(path) -> str:
+def sha256_file(path: Path | str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -85,7 +86,7 @@ def sha256_file(path) -> str:
 TEMP_PREFIX = ".tmp-"
 
 
-def remove_temp_files(out_dir) -> list:
+def remove_temp_files(out_dir: Path | str) -> list:
     """Remove the temporary files an interrupted write left in `out_dir` and its chunk
     folder (only the folder's lock holder calls this, so none is being written)."""
     removed = []
@@ -107,7 +108,7 @@ def remove_temp_files(out_dir) -> list:
     return removed
 
 
-def note(line):
+def note(line: str) -> None:
     """One line on stderr about the folder (a damaged file recomputed, a stale lock)."""
     if is_writer():
         print(f"note: {line}", file=sys.stderr)
@@ -121,12 +122,12 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def read_json(path):
+def read_json(path: Path | str) -> Any:
     with open(path) as f:
         return json.load(f)
 
 
-def read_json_checked(path, what):
+def read_json_checked(path: Path | str, what: str) -> dict[str, Any]:
     """A JSON object from a study folder; a damaged file is one line naming it."""
     try:
         with open(path) as f:
@@ -140,12 +141,12 @@ def read_json_checked(path, what):
     return obj
 
 
-def load_npz(path):
+def load_npz(path: Path | str) -> dict[str, np.ndarray]:
     with np.load(path) as z:
         return {k: z[k] for k in z.files}
 
 
-def fingerprint(obj) -> str:
+def fingerprint(obj: Any) -> str:
     """A stable hash of a JSON-able object (the resolved config of a study)."""
     text = json.dumps(obj, sort_keys=True, default=_json_default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -196,7 +197,8 @@ def run_info() -> dict:
     }
 
 
-def summary(command, cfg, results, timings, traces, **run):
+def summary(command: str, cfg: dict[str, Any], results: dict[str, Any], timings: dict[str, Any],
+            traces: dict[str, int], **run: Any) -> dict[str, Any]:
     """The summary.json of every command: `results` (what was computed) and `run` (the
     command, its config, `run_info`, wall and compile times, trace counts, and `run`'s
     extra keys)."""

@@ -6,6 +6,8 @@ import json
 import os
 import platform
 import time
+from pathlib import Path
+from typing import Any, Callable
 
 from sweeps.config import ConfigError
 from sweeps.files import CHUNK_DIR, INDEX, note, remove_temp_files
@@ -43,7 +45,7 @@ progress = _Progress()
 # --------------------------------------------------------------------------- folders
 
 
-def check_out_dir(out_dir, flag="--out"):
+def check_out_dir(out_dir: Path | str, flag: str = "--out") -> None:
     """The output folder can be made and written: not a file, not under a file, writable."""
     path = os.path.abspath(out_dir)
     if os.path.exists(path) and not os.path.isdir(path):
@@ -111,7 +113,7 @@ def _live_owner(path):
     return owner if _alive(owner) else None
 
 
-def check_unlocked(out_dir, flag="--out"):
+def check_unlocked(out_dir: Path | str, flag: str = "--out") -> None:
     """Refuse a folder whose lock is held by a live process (another writer)."""
     owner = _live_owner(os.path.join(out_dir, LOCK))
     if owner is not None:
@@ -120,7 +122,7 @@ def check_unlocked(out_dir, flag="--out"):
                           f"to finish")
 
 
-def acquire_lock(out_dir, flag="--out"):
+def acquire_lock(out_dir: Path | str, flag: str = "--out") -> str:
     """Take `out_dir/.lock` for this process (O_EXCL); a stale lock of a process that is no
     longer running is replaced (one note line); a live one refuses with one line."""
     os.makedirs(out_dir, exist_ok=True)
@@ -146,7 +148,7 @@ def acquire_lock(out_dir, flag="--out"):
     raise ConfigError(f"{flag} {out_dir}: could not take the lock {path}")
 
 
-def claim_out_dir(out_dir, prepare):
+def claim_out_dir(out_dir: Path | str, prepare: Callable[[], Any]) -> Any:
     """The single-folder jobs' order (paper, ablation): the folder can be written and is
     not another writer's, then `prepare()` (every other check, nothing compiled), then
     the lock is taken and stale temp files removed. Returns what `prepare` returned."""
@@ -159,7 +161,7 @@ def claim_out_dir(out_dir, prepare):
     return prepared
 
 
-def release_locks():
+def release_locks() -> None:
     """Remove the locks this process holds (at the end of a command, and at exit)."""
     while _held_locks:
         path = _held_locks.pop()
@@ -174,7 +176,7 @@ def release_locks():
 atexit.register(release_locks)
 
 
-def stop_on_exists(out_dir, resume):
+def stop_on_exists(out_dir: Path | str, resume: bool) -> None:
     """Refuse to overwrite a folder that already holds a study unless resuming it."""
     if resume:
         if not os.path.isdir(out_dir):

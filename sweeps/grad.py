@@ -12,9 +12,12 @@ the gradient; optionally the parameters are tuned with an optax optimiser for K 
 config fragment. Where discrete rule decisions make the cost non-smooth, see
 docs/studies.md ("Gradients where the rule structure changes").
 """
+import argparse
 import math
 import os
 import time
+from pathlib import Path
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +25,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from gcjax import loop
+from plants_jax.wind import WindParams
 from sweeps import controller_kinds, execution, grad_check, grad_tune, studies
 from sweeps.config import ConfigError, check_choice
 
@@ -51,7 +55,7 @@ COSTS = ("ise", "rmse", "weighted")
 OPTIMIZERS = ("adam", "sgd", "adamw", "rmsprop")
 LINE_SEARCHES = ("backtracking", "none")
 
-def block_size(steps, block):
+def block_size(steps: int, block: int) -> tuple[int, int]:
     """(steps, block): `block` steps per checkpointed block, a divisor of `steps`.
 
     block 0 picks the divisor d of `steps` that minimises d + steps/d (the stored
@@ -68,7 +72,8 @@ def block_size(steps, block):
     return steps, m
 
 
-def plan(cfg):
+def plan(cfg: dict[str, Any]
+         ) -> tuple[studies.Setup, list[studies.ParamPath], np.ndarray, np.ndarray]:
     """(setup, entries [scalar ParamPaths], theta0 [P], scales [P]) of the grad section."""
     gcfg = cfg["grad"]
     for key, allowed in (("cost", COSTS), ("optimizer", OPTIMIZERS),
@@ -108,7 +113,7 @@ def plan(cfg):
     return setup, ents, theta0, scales
 
 
-def cost_of(trace, dt, kind, weight):
+def cost_of(trace: loop.Trace, dt: float, kind: str, weight: float) -> jax.Array:
     """One run's cost, summed over channels (rmse: averaged)."""
     ise = jnp.sum(trace.sum_e2) * dt
     if kind == "ise":
@@ -118,7 +123,9 @@ def cost_of(trace, dt, kind, weight):
     return ise + weight * jnp.sum(trace.sum_u2) * dt
 
 
-def make_batch_eval(setup, ents, sim, cost_kind, weight, wind_params):
+def make_batch_eval(setup: studies.Setup, ents: list[studies.ParamPath], sim: loop.Simulator,
+                    cost_kind: str, weight: float, wind_params: WindParams
+                    ) -> Callable[..., tuple[jax.Array, dict[str, jax.Array]]]:
     """`batch_eval(θ, runs, shared) -> (Σ weight · cost, per-run structure)`.
 
     The structure (recorded rule counts and saturation flags; for the G-controller its
@@ -190,14 +197,14 @@ class Evaluator:
     def _theta(self, theta):
         return execution.to_global(np.asarray(theta, self.dtype), self.rep)
 
-    def value_and_grad(self, theta):
+    def value_and_grad(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         th = self._theta(theta)
         outs = [self.vg(th, ch, self.shared) for ch in self.chunks]
         outs = execution.to_host(outs)
         value = sum(float(v) for v, _ in outs) / self.n
         return value, np.sum([g for _, g in outs], axis=0) / self.n
 
-    def forward(self, theta):
+    def forward(self, theta: np.ndarray) -> tuple[float, dict[str, np.ndarray]]:
         th = self._theta(theta)
         outs = execution.to_host([self.fwd(th, ch, self.shared) for ch in self.chunks])
         value = sum(float(v) for v, _ in outs) / self.n
@@ -216,7 +223,7 @@ def _best_time(fn, repeats=3):
     return out, best
 
 
-def prepare(cfg):
+def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
     """The study's entries, base point, runs and wind, checked on the host (no compile)."""
     setup, ents, theta0, scales = plan(cfg)
     studies.validate_point(setup, grad_tune.as_point(ents, theta0), "grad.params (base values)")
@@ -295,7 +302,8 @@ def _evaluator(study, pl):
                      len(pl["ents"]), forward=need_fwd), dtype
 
 
-def run_study(study, quiet=False, chunk_delay=0.0):
+def run_study(study: studies.Study, quiet: bool = False,
+              chunk_delay: float = 0.0) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     gcfg = study.cfg["grad"]
     pl = study.plan if study.plan is not None else prepare(study.cfg)
@@ -340,7 +348,7 @@ def run_study(study, quiet=False, chunk_delay=0.0):
     return results
 
 
-def plot_loss(out_dir, losses, cost):
+def plot_loss(out_dir: Path | str, losses: list[float], cost: str) -> None:
     plt = studies.pyplot()
     os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -353,7 +361,7 @@ def plot_loss(out_dir, losses, cost):
     plt.close(fig)
 
 
-def format_table(rows):
+def format_table(rows: list[dict[str, Any]]) -> str:
     """The gradient beside its finite difference, one line per entry."""
     lines = [f"{'parameter':18s} {'value':>12s} {'gradient':>14s} {'central FD':>14s} "
              f"{'rel. err':>9s}  status"]
@@ -366,11 +374,11 @@ def format_table(rows):
     return "\n".join(lines)
 
 
-def add_arguments(parser):
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     studies.add_common_arguments(parser)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     study = studies.open_study(args, "grad", SCHEMA, prepare)
     results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay)
     if results is not None:

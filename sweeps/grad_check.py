@@ -4,19 +4,25 @@ Central differences at h and h/2 from the compiled forward cost, and the status 
 entry: "ok", "MISMATCH", or why the comparison says nothing (the rule structure moved
 within ±h, or the cost is not smooth there).
 """
+from typing import TYPE_CHECKING, Any
+
 import jax.numpy as jnp
 import numpy as np
 
 from sweeps import execution
 
+if TYPE_CHECKING:                 # sweeps.grad imports this module
+    from sweeps.grad import Evaluator
 
-def fd_steps(theta0, scales, rel):
+
+def fd_steps(theta0: np.ndarray, scales: np.ndarray, rel: float) -> np.ndarray:
     eps = np.finfo(np.asarray(jnp.asarray(0.0)).dtype).eps
     rel = rel or eps ** (1.0 / 3.0)
     return rel * scales
 
 
-def fd_check(ev, theta0, h, quiet):
+def fd_check(ev: "Evaluator", theta0: np.ndarray, h: np.ndarray,
+             quiet: bool) -> tuple[list[dict[str, Any]], float]:
     """Central differences at h and h/2 for every entry, from the compiled forward.
 
     Returns per-entry dicts (fd, fd_half, h, structure_same: the discrete structure of
@@ -46,7 +52,8 @@ def fd_check(ev, theta0, h, quiet):
     return out, base_cost
 
 
-def classify(g, fd, fd_half, structure_same, tol, g_scale):
+def classify(g: float, fd: float, fd_half: float, structure_same: bool, tol: float,
+             g_scale: float) -> tuple[float, str]:
     """(relative error, status) of one entry's gradient against its central difference."""
     denom = max(abs(g), abs(fd), 1e-3 * g_scale, 1e-300)
     rel = abs(g - fd) / denom

@@ -5,6 +5,7 @@ step; the tuned values as a config fragment.
 import math
 import os
 import time
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -12,10 +13,14 @@ import numpy as np
 
 from sweeps import controller_kinds, execution, studies
 
+if TYPE_CHECKING:                 # sweeps.grad imports this module
+    from sweeps.grad import Evaluator
+
 ARMIJO_C = 1e-4      # sufficient decrease: c(θ') <= c(θ) + ARMIJO_C · ∇c·(θ' - θ)
 
 
-def project(setup, ents, theta, where):
+def project(setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarray,
+            where: str) -> np.ndarray:
     """Clip θ into each field's box (open ends nudged inside), α_init into
     [alpha_min, alpha_max]; then check the point with the components' validators."""
     out = theta.copy()
@@ -39,7 +44,8 @@ def project(setup, ents, theta, where):
     return out
 
 
-def as_point(ents, theta):
+def as_point(ents: list[studies.ParamPath],
+             theta: np.ndarray) -> dict[studies.ParamPath, float]:
     """{ParamPath: value} for validation; entries of one vector field stay separate paths."""
     return {e: float(v) for e, v in zip(ents, theta)}
 
@@ -98,7 +104,9 @@ def _save(path, step, phi, state, losses, thetas):
                                          for i, x in enumerate(leaves)}})
 
 
-def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
+def tune(study: studies.Study, setup: studies.Setup, ents: list[studies.ParamPath],
+         theta0: np.ndarray, scales: np.ndarray, ev: "Evaluator", quiet: bool,
+         step_delay: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
     """K optimiser steps on φ = (θ - θ0) / scale, projected after each step, the state
     saved after every step (atomic), so an interrupted tuning resumes where it stopped.
 
@@ -152,7 +160,8 @@ def tune(study, setup, ents, theta0, scales, ev, quiet, step_delay=0.0):
     return np.asarray(thetas), np.asarray(losses_all), time.perf_counter() - t0
 
 
-def fragment(setup, ents, theta, header):
+def fragment(setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarray,
+             header: list[str]) -> str:
     """A TOML fragment with the tuned values (full vectors for vector fields)."""
     sections = {**{n: f"{n}.params" for n in controller_kinds.BUILT}, "plant": "plant"}
     fields = {}

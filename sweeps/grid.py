@@ -6,16 +6,20 @@ their paths inside the run (`studies.apply_paths`). Output: results.csv (one row
 run), points.csv (one row per parameter point, averaged over references and keys),
 summary.json, and plots (a heatmap for a 2-D grid, lines for 1-D). docs/studies.md.
 """
+import argparse
 import itertools
 import math
 import os
 import time
+from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop
+from plants_jax.wind import WindParams
 from sweeps import controller_kinds, execution, studies
 from sweeps.config import ConfigError
 
@@ -31,7 +35,7 @@ SCHEMA = studies.base_schema(("grid", GRID_SCHEMA),
 _AXIS_KEYS = ("path", "values", "start", "stop", "num", "scale")
 
 
-def axis_values(axis, where):
+def axis_values(axis: Any, where: str) -> list[float]:
     """The values of one axis table: `values = [...]`, or `start`, `stop`, `num` and
     `scale = "linear" | "log"`."""
     if not isinstance(axis, dict):
@@ -72,7 +76,8 @@ def axis_values(axis, where):
     return [float(v) for v in np.linspace(lo, hi, num)]
 
 
-def plan(cfg, setup):
+def plan(cfg: dict[str, Any],
+         setup: studies.Setup) -> tuple[list[studies.ParamPath], np.ndarray, list[list[float]]]:
     """(paths, points [P, n_paths], axis value lists) of the grid section, checked."""
     g = cfg["grid"]
     if g["mode"] not in ("product", "zip"):
@@ -103,7 +108,9 @@ def plan(cfg, setup):
     return paths, np.asarray(points, float), values
 
 
-def make_chunk_fn(setup, paths, wind_params, events=None, max_latency=0) -> execution.TimeSplit:
+def make_chunk_fn(setup: studies.Setup, paths: list[studies.ParamPath], wind_params: WindParams,
+                  events: loop.ScenarioEvents | None = None,
+                  max_latency: int = 0) -> execution.TimeSplit:
     """Each row: its point's values written at their paths, one run, its metrics.
     events: the neutral loop.ScenarioEvents every run starts from (events.* / sensing.*
     paths), else None."""
@@ -123,7 +130,7 @@ def make_chunk_fn(setup, paths, wind_params, events=None, max_latency=0) -> exec
     return studies.time_split({"run": sim}, inputs, finish)
 
 
-def prepare(cfg):
+def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
     """Everything the grid needs from its config, checked on the host (no compile, no
     file): setup, paths and points, segments, references, keys, wind."""
     g = cfg["grid"]
@@ -145,7 +152,8 @@ def prepare(cfg):
             "max_latency": studies.max_latency(paths, points)}
 
 
-def run_study(study: studies.Study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
+def run_study(study: studies.Study, quiet: bool = False, chunk_delay: float = 0.0,
+              segment_delay: float = 0.0) -> dict[str, Any] | None:
     """Run the grid of an opened study; returns the summary's results section."""
     t0 = time.perf_counter()
     cfg = study.cfg
@@ -205,7 +213,9 @@ def _mean_ok(v, axis):
     return np.where(n > 0, np.nansum(v, axis=axis) / np.maximum(n, 1), np.nan)
 
 
-def summarize(study, paths, points, axis_vals, refs, S, res, mode):
+def summarize(study: studies.Study, paths: list[studies.ParamPath], points: np.ndarray,
+              axis_vals: list[list[float]], refs: list[str], S: int,
+              res: dict[str, np.ndarray], mode: str) -> dict[str, Any]:
     P, R = len(points), len(refs)
     rmse = _per_point(res, "rmse", P, R, S)
     rules = _per_point(res, "final_rules", P, R, S)
@@ -237,7 +247,9 @@ def _log_axis(vals):
     return bool(np.all(v > 0) and v.max() / v.min() > 20)
 
 
-def plot(out_dir, paths, points, axis_vals, refs, S, res, mode):
+def plot(out_dir: Path | str, paths: list[studies.ParamPath], points: np.ndarray,
+         axis_vals: list[list[float]], refs: list[str], S: int, res: dict[str, np.ndarray],
+         mode: str) -> None:
     """Heatmap (2-D product grid) or lines (1-D) of RMSE and final rule count."""
     plt = studies.pyplot()
     P, R = len(points), len(refs)
@@ -280,11 +292,11 @@ def plot(out_dir, paths, points, axis_vals, refs, S, res, mode):
         plt.close(fig)
 
 
-def add_arguments(parser):
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     studies.add_common_arguments(parser)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     study = studies.open_study(args, "grid", SCHEMA, prepare)
     results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
                         segment_delay=args.segment_delay)

@@ -17,13 +17,15 @@ those of the combination returned. One channel: one grid a round.
 """
 import itertools
 import math
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import loop
+from gcjax import Controller, loop
+import plants_jax
 
 
 class Axis(NamedTuple):
@@ -41,7 +43,7 @@ def axis_points(points: int, d: int) -> int:
     return max(2, int(round(points ** (3.0 / d))))
 
 
-def set_values(params, axes, values):
+def set_values(params: Any, axes: Sequence[Axis], values: jax.Array) -> Any:
     """`params` (stacked over channels) with `values[..., j]` written at axis j."""
     for j, ax in enumerate(axes):
         leaf = getattr(params, ax.field)
@@ -51,10 +53,12 @@ def set_values(params, axes, values):
     return params
 
 
-def make_cost(plant, controller, pp, steps, dt, n_sub=1):
+def make_cost(plant: plants_jax.Plant, controller: Controller, pp: Any, steps: int, dt: float,
+              n_sub: int = 1) -> Callable[[Sequence[Axis]], Callable[..., jax.Array]]:
     """jit(cost(base_params, values[G, n_ch, d], scenarios) -> [G, n_ch]) for `axes` set
     later through `set_values` (the axes are static: one compile per law)."""
-    sim = loop.build_simulate(plant, controller, horizon_steps=steps, dt=dt, n_sub=n_sub,
+    sim = loop.build_simulate(plant, controller, physics=plants_jax.physics,
+                              horizon_steps=steps, dt=dt, n_sub=n_sub,
                               record_every=steps)
 
     def build(axes):
@@ -68,7 +72,9 @@ def make_cost(plant, controller, pp, steps, dt, n_sub=1):
     return build
 
 
-def tune(cost_fn, base, axes, scenarios, points, rounds, shrink, say=None, name=""):
+def tune(cost_fn: Callable[..., jax.Array], base: Any, axes: Sequence[Axis], scenarios: Any,
+         points: int, rounds: int, shrink: float, say: Callable[..., Any] | None = None,
+         name: str = "") -> tuple[np.ndarray, np.ndarray, int]:
     """Best values [n_ch, d], their cost [n_ch] and the number of grid rows flown (see
     the module docstring)."""
     n_ch = np.asarray(getattr(base, axes[0].field)).shape[0]
@@ -108,6 +114,6 @@ def tune(cost_fn, base, axes, scenarios, points, rounds, shrink, say=None, name=
     return best, best_cost, evaluated
 
 
-def log_center(lo, hi):
+def log_center(lo: float, hi: float) -> tuple[float, float]:
     """(centre, half-span in decades) of the log range [lo, hi]."""
     return math.sqrt(lo * hi), 0.5 * math.log10(hi / lo)

@@ -8,8 +8,13 @@ after every file it lists, so it never names a file that was not completely writ
 """
 import dataclasses
 import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
 
 import jax
+import numpy as np
+from jax.tree_util import PyTreeDef
 
 from sweeps.config import ConfigError
 from sweeps.files import (atomic_savez, atomic_write_json, load_npz, note, read_json_checked,
@@ -17,11 +22,11 @@ from sweeps.files import (atomic_savez, atomic_write_json, load_npz, note, read_
 from sweeps.folders import CHUNK_DIR, INDEX
 
 
-def chunk_name(i):
+def chunk_name(i: int) -> str:
     return f"chunk_{i:05d}.npz"
 
 
-def chunk_path(out_dir, i):
+def chunk_path(out_dir: Path | str, i: int) -> str:
     return os.path.join(out_dir, CHUNK_DIR, chunk_name(i))
 
 
@@ -29,7 +34,7 @@ _HINTS = {"chunk_rows": "chunk_rows = chunk_size x devices",
           "n_segments": "n_segments = horizon / execution.time_chunk"}
 
 
-def read_index(out_dir, expect):
+def read_index(out_dir: Path | str, expect: dict[str, Any]) -> dict[str, Any] | None:
     """The index of a previous run of this study (checked against `expect`), or None.
 
     A damaged index (not JSON) is reported and ignored: every chunk is recomputed.
@@ -80,7 +85,7 @@ def _kept(out_dir, index, name, path):
     return why is None
 
 
-def done_chunks(out_dir, index):
+def done_chunks(out_dir: Path | str, index: dict[str, Any] | None) -> set[int]:
     """The indexed chunks whose files are intact."""
     done = set()
     for i in (index or {}).get("done", []):
@@ -89,25 +94,28 @@ def done_chunks(out_dir, index):
     return done
 
 
-def write_index(out_dir, expect, done, segments=None, sums=None):
+def write_index(out_dir: Path | str, expect: dict[str, Any], done: Iterable[int],
+                segments: dict[int, int] | None = None,
+                sums: dict[str, str] | None = None) -> None:
     extra = {"segments": {str(k): v for k, v in sorted(segments.items())}} if segments else {}
     atomic_write_json(os.path.join(out_dir, CHUNK_DIR, INDEX),
                       {**expect, "done": sorted(done), **extra,
                        "sha256": dict(sorted((sums or {}).items()))})
 
 
-def segment_path(out_dir, i, j):
+def segment_path(out_dir: Path | str, i: int, j: int) -> str:
     return os.path.join(out_dir, CHUNK_DIR, segment_name(i, j))
 
 
-def save_segment(path, carry, records) -> str:
+def save_segment(path: Path | str, carry: Any, records: Any) -> str:
     """The carry after a segment and that segment's records, as flat numbered leaves."""
     arrays = {f"c{k:04d}": x for k, x in enumerate(jax.tree_util.tree_leaves(carry))}
     arrays.update({f"r{k:04d}": x for k, x in enumerate(jax.tree_util.tree_leaves(records))})
     return atomic_savez(path, arrays)
 
 
-def load_segment(path, carry_def, records_def):
+def load_segment(path: Path | str, carry_def: PyTreeDef,
+                 records_def: PyTreeDef) -> tuple[Any, Any]:
     z = load_npz(path)
     carry = [z[f"c{k:04d}"] for k in range(carry_def.num_leaves)]
     records = [z[f"r{k:04d}"] for k in range(records_def.num_leaves)]
@@ -115,11 +123,11 @@ def load_segment(path, carry_def, records_def):
             jax.tree_util.tree_unflatten(records_def, records))
 
 
-def segment_name(i, j):
+def segment_name(i: int, j: int) -> str:
     return f"chunk_{i:05d}.seg_{j:04d}.npz"
 
 
-def segments_on_disk(out_dir, index, i):
+def segments_on_disk(out_dir: Path | str, index: dict[str, Any] | None, i: int) -> int:
     """How many leading segments of chunk i are indexed and have an intact file."""
     try:
         k = int(((index or {}).get("segments") or {}).get(str(i), 0))
@@ -144,7 +152,7 @@ class Ledger:
     sums: dict
 
     @classmethod
-    def open(cls, out_dir, expect, n_chunks):
+    def open(cls, out_dir: str, expect: dict[str, Any], n_chunks: int) -> "Ledger":
         """The intact files of a previous run of this study in `out_dir` (none if new)."""
         index = read_index(out_dir, expect)
         done = done_chunks(out_dir, index)
@@ -157,21 +165,22 @@ class Ledger:
                      for i, k in seg_done.items() for j in range(k)})
         return cls(out_dir, expect, done, seg_done, {k: v for k, v in sums.items() if v})
 
-    def saved_segments(self, i, carry_def, records_def):
+    def saved_segments(self, i: int, carry_def: PyTreeDef,
+                       records_def: PyTreeDef) -> tuple[Any, list[Any]]:
         """(carry after the last saved segment of chunk i or None, their records)."""
         k = self.seg_done.get(i, 0)
         parts = [load_segment(segment_path(self.out_dir, i, j), carry_def, records_def)
                  for j in range(k)]
         return (parts[-1][0] if parts else None), [rec for _, rec in parts]
 
-    def add_segment(self, i, j, carry, records):
+    def add_segment(self, i: int, j: int, carry: Any, records: Any) -> None:
         """Save segment j of chunk i (host arrays) and index it."""
         self.sums[segment_name(i, j)] = save_segment(segment_path(self.out_dir, i, j),
                                                      carry, records)
         self.seg_done[i] = j + 1
         self._write()
 
-    def add_chunk(self, i, results, n_segments):
+    def add_chunk(self, i: int, results: dict[str, np.ndarray], n_segments: int) -> None:
         """Save chunk i's results, index it, then drop its segment files (the chunk
         file now holds what they fed)."""
         self.sums[chunk_name(i)] = atomic_savez(chunk_path(self.out_dir, i), results)

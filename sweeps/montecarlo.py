@@ -10,15 +10,18 @@ Output: results.csv (one row per controller x reference x key), stats.csv (mean,
 std, 5/50/95 % quantiles, worst case, failed-run count), summary.json, plots
 (RMSE histograms; the 5-95 % band of the error over time). docs/studies.md.
 """
+import argparse
 import math
 import os
 import time
+from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import loop
+from gcjax import Controller, loop
 from plants_jax import wind as wind_model
 from sweeps import build, controller_kinds, execution, studies
 from sweeps.config import FREE, ConfigError, check_choice
@@ -58,7 +61,8 @@ def _range(mc, key):
     return float(v[0]), float(v[1])
 
 
-def draw_winds(mc, n, seed):
+def draw_winds(mc: dict[str, Any], n: int,
+               seed: int) -> tuple[wind_model.WindParams, dict[str, np.ndarray]]:
     """(WindParams batched [n], draws dict of [n] host arrays): turbulence + one random gust."""
     ranges = {k: _range(mc, k) for k in RANGES}
     rng = np.random.default_rng(int(seed))
@@ -85,7 +89,8 @@ def _fitted_params_path(out_dir, name):
     return os.path.join(out_dir, f"{name}_params.npz")
 
 
-def train_fitted(cfg, name, base_setup, out_dir):
+def train_fitted(cfg: dict[str, Any], name: str, base_setup: studies.Setup,
+                 out_dir: Path | str) -> tuple[Controller, Any, dict[str, Any]]:
     """(controller, params stacked over channels, fit info) of a fitted kind (the TS
     baseline): loaded from the output folder when a previous (interrupted) run fitted them,
     else fitted on a batch of the kind it is fitted on (`base_setup`) flying the kind's
@@ -124,7 +129,8 @@ def train_fitted(cfg, name, base_setup, out_dir):
                           "train_s": time.perf_counter() - t0}
 
 
-def make_chunk_fn(sims, dt, band_every) -> execution.TimeSplit:
+def make_chunk_fn(sims: dict[str, loop.Simulator], dt: float,
+                  band_every: int) -> execution.TimeSplit:
     """Every controller on each row's (reference, wind, key): metrics and the error band."""
     def inputs(row, shared):
         pp, cps, noise = shared
@@ -142,7 +148,7 @@ def make_chunk_fn(sims, dt, band_every) -> execution.TimeSplit:
     return studies.time_split(sims, inputs, finish)
 
 
-def statistics(values, failed):
+def statistics(values: np.ndarray, failed: np.ndarray) -> dict[str, int | float]:
     """mean, std, q05, q50, q95, worst (max) over the finite, non-failed runs; n_failed."""
     ok = ~failed & np.isfinite(values)
     v = values[ok]
@@ -155,12 +161,12 @@ def statistics(values, failed):
             "q50": float(q50), "q95": float(q95), "worst": float(v.max())}
 
 
-def check_controllers(names, section):
+def check_controllers(names: Any, section: str) -> list[str]:
     """A list of distinct controller names."""
     return controller_kinds.check_names(names, f"{section}.controllers")
 
 
-def check_turbulence_scales(table, section):
+def check_turbulence_scales(table: dict[str, Any], section: str) -> None:
     """The Dryden scales' altitude (> 0) and airspeed (>= 0) of a study's table."""
     if table["altitude"] <= 0 or table["airspeed"] < 0:
         bad = "altitude" if table["altitude"] <= 0 else "airspeed"
@@ -168,7 +174,7 @@ def check_turbulence_scales(table, section):
                           f"{'> 0' if bad == 'altitude' else '>= 0 (0 = W20)'}")
 
 
-def controller_setups(cfg, names):
+def controller_setups(cfg: dict[str, Any], names: list[str]) -> dict[str, studies.Setup]:
     """{built kind: Setup} the named controllers fly on (a fitted kind: the kind it is
     fitted on), each fitted kind's table and training references checked."""
     setups = {n: studies.build_setup(cfg, n) for n in controller_kinds.needs(names)}
@@ -179,7 +185,9 @@ def controller_setups(cfg, names):
     return setups
 
 
-def simulators(cfg, names, setups, out_dir, **sim_kw):
+def simulators(cfg: dict[str, Any], names: list[str], setups: dict[str, studies.Setup],
+               out_dir: Path | str,
+               **sim_kw: Any) -> tuple[dict[str, loop.Simulator], dict[str, Any], dict[str, Any]]:
     """({name: simulate}, {name: params stacked over channels}, {fitted kind: fit info}) of
     the named controllers; a fitted kind is fitted (or loaded) first and flies on the setup
     of the kind it is fitted on. `sim_kw`: `studies.simulator`'s options."""
@@ -195,7 +203,7 @@ def simulators(cfg, names, setups, out_dir, **sim_kw):
     return sims, params, fitted
 
 
-def prepare(cfg):
+def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
     """Everything the study needs from its config, checked on the host before anything is
     trained or compiled: controllers, keys, references (the TS training ones too), the
     setups, segments, the drawn winds and the TS table."""
@@ -220,7 +228,8 @@ def prepare(cfg):
             "draws": draws, "ref_params": ref_params}
 
 
-def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
+def run_study(study: studies.Study, quiet: bool = False, chunk_delay: float = 0.0,
+              segment_delay: float = 0.0) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     cfg = study.cfg
     pl = study.plan if study.plan is not None else prepare(cfg)
@@ -266,7 +275,9 @@ def _failed(res, name):
     return studies.failed_runs(res, f"{name}.")
 
 
-def write_results(out_dir, names, refs, draws, i_ref, i_key, res, channels):
+def write_results(out_dir: Path | str, names: list[str], refs: list[str],
+                  draws: dict[str, np.ndarray], i_ref: np.ndarray, i_key: np.ndarray,
+                  res: dict[str, np.ndarray], channels: tuple[str, ...]) -> None:
     per_ctrl = []
     metric_names = sorted({k.split(".", 1)[1] for k in res if not k.endswith(".e")})
     n = len(i_ref)
@@ -288,7 +299,8 @@ def write_results(out_dir, names, refs, draws, i_ref, i_key, res, channels):
     studies.write_csv(os.path.join(out_dir, "results.csv"), merged)
 
 
-def write_stats(out_dir, names, refs, i_ref, res, channels):
+def write_stats(out_dir: Path | str, names: list[str], refs: list[str], i_ref: np.ndarray,
+                res: dict[str, np.ndarray], channels: tuple[str, ...]) -> dict[str, Any]:
     rows, out = [], {}
     for name in names:
         failed = _failed(res, name)
@@ -311,7 +323,8 @@ def write_stats(out_dir, names, refs, i_ref, res, channels):
     return out
 
 
-def plot(out_dir, names, refs, i_ref, res, t_band):
+def plot(out_dir: Path | str, names: list[str], refs: list[str], i_ref: np.ndarray,
+         res: dict[str, np.ndarray], t_band: np.ndarray) -> None:
     plt = studies.pyplot()
     os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
     R = len(refs)
@@ -358,12 +371,12 @@ def plot(out_dir, names, refs, i_ref, res, t_band):
     plt.close(fig)
 
 
-def add_arguments(parser):
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     studies.add_common_arguments(parser)
     parser.add_argument("--seeds", type=int, default=None, help="N wind keys (montecarlo.seeds)")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     if args.seeds is not None:
         args.set = list(args.set) + [f"montecarlo.seeds={args.seeds}"]
     study = studies.open_study(args, "montecarlo", SCHEMA, prepare)

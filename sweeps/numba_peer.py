@@ -32,8 +32,10 @@ parallel=...)` steps B trajectories (inputs scaled per trajectory) in one compil
 """
 import hashlib
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
+import numpy.typing as npt
 
 try:
     import numba
@@ -48,7 +50,7 @@ from sweeps.numba_layout import (_IX, _SCALARS, _VECTORS, ACTIVE, ALPHA_INIT, BA
                                  PORTED, PRUNE_KEPT, PRUNED, REPAIRS)
 
 
-def pack_params(k, nx, **params):
+def pack_params(k: int, nx: int, **params: Any) -> np.ndarray:
     """The float64 parameter vector of the kernel; reference defaults for what is not given."""
     unknown = set(params) - set(_ref.DEFAULTS)
     if unknown:
@@ -70,7 +72,7 @@ def pack_params(k, nx, **params):
 _KERNELS = None
 
 
-def kernels():
+def kernels() -> tuple[Callable[..., float], Callable[..., None], Callable[..., None]]:
     """(step, run serial, run with prange); compiled on first use."""
     global _KERNELS
     if numba is None:
@@ -104,7 +106,7 @@ def _drop_stale_cache():
         pass
 
 
-def scratch_size(R, k, n):
+def scratch_size(R: int, k: int, n: int) -> int:
     """Length of a trajectory's scratch vector X (its views: the top of numba_step.step)."""
     return 3 * R + 1 + 2 * R * n + 2 * k + n + 4 * k * k + 2 * k + R
 
@@ -159,7 +161,7 @@ class NumbaController:
     def _arrays(self):
         return (self.C, self.P, self.N, self.W, self.G, self.GL, self.A, self.S, self.K, self.X)
 
-    def copy(self):
+    def copy(self) -> "NumbaController":
         new = object.__new__(NumbaController)
         new.__dict__.update(self.__dict__)
         for name in ("C", "P", "N", "W", "G", "GL", "A", "S", "K", "X", "_info"):
@@ -169,7 +171,9 @@ class NumbaController:
     def _call_opts(self):
         return (self.p, self.fidx, self.cidx, *self.opts)
 
-    def step(self, e, edot, y=0.0, r=0.0, saturated=False, rdot=0.0, rddot=0.0, b=0):
+    def step(self, e: float, edot: float, y: float = 0.0, r: float = 0.0,
+             saturated: bool = False, rdot: float = 0.0, rddot: float = 0.0,
+             b: int = 0) -> tuple[float, dict[str, float | int | bool]]:
         """One step of trajectory b; (u, info) as `RefController.step`."""
         st = kernels()[0]
         arrays = tuple(a[b] for a in self._arrays())
@@ -179,7 +183,8 @@ class NumbaController:
         return u, dict(u_arc=i[0], u_g=i[1], n_rules=int(i[2]), case=int(i[3]),
                        grew=bool(i[4]), pruned=bool(i[5]), merged=bool(i[6]))
 
-    def run(self, e, edot, saturated, scale=None, parallel=False):
+    def run(self, e: npt.ArrayLike, edot: npt.ArrayLike, saturated: npt.ArrayLike,
+            scale: npt.ArrayLike | None = None, parallel: bool = False) -> np.ndarray:
         """Step every trajectory over the signal in one compiled call; returns Σ_t u per
         trajectory. `parallel`: prange over the batch (numba.set_num_threads sets threads)."""
         _, serial, par = kernels()
@@ -191,33 +196,33 @@ class NumbaController:
         return acc
 
     # ------------------------------------------------------------ read-out
-    def n_rules(self, b=0):
+    def n_rules(self, b: int = 0) -> int:
         return int(self.K[b, ACTIVE])
 
-    def counters(self, b=0):
+    def counters(self, b: int = 0) -> dict[str, int]:
         return {name: int(self.K[b, i]) for name, i in
                 zip(COUNTERS, (GROWN, PRUNED, MERGED, OVERFLOW, REPAIRS))}
 
-    def diagnostics(self, b=0):
+    def diagnostics(self, b: int = 0) -> dict[str, int]:
         return dict(n_prune_kept=int(self.K[b, PRUNE_KEPT]), n_bad_obs=int(self.K[b, BAD_OBS]),
                     n_merge_into_partner=int(self.K[b, INTO_PARTNER]))
 
-    def rules(self, b=0):
+    def rules(self, b: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centres, precisions, counts, ω) of the active rules, in list order."""
         na = self.n_rules(b)
         return self.C[b, :na], self.P[b, :na], self.N[b, :na], self.W[b, :na]
 
-    def global_G(self, b=0):
+    def global_G(self, b: int = 0) -> np.ndarray:
         na, n = self.n_rules(b), self.W.shape[2]
         return self.G[b, :na * n, :na * n]
 
-    def local_G(self, b=0):
+    def local_G(self, b: int = 0) -> np.ndarray:
         return self.GL[b, :self.n_rules(b)]
 
-    def alpha(self, b=0):
+    def alpha(self, b: int = 0) -> np.ndarray:
         return self.A[b]
 
-    def int_e(self, b=0):
+    def int_e(self, b: int = 0) -> float:
         return float(self.S[b, INT_E])
 
 

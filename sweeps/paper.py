@@ -4,14 +4,18 @@ Every reference x {no gust, gust} runs as one vmapped batch per controller kind
 (one compile each, asserted). The TS baseline is trained on the PID batch's
 no-gust data before it runs. Writes table.csv, table.md, summary.json and plots.
 """
+import argparse
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop, metrics, references, tracking_floor
+import plants_jax
 from sweeps import build, controller_kinds, execution, plant_kinds, plotting, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
@@ -39,10 +43,10 @@ SCHEMA = {
 }
 
 
-def add_arguments(p):
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
     p.add_argument("--config", default=None, help="TOML config (default: configs/paper_PLANT.toml)")
-    p.add_argument("--out", default=None, help="output folder (default: out/paper-PLANT)")
+    p.add_argument("--out", default=None, help="output folder (default: runs/paper_PLANT)")
     p.add_argument("--quick", action="store_true", help="short horizon (experiment.quick_horizon)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set g.params.g0=5")
@@ -50,11 +54,11 @@ def add_arguments(p):
     p.add_argument("--quiet", action="store_true")
 
 
-def default_config(plant):
+def default_config(plant: str) -> Path:
     return packaged(f"paper_{plant}.toml")
 
 
-def parse_run(name, channels):
+def parse_run(name: str, channels: Sequence[str]) -> dict[str, str]:
     """'id' -> {first channel: id}; 'z=a;roll=b' -> {'z': 'a', 'roll': 'b'}."""
     if "=" not in name:
         return {channels[0]: name}
@@ -69,7 +73,8 @@ def parse_run(name, channels):
     return out
 
 
-def run_batch(sim, pp, cp, sc):
+def run_batch(sim: loop.Simulator, pp: Any, cp: Any, sc: loop.Scenario
+              ) -> tuple[loop.Trace, dict[str, jax.Array], float, float, int]:
     """jit(vmap(sim)) over the scenario axis: (traces, metrics, compile_s, run_s, n_traces)."""
     counter = execution.TraceCounter()
     fn = jax.jit(jax.vmap(counter.wrap(lambda c, s: _with_metrics(sim, pp, c, s)),
@@ -87,11 +92,11 @@ def _with_metrics(sim, pp, cp, sc):
     return trace, metrics.summarize_trace(trace, sc.ref)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> int:
     path = args.config or default_config(args.plant)
     cfg = load(SCHEMA, path, args.set)
     build.check_plant_matches(cfg, args.plant)
-    out = Path(args.out or f"out/paper-{args.plant}")
+    out = Path(args.out or f"runs/paper_{args.plant}")
     prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
     summary = run_paper(cfg, out, quick=args.quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,
@@ -106,7 +111,7 @@ def run(args):
     return 0
 
 
-def prepare(cfg, quick=False):
+def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
     """Every check of the paper job's config and its host-side inputs (no compile)."""
     exp = cfg["experiment"]
     for kind in controller_kinds.REGISTRY.values():
@@ -144,7 +149,9 @@ def prepare(cfg, quick=False):
                 conditions=conditions, runs=runs, sc=sc, built=built)
 
 
-def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prepared=None):
+def run_paper(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: bool = True,
+              say: Callable[..., Any] = print, config_file: Path | str = "",
+              prepared: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run every run x condition for every controller kind; write the outputs; return the
     summary (`execution.summary`: results, run)."""
     t_start = time.perf_counter()
@@ -156,7 +163,8 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     sc = p["sc"]
 
     def sim_for(ctrl):
-        return loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=dt, n_sub=exp["n_sub"],
+        return loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                   horizon_steps=steps, dt=dt, n_sub=exp["n_sub"],
                                    record_every=exp["record_every"])
 
     say(f"paper: {plant.name}, {len(runs)} runs x {len(CONTROLLERS)} controllers, "
@@ -199,7 +207,9 @@ def run_paper(cfg, out, quick=False, plots=True, say=print, config_file="", prep
     return summary
 
 
-def unreachable_rows(plant, pp, dt, run_names, run_refs, periods=2):
+def unreachable_rows(plant: plants_jax.Plant, pp: Any, dt: float, run_names: Sequence[str],
+                     run_refs: Sequence[Mapping[str, str]],
+                     periods: float = 2) -> dict[str, dict[str, Any]]:
     """{run: floor} for periodic references (>= 0.5 Hz) the first channel cannot follow:
     their RMSE floor under the plant's acceleration range (gcjax.tracking_floor), over
     `periods` periods, exceeds 5 % of the reference's excursion. Plants of one loop only

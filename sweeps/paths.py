@@ -8,11 +8,13 @@ each component's own `make_params`) and applied inside the traced function
 """
 import math
 import re
-from typing import NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from gcjax import loop, sensing
 from plants_jax import events as plant_events
@@ -36,7 +38,7 @@ class ParamPath(NamedTuple):
     index: int | None   # entry of a vector field; None = the whole field
 
 
-def parse_path(text, where) -> ParamPath:
+def parse_path(text: Any, where: str) -> ParamPath:
     """Parse a dotted path; the error names `where` (the config key holding it)."""
     if not isinstance(text, str):
         raise ConfigError(f"config key {where} = {text!r}: must be a dotted path string")
@@ -49,7 +51,7 @@ def parse_path(text, where) -> ParamPath:
     return ParamPath(text.strip(), sec, field, None if idx is None else int(idx))
 
 
-def params_of(setup: Setup, section):
+def params_of(setup: Setup, section: str) -> Any:
     """The base params a path's section points into (controller params: [n_ch, ...])."""
     if section in controller_kinds.BUILT:
         return setup.ctrl_params
@@ -61,7 +63,7 @@ def params_of(setup: Setup, section):
     return wind_model.none()
 
 
-def neutral_events(setup: Setup):
+def neutral_events(setup: Setup) -> loop.ScenarioEvents:
     """loop.ScenarioEvents that change nothing (host arrays): what a grid with events.* or
     sensing.* paths starts every run from."""
     if not plant_events.supports(setup.plant):
@@ -73,13 +75,13 @@ def neutral_events(setup: Setup):
     return loop.ScenarioEvents(plant_events.neutral(setup.plant, setup.plant_params), se)
 
 
-def max_latency(paths, points):
+def max_latency(paths: Sequence[ParamPath], points: ArrayLike) -> int:
     """The latency buffer a grid needs: the largest swept sensing.latency (0 if none)."""
     cols = [j for j, p in enumerate(paths) if (p.section, p.field) == ("sensing", "latency")]
     return int(max((np.max(np.asarray(points)[:, j]) for j in cols), default=0))
 
 
-def check_path(setup: Setup, path: ParamPath, where) -> int:
+def check_path(setup: Setup, path: ParamPath, where: str) -> int:
     """Check the path against the setup; returns the number of entries it names."""
     if path.section in controller_kinds.BUILT and path.section != setup.kind:
         raise ConfigError(f"config key {where} = {path.text!r}: this study runs the "
@@ -112,7 +114,7 @@ def check_path(setup: Setup, path: ParamPath, where) -> int:
     return size
 
 
-def entries(setup: Setup, path: ParamPath):
+def entries(setup: Setup, path: ParamPath) -> list[ParamPath]:
     """The scalar entries a path names: itself, or one path per entry of a vector field."""
     tmpl = np.asarray(getattr(params_of(setup, path.section), path.field))
     shape = tmpl.shape[1:] if path.section in controller_kinds.BUILT else tmpl.shape
@@ -137,7 +139,8 @@ def _set_leaf(leaf, index, value):
     return leaf.at[..., index].set(value)
 
 
-def apply_paths(paths, values, plant_params, ctrl_params, scenario):
+def apply_paths(paths: Sequence[ParamPath], values: jax.Array, plant_params: Any,
+                ctrl_params: Any, scenario: loop.Scenario) -> tuple[Any, Any, loop.Scenario]:
     """Write `values[j]` (traced scalars) at `paths[j]` into ONE run's inputs (controller
     params [n_ch, ...]: every channel). Returns (plant_params, ctrl_params, scenario)."""
     for j, p in enumerate(paths):
@@ -196,7 +199,7 @@ def _set_host(fields, path, value):
     fields[path.field] = arr
 
 
-def validate_point(setup: Setup, point, where):
+def validate_point(setup: Setup, point: Mapping[ParamPath, float], where: str) -> None:
     """Check one combination {ParamPath: value} with each component's own validator.
 
     wind.* paths are checked on the no-wind defaults with the value set.

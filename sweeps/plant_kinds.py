@@ -6,7 +6,7 @@ a plant's name (tests/test_kinds.py greps for that); a command takes `--plant X`
 its packaged config `COMMAND_X.toml` exists (`with_config`).
 """
 from types import MappingProxyType
-from typing import Callable, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple
 
 from plants_jax import Plant, events, fwmav, hexacopter, small
 from sweeps.config import check_choice, packaged
@@ -33,35 +33,35 @@ REGISTRY = MappingProxyType({k.name: k for k in (
 )})
 
 
-def build(exp) -> Plant:
+def build(exp: Mapping[str, Any]) -> Plant:
     """The plant the experiment table names, with the options its kind reads from it."""
     kind = get(exp["plant"])
     return kind.factory(**{k: check_choice(f"experiment.{k}", exp[k], allowed)
                            for k, allowed in kind.options.items()})
 
 
-def get(name, key="experiment.plant") -> PlantKind:
+def get(name: str, key: str = "experiment.plant") -> PlantKind:
     """The registry entry of plant `name` (one-line ConfigError naming `key` if unknown)."""
     return REGISTRY[check_choice(key, name, tuple(REGISTRY))]
 
 
-def of(plant) -> PlantKind:
+def of(plant: Plant) -> PlantKind:
     """The registry entry of a built plant (an unregistered one, e.g. a test's, gets the
     defaults: no alias, no paper table)."""
     return REGISTRY.get(plant.name) or PlantKind(plant.name, lambda: plant)
 
 
-def with_config(command):
+def with_config(command: str) -> list[str]:
     """The plants that have a packaged config `COMMAND_PLANT.toml` (the `--plant` choices)."""
     return [n for n in REGISTRY if packaged(f"{command}_{n}.toml").is_file()]
 
 
-def with_events():
+def with_events() -> list[str]:
     """The plants with payload and actuator-fault models (`plants_jax.events.supports`)."""
     return [n for n, k in REGISTRY.items() if events.supports(k.factory())]
 
 
-def plotted_channels(plant):
+def plotted_channels(plant: Plant) -> list[int]:
     """Indices of the channels plotted on their own (not following another's reference)."""
     alias = of(plant).reference_alias
     return [c for c, ch in enumerate(plant.channels) if ch not in alias]

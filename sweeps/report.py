@@ -2,10 +2,14 @@
 import csv
 import io
 import math
+from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from plants_jax import Plant
 
 from sweeps import controller_kinds, execution, plant_kinds
 
@@ -13,7 +17,7 @@ COND = {False: "", True: "_gust"}
 LABEL = {column: k.label for column, k in controller_kinds.BY_COLUMN.items()}
 
 
-def paper_table(name):
+def paper_table(name: str) -> dict[tuple[str, str], dict[str, float]]:
     """A paper's table (`sweeps/data/NAME`; {} for ""): {(reference, metric): {column: value
     or nan}}."""
     if not name:
@@ -45,7 +49,10 @@ def _mark_unreachable(line, floors):
     return line.replace(f"| {run} |", f"| {run} (physically unreachable) |", 1)
 
 
-def write_tables(out, rows, paper, controllers, metrics, paper_metric, floors=None):
+def write_tables(out: Path | str, rows: dict[tuple[str, str, bool], dict[str, dict[str, float]]],
+                 paper: dict[tuple[str, str], dict[str, float]], controllers: Sequence[str],
+                 metrics: Sequence[str], paper_metric: Mapping[str, str],
+                 floors: dict[str, dict[str, Any]] | None = None) -> tuple[int, int]:
     """table.csv (long form, ours beside the paper's) and table.md (with ordering checks)."""
     out = Path(out)
     header = ["run", "channel", "gust", "metric"]
@@ -134,7 +141,8 @@ def _rules_plot(plt, fname, tr, i, plant, title):
     plt.close(fig)
 
 
-def paper_plots(out, results, run_names, conditions, pcfg, plant):
+def paper_plots(out: Path | str, results: dict[str, tuple], run_names: list[str],
+                conditions: list[bool], pcfg: dict[str, Any], plant: Plant) -> list[str]:
     """Tracking and rule-count figures; returns the list of files written."""
     try:
         import matplotlib

@@ -4,11 +4,14 @@ randomisation (factors or values, checked against the physics: positive inertia,
 triangle inequalities), payload, actuator fault, sensing impairments, and the suite's
 winds. Everything here runs before anything is compiled."""
 import math
+from typing import Any
 
 import numpy as np
 
 from gcjax import loop, sensing
+from plants_jax import Plant
 from plants_jax import events as plant_events
+from plants_jax.wind import WindParams
 from sweeps import montecarlo
 from sweeps.config import ConfigError
 from sweeps.paths import LATENCY_MAX
@@ -51,7 +54,7 @@ def _span(key, v, lo=-math.inf, hi=math.inf, what=""):
     return float(v[0]), float(v[1])
 
 
-def per_channel(key, v, n_ch, lo=0.0):
+def per_channel(key: str, v: Any, n_ch: int, lo: float = 0.0) -> np.ndarray:
     if (not isinstance(v, list) or len(v) not in (1, n_ch) or not all(_number(x) for x in v)
             or any(x < lo for x in v)):
         raise ConfigError(f"config key {key} = {v!r}: must be a list of 1 or {n_ch} finite "
@@ -59,7 +62,8 @@ def per_channel(key, v, n_ch, lo=0.0):
     return np.broadcast_to(np.asarray(v, float), (n_ch,)).copy()
 
 
-def scalar(key, v, lo, hi=math.inf, integer=False):
+def scalar(key: str, v: Any, lo: float, hi: float = math.inf,
+           integer: bool = False) -> int | float:
     ok = (isinstance(v, int) and not isinstance(v, bool)) if integer else _number(v)
     if not ok or v < lo or v > hi:
         kind = "an integer" if integer else "a number"
@@ -67,7 +71,7 @@ def scalar(key, v, lo, hi=math.inf, integer=False):
     return v
 
 
-def check_class(cls, table, plant, n_ch):
+def check_class(cls: str, table: Any, plant: Plant, n_ch: int) -> dict[str, Any]:
     """A class table with its neutral defaults filled in and every value checked."""
     if not isinstance(table, dict):
         raise ConfigError(f"config key scenarios.classes.{cls} = {table!r}: must be a table")
@@ -108,7 +112,9 @@ def _targets(plant, pp, name, key):
     return [(name, None)]
 
 
-def draw_scale(cls, c, plant, pp, n, rng, plant_over=None):
+def draw_scale(cls: str, c: dict[str, Any], plant: Plant, pp: Any, n: int,
+               rng: np.random.Generator,
+               plant_over: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
     """(scale tree with [n] leading, host) of a class's randomisation; every draw checked by
     the plant's make_params and the inertia rule (docs/scenarios.md)."""
     base = {f: np.asarray(getattr(pp, f), float) for f in pp._fields}
@@ -148,7 +154,9 @@ def _culprit(spans, touches):
     return (hits[-1] if hits else spans[0])[:2]
 
 
-def check_draws(cls, plant, pp, base, scale, spans, n, plant_over):
+def check_draws(cls: str, plant: Plant, pp: Any, base: dict[str, np.ndarray],
+                scale: dict[str, np.ndarray], spans: list[tuple[str, list[float], str, int | None]],
+                n: int, plant_over: dict[str, Any]) -> None:
     """Every drawn plant passes the plant's own checks, and its principal inertia stays
     physical: positive, and the triangle inequalities hold (where the nominal airframe
     already breaks one, a draw may break it no further)."""
@@ -183,7 +191,9 @@ def check_draws(cls, plant, pp, base, scale, spans, n, plant_over):
                 f"{max(nominal, 0.0):.3g}); narrow the range")
 
 
-def draw_events(cls, c, plant, pp, n, event_time, dtype, rng, plant_over=None):
+def draw_events(cls: str, c: dict[str, Any], plant: Plant, pp: Any, n: int, event_time: float,
+                dtype: np.dtype, rng: np.random.Generator, plant_over: dict[str, Any] | None = None
+                ) -> tuple[loop.ScenarioEvents, dict[str, np.ndarray]]:
     """(loop.ScenarioEvents with [n] leading, host arrays; draws dict of [n] arrays)."""
     scale = draw_scale(cls, c, plant, pp, n, rng, plant_over)
     n_act = plant.events.n_actuators
@@ -221,7 +231,7 @@ def draw_events(cls, c, plant, pp, n, event_time, dtype, rng, plant_over=None):
     return loop.ScenarioEvents(pe, se), d
 
 
-def suite_winds(sc, n, seed):
+def suite_winds(sc: dict[str, Any], n: int, seed: int) -> WindParams:
     """The suite's winds: Dryden turbulence only (the Monte Carlo draw without a gust)."""
     mc = {k: [0.0, 0.0] for k in montecarlo.RANGES}
     mc.update(gust_ramp_up=[1.0, 1.0], turbulence=sc["turbulence"], altitude=sc["altitude"],

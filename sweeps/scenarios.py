@@ -14,12 +14,15 @@ Output: results.csv (controller x class x seed), stats.csv (quantiles over seeds
 controller, class, metric), table.md (the suite's table), summary.json, plots/ (per class:
 the 5-95 % band of the error before and after the event).
 """
+import argparse
 import os
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from gcjax import loop, metrics
 from sweeps import (build, controller_kinds, execution, montecarlo, plant_kinds,
@@ -50,7 +53,7 @@ EVENT_METRICS = ("rmse_before", "rmse_after", "rmse_late", "peak_before", "peak_
 STAT_METRICS = EVENT_METRICS + ("rmse", "n_bad_obs", "n_dropped", "n_rate_limited")
 
 
-def prepare(cfg):
+def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
     """Every check and host-side input of the suite, before anything is trained or compiled."""
     sc = cfg["scenarios"]
     names = montecarlo.check_controllers(sc["controllers"], "scenarios")
@@ -100,7 +103,8 @@ def prepare(cfg):
 # --------------------------------------------------------------------------- the run
 
 
-def event_metrics(tr, t_event, window, band, dt_rec):
+def event_metrics(tr: loop.Trace, t_event: float, window: float, band: ArrayLike,
+                  dt_rec: float) -> dict[str, jax.Array]:
     """Per channel [n_ch]: RMSE over [t_e - w, t_e), [t_e, t_e + w) and after, peak |e| in
     the window before and after t_e, recovery time (from t_e to the start of the last stay
     within the band; inf if the run ends outside it). NaN for a diverged run."""
@@ -125,7 +129,8 @@ def event_metrics(tr, t_event, window, band, dt_rec):
     return {k: jnp.where(tr.diverged, nan, v.astype(e.dtype)) for k, v in out.items()}
 
 
-def make_chunk_fn(sims, dt, dt_rec, band_every, t_event, window, band) -> execution.TimeSplit:
+def make_chunk_fn(sims: dict[str, loop.Simulator], dt: float, dt_rec: float, band_every: int,
+                  t_event: float, window: float, band: np.ndarray) -> execution.TimeSplit:
     """Every controller on each row's (events, wind, key): whole-run metrics
     (`studies.run_metrics`), the event metrics, what sensing did, the error band."""
     def inputs(row, shared):
@@ -149,7 +154,8 @@ def make_chunk_fn(sims, dt, dt_rec, band_every, t_event, window, band) -> execut
     return studies.time_split(sims, inputs, finish)
 
 
-def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
+def run_study(study: studies.Study, quiet: bool = False, chunk_delay: float = 0.0,
+              segment_delay: float = 0.0) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     cfg, pl = study.cfg, study.plan if study.plan is not None else prepare(study.cfg)
     sc = cfg["scenarios"]
@@ -205,7 +211,7 @@ def run_study(study, quiet=False, chunk_delay=0.0, segment_delay=0.0):
 # --------------------------------------------------------------------------- command line
 
 
-def add_arguments(parser):
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     studies.add_common_arguments(parser)
     parser.add_argument("--plant", choices=plant_kinds.with_config("scenarios"), default=None,
                         help="run the packaged suite configs/scenarios_<plant>.toml (or "
@@ -216,7 +222,7 @@ def add_arguments(parser):
                         help="a smoke run: 4 seeds per class, no plots")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     if args.config is None and args.resume is None:
         if args.plant is None:
             raise ConfigError("scenarios: --plant fwmav|hexacopter or --config FILE is "

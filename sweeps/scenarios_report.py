@@ -3,6 +3,8 @@ per-class error-band plots (docs/scenarios.md)."""
 import datetime
 import os
 import platform
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -16,7 +18,7 @@ TABLE = (("rmse_before", "RMSE before"), ("rmse_after", "RMSE after"),
          ("recovery_time", "recovery s"))
 
 
-def quantiles_with_inf(values, failed):
+def quantiles_with_inf(values: np.ndarray, failed: np.ndarray) -> dict[str, int | float]:
     """Median and 95 % quantile of a time that may be +inf (never recovered), over the
     non-failed runs, by the inverted CDF (no interpolation into inf); the count of inf."""
     v = values[~failed & ~np.isnan(values)]
@@ -33,14 +35,14 @@ class Report:
         self.i_cls, self.i_seed, self.res, self.channels = i_cls, i_seed, res, channels
         self.draws, self.n = draws, n
 
-    def failed(self, name):
+    def failed(self, name: str) -> np.ndarray:
         return studies.failed_runs(self.res, f"{name}.")
 
     def _values(self, name, metric, ch):
         v = np.asarray(self.res[f"{name}.{metric}"], float)
         return v.reshape(v.shape[0], -1)[:, min(ch, v.reshape(v.shape[0], -1).shape[1] - 1)]
 
-    def write_results(self):
+    def write_results(self) -> None:
         res, N = self.res, len(self.i_cls)
         metric_names = sorted({k.split(".", 1)[1] for k in res if not k.endswith(".e")})
         keys = sorted({k for d in self.draws for k in d})
@@ -67,7 +69,7 @@ class Report:
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         studies.write_csv(os.path.join(self.out_dir, "results.csv"), merged)
 
-    def write_stats(self, metrics):
+    def write_stats(self, metrics: Sequence[str]) -> dict[str, Any]:
         """stats.csv and {controller: {class: {channel: {metric: stats}}}}: quantiles over
         the seeds of the non-failed runs (`montecarlo.statistics`)."""
         rows, out = [], {}
@@ -95,7 +97,8 @@ class Report:
         studies.write_csv(os.path.join(self.out_dir, "stats.csv"), cols)
         return out
 
-    def write_table(self, stats, meta, class_cfg):
+    def write_table(self, stats: dict[str, Any], meta: dict[str, Any],
+                    class_cfg: dict[str, dict[str, Any]]) -> None:
         ch = self.channels[0]
         lines = [f"# Scenario suite: {meta['plant']}", "",
                  f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; "
@@ -133,7 +136,7 @@ class Report:
         execution.atomic_write_text(os.path.join(self.out_dir, "table.md"),
                                     "\n".join(lines) + "\n")
 
-    def plot(self, t_band, t_event, window):
+    def plot(self, t_band: np.ndarray, t_event: float, window: float) -> None:
         plt = studies.pyplot()
         os.makedirs(os.path.join(self.out_dir, "plots"), exist_ok=True)
         for c_i, cls in enumerate(self.classes):
@@ -158,7 +161,7 @@ class Report:
             plt.close(fig)
 
 
-def describe(c):
+def describe(c: dict[str, Any]) -> str:
     """The non-neutral keys of a checked class table, as one line."""
     parts = []
     for k, default in CLASS_KEYS.items():

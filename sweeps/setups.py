@@ -1,8 +1,9 @@
 """The static structure and base params of a study's runs (`Setup`): the plant and one
 controller of a built kind, from the checked config, and the closed loop that flies them."""
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-from gcjax import loop
+from gcjax import Controller, loop
+import plants_jax
 from sweeps import build, controller_kinds
 
 
@@ -22,7 +23,8 @@ class Setup(NamedTuple):
     channels: tuple
 
 
-def build_setup(cfg, kind="g", horizon=None, record_every=None) -> Setup:
+def build_setup(cfg: dict[str, Any], kind: str = "g", horizon: float | None = None,
+                record_every: int | None = None) -> Setup:
     """Plant and one controller of a built kind (controller_kinds.BUILT) from the checked
     config."""
     exp = dict(cfg["experiment"])
@@ -36,9 +38,11 @@ def build_setup(cfg, kind="g", horizon=None, record_every=None) -> Setup:
                  cp, ck.params_check(cfg), tuple(plant.channels))
 
 
-def simulator(setup: Setup, controller=None, checkpoint=False, record_every=None, steps=None,
-              max_latency=0):
+def simulator(setup: Setup, controller: Controller | None = None, checkpoint: bool = False,
+              record_every: int | None = None, steps: int | None = None,
+              max_latency: int = 0) -> loop.Simulator:
     return loop.build_simulate(setup.plant, controller or setup.controller,
+                               physics=plants_jax.physics,
                                horizon_steps=steps or setup.horizon_steps, dt=setup.dt,
                                n_sub=setup.n_sub, record_every=record_every or setup.record_every,
                                checkpoint=checkpoint, max_latency=max_latency)

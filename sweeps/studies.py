@@ -23,13 +23,16 @@ import argparse
 import csv
 import io
 import os
-from typing import Any, NamedTuple
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import metrics
+from gcjax import loop, metrics
+from gcjax.references import RefParams
 from plants_jax import wind as wind_model
 from sweeps import build, config, controller_kinds, execution, plotting
 from sweeps.config import FREE, ConfigError, check_choice
@@ -52,7 +55,7 @@ TURBULENCE = ("none", "light", "moderate", "severe")
 
 
 
-def base_schema(*extra_sections):
+def base_schema(*extra_sections: tuple[str, Any]) -> dict[str, Any]:
     """experiment, plant, the built controllers' sections, wind, gust, execution, output +
     the given sections."""
     schema = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE,
@@ -67,7 +70,7 @@ def base_schema(*extra_sections):
 # --------------------------------------------------------------------------- time segments
 
 
-def time_segments(cfg, setup) -> int:
+def time_segments(cfg: dict[str, Any], setup: Setup) -> int:
     """Segments per run from `execution.time_chunk` (s; 0 = the whole horizon at once):
     it must be a whole number of recorded blocks (record_every x dt) dividing the horizon."""
     tc = cfg["execution"].get("time_chunk", 0.0)
@@ -85,7 +88,8 @@ def time_segments(cfg, setup) -> int:
     return n_blocks // blocks
 
 
-def run_chunks(study, split: execution.TimeSplit, batch, shared, segments, desc, **kw):
+def run_chunks(study: "Study", split: execution.TimeSplit, batch: Any, shared: Any, segments: int,
+               desc: str, **kw: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """`execution.run_chunks` of a study's batch: its folder, identity and chunk size
     from `study`, `segments` from `time_segments`; `kw`: quiet and the test delays."""
     return execution.run_chunks(split, batch, out_dir=study.out_dir,
@@ -94,7 +98,8 @@ def run_chunks(study, split: execution.TimeSplit, batch, shared, segments, desc,
                                 time_segments=segments, **kw)
 
 
-def time_split(sims, inputs, finish) -> execution.TimeSplit:
+def time_split(sims: dict[str, loop.Simulator], inputs: Callable[[Any, Any], tuple],
+               finish: Callable[..., dict[str, Any]]) -> execution.TimeSplit:
     """A study's chunk function, cut at the loop's carry (`execution.TimeSplit`).
 
     sims: name -> simulate (one horizon and stride); inputs(row, shared) -> (plant_params,
@@ -130,7 +135,7 @@ def time_split(sims, inputs, finish) -> execution.TimeSplit:
 # --------------------------------------------------------------------------- scenarios
 
 
-def scenario_wind(cfg):
+def scenario_wind(cfg: dict[str, Any]) -> wind_model.WindParams:
     """The study's wind (section `wind` + `gust`): WindParams for every run."""
     w = cfg["wind"]
     kind = check_choice("wind.turbulence", w["turbulence"], TURBULENCE)
@@ -149,7 +154,7 @@ def scenario_wind(cfg):
         raise ConfigError(f"config wind: {str(exc).splitlines()[0]}") from None
 
 
-def check_references(refs, where):
+def check_references(refs: Any, where: str) -> list[str]:
     """A non-empty list of known reference ids."""
     if not isinstance(refs, list) or not refs or not all(isinstance(r, str) for r in refs):
         raise ConfigError(f"config key {where} = {refs!r}: must be a non-empty list of "
@@ -159,7 +164,7 @@ def check_references(refs, where):
     return refs
 
 
-def reference_params(setup: Setup, name, where):
+def reference_params(setup: Setup, name: str, where: str) -> RefParams:
     """Per-channel RefParams of one reference id: the plant's first channel follows it,
     the others hold 0 (a single-channel study is the common case)."""
     try:
@@ -168,12 +173,12 @@ def reference_params(setup: Setup, name, where):
         raise ConfigError(f"config key {where}: {str(exc).removeprefix('config ')}") from None
 
 
-def keys(seed, n):
+def keys(seed: int, n: int) -> np.ndarray:
     """n PRNG keys (turbulence and sensor noise) of a study, as a host array."""
     return np.asarray(jax.random.split(jax.random.PRNGKey(int(seed)), int(n)))
 
 
-def stack_host(trees):
+def stack_host(trees: Sequence[Any]) -> Any:
     return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
@@ -185,7 +190,8 @@ METRICS = ("rmse", "ise", "effort", "rise_time", "settling_time", "t90", "max_ab
            "final_rules", "max_rules", "mean_rules", "nonfinite", "blown_up", "diverged_at")
 
 
-def run_metrics(trace, ref_params, dt, with_counters):
+def run_metrics(trace: loop.Trace, ref_params: RefParams, dt: float,
+                with_counters: bool) -> dict[str, jax.Array]:
     """Per-run scalars: dict of [n_ch] arrays (metrics, and the G counters) and `diverged`.
 
     A diverged run's error metrics (RMSE, ∫e², ∫u², times, max |u|) are NaN, its
@@ -203,7 +209,7 @@ def run_metrics(trace, ref_params, dt, with_counters):
     return out
 
 
-def failed_runs(res, prefix=""):
+def failed_runs(res: Mapping[str, np.ndarray], prefix: str = "") -> np.ndarray:
     """[N] bool: the run diverged, went non-finite or blew up on any channel."""
     def any_ch(key):
         v = np.asarray(res[f"{prefix}{key}"])
@@ -211,7 +217,8 @@ def failed_runs(res, prefix=""):
     return np.asarray(res[f"{prefix}diverged"]) | any_ch("nonfinite") | any_ch("blown_up")
 
 
-def channel_columns(name, arr, channels):
+def channel_columns(name: str, arr: np.ndarray,
+                    channels: Sequence[str]) -> dict[str, np.ndarray]:
     """{column: [N]} of a per-run [N] or [N, n_ch] array: `name` for one channel,
     `name.<channel>` for several."""
     arr = np.asarray(arr)
@@ -232,7 +239,7 @@ def _cell(x):
     return str(x)
 
 
-def write_csv(path, columns: dict):
+def write_csv(path: Path | str, columns: dict) -> None:
     """One row per entry of the [N] columns (floats written in full precision), atomically."""
     names = list(columns)
     cols = [np.asarray(columns[k]) for k in names]
@@ -248,7 +255,7 @@ def write_csv(path, columns: dict):
 # --------------------------------------------------------------------------- command plumbing
 
 
-def add_common_arguments(parser):
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="TOML config file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key (TOML value), repeatable")
@@ -266,7 +273,8 @@ def add_common_arguments(parser):
     execution.add_distributed_arguments(parser)
 
 
-def load_config(schema, user, sets=()):
+def load_config(schema: dict[str, Any] | str, user: dict[str, Any],
+                sets: Iterable[str] = ()) -> dict[str, Any]:
     """`user` tables <- `--set` overrides, then checked against `schema` once."""
     return config.merge(schema, config.apply_sets(user, sets))
 
@@ -279,7 +287,8 @@ class Study(NamedTuple):
     plan: Any = None          # what the command's `prepare(cfg)` built from the config
 
 
-def open_study(args, command, schema, prepare=None) -> Study:
+def open_study(args: argparse.Namespace, command: str, schema: dict[str, Any],
+               prepare: Callable[[dict[str, Any]], Any] | None = None) -> Study:
     """Load and check the config, check the output folder, set x64, join the cluster, run
     `prepare(cfg)` (the command's whole validation and host-side setup), and only then
     lock the folder and write config.json and study.json.
@@ -340,7 +349,8 @@ def open_study(args, command, schema, prepare=None) -> Study:
     return Study(cfg, out_dir, resume, study_id, plan)
 
 
-def write_summary(study: Study, command, results, timings, traces, chunks=None):
+def write_summary(study: Study, command: str, results: dict[str, Any], timings: dict[str, Any],
+                  traces: dict[str, int], chunks: dict[str, Any] | None = None) -> None:
     """summary.json: `results` (what was computed, identical on resume) and `run` (config,
     versions, git revision, devices, wall and compile times, trace counts, chunk counts)."""
     execution.atomic_write_json(os.path.join(study.out_dir, "summary.json"), execution.summary(
@@ -348,7 +358,7 @@ def write_summary(study: Study, command, results, timings, traces, chunks=None):
         resumed=study.resume, chunks=chunks))
 
 
-def plots_enabled(study: Study):
+def plots_enabled(study: Study) -> bool:
     """The config asks for plots, this process writes, and matplotlib is installed."""
     return bool(study.cfg["output"]["plots"]) and execution.is_writer() and plotting.available()
 

@@ -8,20 +8,25 @@ times around the best point, each time shrinking the log-span by `shrink`. Sever
 (the hexacopter's) are tuned jointly: each loop's grid is flown with the other loops at
 their current best gains.
 """
+import argparse
+from typing import Any, Callable
+
+from gcjax import loop
+from plants_jax import Plant
 from sweeps import build, controller_kinds, lawtune, paper, plant_kinds
 from sweeps.config import ConfigError, load
 
 SCHEMA = paper.SCHEMA
 
 
-def add_arguments(p):
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
     p.add_argument("--config", default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--quiet", action="store_true")
 
 
-def check_tune(tcfg):
+def check_tune(tcfg: dict[str, Any]) -> None:
     """The tune table: references, horizon, grid points, rounds, span and shrink."""
     refs = tcfg["references"]
     if not refs:
@@ -38,7 +43,7 @@ def check_tune(tcfg):
                           f"log-span is divided by it each round)")
 
 
-def tune_setup(cfg):
+def tune_setup(cfg: dict[str, Any]) -> tuple[Plant, Any, float, int, loop.Scenario]:
     """(plant, params, dt, steps, scenarios) of the checked [tune] table: its references
     without gust over its horizon (shared by tune-pid and tune-gamma)."""
     exp, tcfg = cfg["experiment"], cfg["tune"]
@@ -53,13 +58,14 @@ def tune_setup(cfg):
     return plant, pp, dt, steps, build.scenarios(plant, runs, cfg["gust"], exp["seed"])
 
 
-def pid_axes(tcfg):
+def pid_axes(tcfg: dict[str, Any]) -> list[lawtune.Axis]:
     """The PID's gains (kp, ki, kd: `ControllerKind.gains`) on the log range `tune.span`."""
     return [lawtune.Axis(f, None, *lawtune.log_center(*tcfg["span"]))
             for f in controller_kinds.REGISTRY["pid"].gains]
 
 
-def tune(cfg, say=print):
+def tune(cfg: dict[str, Any], say: Callable[..., Any] = print
+         ) -> tuple[dict[str, tuple[float, ...]], dict[str, float], int]:
     """Tuned {channel: (kp, ki, kd)}, {channel: cost at them} and the runs flown."""
     tcfg = cfg["tune"]
     plant, pp, dt, steps, sc = tune_setup(cfg)
@@ -74,7 +80,7 @@ def tune(cfg, say=print):
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> int:
     path = args.config or paper.default_config(args.plant)
     cfg = load(SCHEMA, path, args.set)
     say = (lambda *a: None) if args.quiet else print

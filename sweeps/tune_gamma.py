@@ -7,8 +7,10 @@ per loop is γ (the α law's rates). This runs `sweeps/lawtune.py` over γ of ev
 same grid points, rounds, shrink and horizon as `tune-pid`, no gust, and prints the
 `[g.channels.*]` lines to paste into the config.
 """
+import argparse
 import math
 import time
+from typing import Any, Callable
 
 import numpy as np
 
@@ -19,7 +21,7 @@ from sweeps.tune import tune_setup
 SCHEMA = paper.SCHEMA
 
 
-def add_arguments(p):
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
     p.add_argument("--config", default=None,
                    help="TOML config (default: configs/paper_PLANT.toml); its [g] is tuned")
@@ -29,12 +31,13 @@ def add_arguments(p):
     p.add_argument("--quiet", action="store_true")
 
 
-def check_range(lo, hi):
+def check_range(lo: float, hi: float) -> None:
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
         raise ConfigError(f"--range = {lo!r} {hi!r}: must be LO HI with 0 < LO < HI")
 
 
-def tune(cfg, gamma_range, say=print):
+def tune(cfg: dict[str, Any], gamma_range: tuple[float, float],
+         say: Callable[..., Any] = print) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
     """({channel: γ (3,)}, {channel: mean RMSE}, evaluations) on the [tune] references."""
     tcfg = cfg["tune"]
     check_range(*gamma_range)
@@ -50,7 +53,7 @@ def tune(cfg, gamma_range, say=print):
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> int:
     path = args.config or paper.default_config(args.plant)
     cfg = load(SCHEMA, path, args.set)
     check_range(*args.range)

@@ -19,8 +19,9 @@ import pytest
 
 import gcjax
 from gcjax import loop, pid, references, sliding_law, ts_fuzzy
+import plants_jax
 from plants_jax import fwmav, hexacopter, small, wind
-from plants_jax.validate import InputError
+from gcjax.validate import InputError
 from sweeps import cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -290,6 +291,11 @@ def test_cli_subprocess_exit_status(tmp_path, argv, needle):
 _VM = small.vertical_mass
 _SPEC = gcjax.GSpec(capacity=4)
 
+
+def _loop(**kw):
+    return loop.build_simulate(_VM(), pid.pid_controller(), physics=plants_jax.physics, **kw)
+
+
 # (id, call, field named)
 API_CASES = [
     ("g-rho-b", lambda: gcjax.make_params(_SPEC, rho_b=2.0), "rho_b"),
@@ -314,14 +320,10 @@ API_CASES = [
     ("plant-range", lambda: _VM().make_params(mass=-1.0), "mass"),
     ("plant-unknown", lambda: _VM().make_params(masss=1.0), "masss"),
     ("fwmav-fidelity", lambda: fwmav.fwmav("exact", "hold"), "fidelity"),
-    ("loop-horizon", lambda: loop.build_simulate(_VM(), pid.pid_controller(), horizon_steps=0,
-                                                 dt=0.01), "horizon_steps"),
-    ("loop-stride", lambda: loop.build_simulate(_VM(), pid.pid_controller(), horizon_steps=100,
-                                                dt=0.01, record_every=7), "record_every"),
-    ("loop-dt", lambda: loop.build_simulate(_VM(), pid.pid_controller(), horizon_steps=100,
-                                            dt=-1.0), "dt"),
-    ("loop-n-sub", lambda: loop.build_simulate(_VM(), pid.pid_controller(), horizon_steps=100,
-                                               dt=0.01, n_sub=0), "n_sub"),
+    ("loop-horizon", lambda: _loop(horizon_steps=0, dt=0.01), "horizon_steps"),
+    ("loop-stride", lambda: _loop(horizon_steps=100, dt=0.01, record_every=7), "record_every"),
+    ("loop-dt", lambda: _loop(horizon_steps=100, dt=-1.0), "dt"),
+    ("loop-n-sub", lambda: _loop(horizon_steps=100, dt=0.01, n_sub=0), "n_sub"),
 ]
 
 
@@ -348,7 +350,7 @@ UNKNOWN_FIELD = [
 
 @pytest.mark.parametrize("where, call", UNKNOWN_FIELD, ids=[c[0] for c in UNKNOWN_FIELD])
 def test_every_params_factory_refuses_an_unknown_field_alike(where, call):
-    """One helper (plants_jax.validate.known_fields) for every make_params: an unknown field
+    """One helper (gcjax.validate.known_fields) for every make_params: an unknown field
     is the same one-line input error (the CLI's exit 2), naming it, its value and the
     fields, never Python's TypeError."""
     with pytest.raises(InputError) as info:

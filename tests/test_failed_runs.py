@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop, metrics, pid, references
+import plants_jax
 from plants_jax import small, wind
 from sweeps import studies
 
@@ -21,7 +22,8 @@ def _runs():
                        jax.random.PRNGKey(0), jnp.zeros((1,)))
 
     def batch(record_every, bound):
-        sim = loop.build_simulate(plant, pid.pid_controller(), horizon_steps=300, dt=plant.dt,
+        sim = loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
+                                  horizon_steps=300, dt=plant.dt,
                                   record_every=record_every, diverge_bound=bound)
         return jax.jit(jax.vmap(lambda c: sim(pp, c, sc)))(cp), sc
     return batch

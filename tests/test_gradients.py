@@ -6,6 +6,7 @@ import pytest
 
 import gcjax
 from gcjax import loop, references
+import plants_jax
 from plants_jax import small, wind
 
 STEPS = 500
@@ -21,7 +22,8 @@ def problem():
                                        gamma=(0.05, 0.05, 0.01))])
     sc = loop.Scenario(loop.stack([references.make_reference("sine1", amp=2.0, freq=0.2)]),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), horizon_steps=STEPS, dt=plant.dt)
+    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
+                              horizon_steps=STEPS, dt=plant.dt)
 
     def run(alpha_init, gamma):
         return sim(pp, gp._replace(alpha_init=alpha_init, gamma=gamma), sc)

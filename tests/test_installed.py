@@ -70,7 +70,7 @@ def test_wheel_ships_configs_and_imports_from_site_packages(installed):
 def test_paper_job_quick_runs_installed(installed):
     py, work, _ = installed
     _run([str(py), "-m", "sweeps", "paper", "--plant", "fwmav", "--quick", "--quiet"], cwd=work)
-    summary = json.loads((work / "out" / "paper-fwmav" / "summary.json").read_text())
+    summary = json.loads((work / "runs" / "paper_fwmav" / "summary.json").read_text())
     assert summary
 
 

@@ -6,6 +6,7 @@ import pytest
 
 import gcjax
 from gcjax import loop, metrics, pid, references
+import plants_jax
 from plants_jax import small, wind
 
 STEPS = 400
@@ -30,7 +31,8 @@ def setup():
 
 def test_vmapped_batch_equals_one_by_one(setup):
     plant, pp, ctrl, gp, sc = setup
-    sim = loop.build_simulate(plant, ctrl, horizon_steps=STEPS, dt=plant.dt, record_every=4)
+    sim = loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                              horizon_steps=STEPS, dt=plant.dt, record_every=4)
     batched = jax.jit(jax.vmap(sim, in_axes=(None, None, 0)))(pp, gp, sc)
     single = jax.jit(sim)
     for i in range(sc.key.shape[0]):
@@ -43,7 +45,8 @@ def test_vmapped_batch_equals_one_by_one(setup):
 
 def test_vmapped_over_params_equals_one_by_one(setup):
     plant, pp, ctrl, gp, sc = setup
-    sim = loop.build_simulate(plant, ctrl, horizon_steps=200, dt=plant.dt)
+    sim = loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                              horizon_steps=200, dt=plant.dt)
     s0 = jax.tree_util.tree_map(lambda x: x[1], sc)
     # rho_b and the first sliding gain: rho_b alone leaves this 200-step run unchanged
     rho = jnp.asarray([0.005, 0.02, 0.08])
@@ -63,8 +66,10 @@ def test_vmapped_over_params_equals_one_by_one(setup):
 def test_record_stride_keeps_exact_accumulators(setup):
     plant, pp, ctrl, gp, sc = setup
     s0 = jax.tree_util.tree_map(lambda x: x[2], sc)
-    full = jax.jit(loop.build_simulate(plant, ctrl, horizon_steps=STEPS, dt=plant.dt))(pp, gp, s0)
-    strided = jax.jit(loop.build_simulate(plant, ctrl, horizon_steps=STEPS, dt=plant.dt,
+    full = jax.jit(loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                       horizon_steps=STEPS, dt=plant.dt))(pp, gp, s0)
+    strided = jax.jit(loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                          horizon_steps=STEPS, dt=plant.dt,
                                           record_every=8))(pp, gp, s0)
     assert strided.t.shape == (STEPS // 8,)
     np.testing.assert_allclose(strided.sum_e2, full.sum_e2, rtol=1e-12)
@@ -78,7 +83,8 @@ def test_g_controller_tracks_constant_from_empty_rule_base(setup):
     sc = loop.Scenario(loop.stack([references.make_reference("const10", offset=2.0)]),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
     steps = 3000
-    tr = jax.jit(loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=plant.dt))(pp, gp, sc)
+    tr = jax.jit(loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                     horizon_steps=steps, dt=plant.dt))(pp, gp, sc)
     e = np.asarray(tr.r[:, 0] - tr.y[:, 0])
     settled = np.sqrt(np.mean(e[steps // 2:] ** 2))
     assert settled < 0.02, settled          # measured 0.0013 m with one rule
@@ -92,7 +98,8 @@ def test_g_controller_tracks_sine_from_empty_rule_base(setup):
     ref = references.make_reference("sine", amp=1.0, freq=0.2, offset=2.0)
     sc = loop.Scenario(loop.stack([ref]), wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
     steps = 3000
-    tr = jax.jit(loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=plant.dt))(pp, gp, sc)
+    tr = jax.jit(loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                     horizon_steps=steps, dt=plant.dt))(pp, gp, sc)
     e = np.asarray(tr.r[:, 0] - tr.y[:, 0])
     settled = np.sqrt(np.mean(e[steps // 2:] ** 2))
     assert settled < 0.2, settled           # measured 0.105 m (amplitude 1 m) with two rules
@@ -106,7 +113,8 @@ def test_pid_tracks_small_plant():
     ref = references.make_reference("step", t1=1.0, a1=2.0, t2=1.0, a2=0.0)
     sc = loop.Scenario(loop.stack([ref]),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
-    tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), horizon_steps=3000,
+    tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
+                                     horizon_steps=3000,
                                      dt=plant.dt))(pp, cp, sc)
     e = np.asarray(tr.r[:, 0] - tr.y[:, 0])
     assert np.sqrt(np.mean(e[2000:] ** 2)) < 0.02
@@ -121,7 +129,8 @@ def test_diverged_run_is_flagged_and_frozen():
     sc = loop.Scenario(loop.stack([references.make_reference("const10")]), wind.none(),
                        jax.random.PRNGKey(0), jnp.zeros((1,)))
     # 800 steps test what 3,000 did: z falls past the bound at step 623 (measured)
-    tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), horizon_steps=800,
+    tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
+                                     horizon_steps=800,
                                      dt=plant.dt, diverge_bound=100.0))(pp, cp, sc)
     assert bool(tr.diverged)
     leaves = jax.tree_util.tree_leaves(tr.plant_state)
@@ -138,10 +147,12 @@ def test_diverged_run_is_flagged_and_frozen():
 def test_bad_build_arguments():
     plant = small.vertical_mass()
     with pytest.raises(ValueError, match="record_every = 3: must be a divisor"):
-        loop.build_simulate(plant, pid.pid_controller(), horizon_steps=100, dt=0.01,
+        loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
+                            horizon_steps=100, dt=0.01,
                             record_every=3)
     with pytest.raises(ValueError, match="dt = 0"):
-        loop.build_simulate(plant, pid.pid_controller(), horizon_steps=100, dt=0.0)
+        loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
+                            horizon_steps=100, dt=0.0)
 
 
 def test_simulator_is_its_three_stages_and_holds_its_structure(setup):
@@ -149,7 +160,8 @@ def test_simulator_is_its_three_stages_and_holds_its_structure(setup):
     blocks + finish, it records what it was built with, and it cannot be changed."""
     import dataclasses
     plant, pp, ctrl, gp, sc = setup
-    sim = loop.build_simulate(plant, ctrl, horizon_steps=12, dt=plant.dt, record_every=4)
+    sim = loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                              horizon_steps=12, dt=plant.dt, record_every=4)
     assert isinstance(sim, loop.Simulator)
     assert (sim.horizon_steps, sim.dt, sim.n_channels, sim.record_every, sim.n_blocks,
             sim.max_latency) == (12, plant.dt, 1, 4, 3, 0)
@@ -168,7 +180,8 @@ def test_controller_params_at_another_dt_are_one_line(setup):
     10 ms loop) stop a concrete call with one line naming both; a matching channel does
     not hide a mismatched one; under jit the builder answers for dt (nothing raised)."""
     plant, pp, ctrl, gp, sc = setup
-    sim = loop.build_simulate(plant, ctrl, horizon_steps=10, dt=plant.dt)
+    sim = loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                              horizon_steps=10, dt=plant.dt)
     one = jax.tree_util.tree_map(lambda x: x[0], sc)
     spec = gcjax.GSpec(capacity=4)
     wrong = loop.stack([gcjax.make_params(spec)])
@@ -202,7 +215,8 @@ def test_loop_does_not_wind_up_with_tight_actuator(setup):
     steps = 3000
 
     def run(c):
-        tr = jax.jit(loop.build_simulate(plant, c, horizon_steps=steps, dt=plant.dt))(pp, gp, sc)
+        tr = jax.jit(loop.build_simulate(plant, c, physics=plants_jax.physics,
+                                         horizon_steps=steps, dt=plant.dt))(pp, gp, sc)
         y = np.asarray(tr.y[:, 0])
         under = float(-y[np.asarray(tr.t) >= 15.0].min())   # the reference is back at 0
         return float(loop.rmse(tr)[0]), under, abs(float(np.asarray(tr.ctrl_state.int_e)[0]))
@@ -213,3 +227,55 @@ def test_loop_does_not_wind_up_with_tight_actuator(setup):
     assert rmse < 3.0 and under < 1.0, (rmse, under)
     assert rmse_wound > 10 * rmse and under_wound > 10 * under
     assert int_e < 1.0 < int_e_wound
+
+
+def test_gcjax_needs_nothing_of_plants_jax():
+    import subprocess
+    import sys
+    code = ("import sys, gcjax, gcjax.loop, gcjax.numpy_reference, gcjax.validate; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'plants_jax'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+class _Calm:
+    """A disturbance of our own: no state, still air."""
+
+    @staticmethod
+    def init(key, params):
+        return ()
+
+    @staticmethod
+    def step(state, t, dt, params):
+        return state, jnp.zeros((3,))
+
+
+def test_the_loop_flies_in_the_physics_it_is_given(setup):
+    plant, pp, ctrl, gp, sc = setup
+    s0 = jax.tree_util.tree_map(lambda x: x[0], sc)           # still air in plants_jax too
+
+    def run(physics):
+        return jax.jit(loop.build_simulate(plant, ctrl, physics=physics, horizon_steps=200,
+                                           dt=plant.dt))(pp, gp, s0)
+
+    ours = run(plants_jax.physics)
+    calm = run(loop.Physics(disturbance=_Calm, integrator=plants_jax.step))
+    np.testing.assert_array_equal(np.asarray(calm.y), np.asarray(ours.y))
+    frozen = run(loop.Physics(plants_jax.wind, lambda plant, state, *_: state))
+    assert np.ptp(np.asarray(frozen.y)) == 0.0 < np.ptp(np.asarray(ours.y))
+
+
+def test_plant_events_need_an_event_model():
+    from plants_jax import events, hexacopter
+    plant = hexacopter.hexacopter()
+    pp = plant.make_params()
+    ctrl = pid.pid_controller()
+    cp = loop.stack([pid.make_pid_params(dt=plant.dt)] * len(plant.channels))
+    ev = loop.ScenarioEvents(plant=events.neutral(plant, pp))
+    sc = loop.Scenario(loop.stack([references.make_reference("const10")] * len(plant.channels)),
+                       wind.none(), jax.random.PRNGKey(0), jnp.zeros((len(plant.channels),)),
+                       events=ev)
+    sim = loop.build_simulate(plant, ctrl, physics=loop.Physics(wind, plants_jax.step),
+                              horizon_steps=2, dt=plant.dt)
+    with pytest.raises(ValueError, match="physics.events = None"):
+        sim(pp, cp, sc)

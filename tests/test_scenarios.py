@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from gcjax import loop, pid, references, sensing
+import plants_jax
 from plants_jax import _hexa_model, events, fwmav, hexacopter, rigid_body, wind
 from sweeps.execution import TraceCounter
 
@@ -106,7 +107,8 @@ def _mixed(name):
     """One vmapped run of every class, and the nominal program's run, for one plant."""
     plant, pp, cp, sc = _case(name)
     steps = STEPS[name]
-    sim = loop.build_simulate(plant, pid.pid_controller(), horizon_steps=steps, dt=plant.dt,
+    sim = loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
+                              horizon_steps=steps, dt=plant.dt,
                               max_latency=3)
     t_event = K_EVENT[name] * plant.dt
     classes = _classes(plant, pp, t_event)
@@ -327,7 +329,8 @@ def test_one_trace_per_controller_kind_for_a_batch_of_every_class(mixed):
     n_ch = len(plant.channels)
     gp = _cast(loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 10.0))
                            for _ in range(n_ch)]))
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), horizon_steps=STEPS[plant.name],
+    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
+                              horizon_steps=STEPS[plant.name],
                               dt=plant.dt, max_latency=3)
     counter = TraceCounter()
     out = jax.eval_shape(jax.vmap(counter.wrap(sim), in_axes=(None, None, 0)), pp, gp,

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from gcjax import loop
+import plants_jax
 from study_files import summary
 from sweeps import build, cli, config, grid, studies
 from sweeps import grad as sweeps_grad
@@ -52,7 +53,8 @@ def test_grid_equals_the_runs_one_by_one(grid_study):
         c["params"]["alpha_init"][0] = float(row["g.alpha_init[0]"])
         ctrl, cp = build.build_g(c, plant, dt)     # the ordinary way: make_params per run
         if sim is None:
-            sim = jax.jit(loop.build_simulate(plant, ctrl, horizon_steps=steps, dt=dt))
+            sim = jax.jit(loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                              horizon_steps=steps, dt=dt))
         sc = loop.Scenario(ref, wind_params, jnp.asarray(keys[int(row["seed"])]),
                            jnp.zeros((1,)))
         tr = sim(pp, cp, sc)

@@ -14,6 +14,7 @@ import pytest
 
 import gcjax
 from gcjax import loop, references
+import plants_jax
 from plants_jax import fwmav, small, wind
 from study_files import same_chunks, same_tables, summary
 from sweeps import cli, execution, ledger
@@ -42,7 +43,8 @@ def _small_g():
     gp = loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 10.0), u_arc_max=2.0,
                                        alpha_init=(0.3, 0.3, 0.1), alpha_max=(2.0, 2.0, 2.0),
                                        gamma=(0.01, 0.01, 0.0))])
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), horizon_steps=300, dt=plant.dt,
+    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
+                              horizon_steps=300, dt=plant.dt,
                               record_every=3)
     return sim, plant.make_params(), gp
 
@@ -53,7 +55,8 @@ def _fwmav_g():
     gp = loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 5.0), u_arc_max=1.5,
                                        alpha_init=(1.0, 0.7, 6.0), alpha_max=(10.0, 10.0, 10.0),
                                        gamma=(0.01, 0.01, 0.01))])
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), horizon_steps=100, dt=plant.dt,
+    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
+                              horizon_steps=100, dt=plant.dt,
                               record_every=5)
     return sim, plant.make_params(), gp
 
