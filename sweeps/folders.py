@@ -183,7 +183,8 @@ def stop_on_exists(out_dir: Path | str, resume: bool) -> None:
             why = "no such folder" if not os.path.exists(out_dir) else "not a folder"
             raise ConfigError(f"--resume {out_dir}: {why}")
         return
-    markers = (os.path.join(CHUNK_DIR, INDEX), "summary.json", "tune_state.npz", "ts_params.npz")
+    # `studies.open_study` writes study.json before a study writes anything of its own
+    markers = ("study.json", os.path.join(CHUNK_DIR, INDEX), "summary.json")
     if any(os.path.exists(os.path.join(out_dir, m)) for m in markers):
         raise ConfigError(f"--out {out_dir}: already holds a study (pass --resume {out_dir} "
                           f"to continue it, or choose another folder)")

@@ -380,10 +380,12 @@ def test_stop_on_exists(tmp_path):
         execution.stop_on_exists(str(afile), resume=True)
     execution.stop_on_exists(str(study), resume=True)
     execution.stop_on_exists(str(study), resume=False)        # empty: nothing to overwrite
-    (study / "summary.json").write_text("{}")
-    with pytest.raises(ConfigError, match="already holds a study"):
-        execution.stop_on_exists(str(study), resume=False)
-    execution.stop_on_exists(str(study), resume=True)
+    for marker in ("summary.json", "study.json"):
+        (study / marker).write_text("{}")
+        with pytest.raises(ConfigError, match="already holds a study"):
+            execution.stop_on_exists(str(study), resume=False)
+        execution.stop_on_exists(str(study), resume=True)
+        (study / marker).unlink()
 
 
 def test_a_resume_keeps_the_checksums_of_the_chunks_done_before(tmp_path):
