@@ -19,7 +19,7 @@ under one `vmap`. Conventions (see docs/experiments.md):
           outside the knots; rdot = the segment's slope (0 outside).
 """
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple
 
 import jax
@@ -117,27 +117,8 @@ _HELDOUT = {
 TRAIN_REFERENCES = tuple(_TRAIN)
 HELDOUT_REFERENCES = tuple(_HELDOUT)
 
-# Hexacopter: the paper's figures (altitude; roll and pitch outer loops) are not in
-# the text, so this set is ours: the same kinds, altitude in m, attitude in DEGREES
-# (convert with `scale_reference(p, DEG)` if the plant reports radians).
-_HEXA = {
-    "hexa_alt_step2": dict(kind=KIND_STEP, t1=2.0, a1=2.0, t2=2.0, a2=0.0),
-    "hexa_alt_step_1_2": dict(kind=KIND_STEP, t1=0.0, a1=1.0, t2=20.0, a2=1.0),
-    "hexa_alt_sq01_a1": _sq(0.1, 1.0),
-    "hexa_alt_sine01_a1": dict(kind=KIND_SINE, freq=0.1, amp=1.0),
-}
-for _axis in ("roll", "pitch"):
-    _HEXA.update({
-        f"hexa_{_axis}_step5": dict(kind=KIND_STEP, t1=2.0, a1=5.0, t2=2.0, a2=0.0),
-        f"hexa_{_axis}_sq01_a5": _sq(0.1, 5.0),
-        f"hexa_{_axis}_sq02_pm5": _sq(0.2, 10.0, offset=-5.0),
-        f"hexa_{_axis}_sine02_a5": dict(kind=KIND_SINE, freq=0.2, amp=5.0),
-    })
-
 BIFW_REFERENCES = tuple(_BIFW)
-HEXA_REFERENCES = {ch: tuple(k for k in _HEXA if k.startswith(f"hexa_{tag}_"))
-                   for ch, tag in (("altitude", "alt"), ("roll", "roll"), ("pitch", "pitch"))}
-PRESETS = {**_BIFW, **_TRAIN, **_HELDOUT, **_HEXA}
+PRESETS = {**_BIFW, **_TRAIN, **_HELDOUT}
 
 
 def _pad_knots(kt, kr):
@@ -157,15 +138,18 @@ def _pad_knots(kt, kr):
     return kt, kr
 
 
-def make_reference(name: str, **overrides: Any) -> RefParams:
-    """A validated `RefParams`: a preset id (BIFW_REFERENCES, HEXA_REFERENCES) or a bare
+def make_reference(name: str, presets: Mapping[str, Mapping[str, Any]] | None = None,
+                   **overrides: Any) -> RefParams:
+    """A validated `RefParams`: a preset id (`PRESETS`, or one of `presets`: a plant's own,
+    e.g. `plants_jax.hexacopter.REFERENCES`, id -> fields with `kind` by name) or a bare
     kind name ("step", "square", "saw", "sine", "pwl"), with field overrides."""
-    if name in PRESETS:
-        fields = {**_DEFAULTS, **PRESETS[name]}
+    table = {**PRESETS, **(presets or {})}
+    if name in table:
+        fields = {**_DEFAULTS, **table[name]}
     elif name in KINDS:
         fields = {**_DEFAULTS, "kind": KINDS[name]}
     else:
-        fail("name", name, f"a reference id ({', '.join(PRESETS)}) or a kind "
+        fail("name", name, f"a reference id ({', '.join(table)}) or a kind "
              f"({', '.join(KINDS)})")
     known_fields("RefParams", RefParams._fields, overrides)
     fields.update(overrides)
@@ -188,9 +172,11 @@ def make_reference(name: str, **overrides: Any) -> RefParams:
                      knots_r=jnp.asarray(kr, fdt), **vals)
 
 
-def stack_references(params: Iterable[RefParams | str]) -> RefParams:
-    """Stack `RefParams` (or preset ids) along a new leading axis, for `vmap`."""
-    params = [make_reference(p) if isinstance(p, str) else p for p in params]
+def stack_references(params: Iterable[RefParams | str],
+                     presets: Mapping[str, Mapping[str, Any]] | None = None) -> RefParams:
+    """Stack `RefParams` (or preset ids, see `make_reference`) along a new leading axis,
+    for `vmap`."""
+    params = [make_reference(p, presets) if isinstance(p, str) else p for p in params]
     if not params:
         fail("params", [], "a non-empty list of RefParams or ids")
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params)

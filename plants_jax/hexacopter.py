@@ -61,6 +61,25 @@ def hover_trim(params: HexaParams) -> jax.Array:
     return jnp.concatenate([jnp.reshape(u_z, (1,)), jnp.zeros((4,), u_z.dtype)])
 
 
+#: The hexacopter's reference presets (the paper's figures are not in its text, so the set
+#: is ours, of the paper's kinds): altitude in m, roll and pitch in degrees, the plant's
+#: default `angle_unit` (`gcjax.references.scale_reference(p, DEG)` for "rad"). Ids are
+#: `hexa_<channel tag>_...`; pass as `make_reference(id, presets=REFERENCES)`.
+REFERENCES = {
+    "hexa_alt_step2": dict(kind="step", t1=2.0, a1=2.0, t2=2.0, a2=0.0),
+    "hexa_alt_step_1_2": dict(kind="step", t1=0.0, a1=1.0, t2=20.0, a2=1.0),
+    "hexa_alt_sq01_a1": dict(kind="square", freq=0.1, amp=1.0),
+    "hexa_alt_sine01_a1": dict(kind="sine", freq=0.1, amp=1.0),
+    **{name.format(axis=axis): fields for axis in ("roll", "pitch") for name, fields in (
+        ("hexa_{axis}_step5", dict(kind="step", t1=2.0, a1=5.0, t2=2.0, a2=0.0)),
+        ("hexa_{axis}_sq01_a5", dict(kind="square", freq=0.1, amp=5.0)),
+        ("hexa_{axis}_sq02_pm5", dict(kind="square", freq=0.2, amp=10.0, offset=-5.0)),
+        ("hexa_{axis}_sine02_a5", dict(kind="sine", freq=0.2, amp=5.0)))},
+}
+#: channel -> the ids of its presets
+REFERENCE_SETS = {ch: tuple(k for k in REFERENCES if k.startswith(f"hexa_{tag}_"))
+                  for ch, tag in (("altitude", "alt"), ("roll", "roll"), ("pitch", "pitch"))}
+
 def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "deg",
                cg_output: str = "attitude") -> Plant:
     """Build the hexacopter plant.

@@ -199,7 +199,7 @@ def _floors(p):
     lo, hi = build.acceleration_range(p["plant"], p["pp"], p["dt"])
     t = jnp.asarray(p["dt"] * np.arange(p["steps"]))
     return {ref: tracking_floor.rmse_floor_windows(
-        np.asarray(references.reference(t, references.make_reference(ref))[0]), p["dt"], lo, hi,
+        np.asarray(references.reference(t, plant_kinds.reference(ref))[0]), p["dt"], lo, hi,
         window_steps=250, iters=3000) for ref in p["sets"]["heldout"]}
 
 

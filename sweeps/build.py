@@ -102,11 +102,11 @@ def check_ts(tcfg: dict[str, Any], need_train: bool = False) -> gcjax.Controller
 
 
 def check_reference_id(name: Any, key: str) -> str:
-    """A reference id that `references.make_reference` knows."""
+    """A reference id: a generic preset or one of a plant's own (`plant_kinds.reference`)."""
     if not isinstance(name, str) or not name:
         raise ConfigError(f"config key {key} = {name!r}: must be a reference id")
     try:
-        references.make_reference(name)
+        plant_kinds.reference(name)
     except (InputError, TypeError) as exc:
         msg = str(exc).splitlines()[0]
         msg = msg[msg.index("must be"):] if "must be" in msg else msg
@@ -212,7 +212,7 @@ def reference_set(plant: Plant, run_refs: Mapping[str, str]) -> references.RefPa
     out = []
     for ch in plant.channels:
         name = run_refs.get(ch) or run_refs.get(alias.get(ch, ""))
-        out.append(_prefixed(f"reference {ch} = {name!r}", references.make_reference, name)
+        out.append(_prefixed(f"reference {ch} = {name!r}", plant_kinds.reference, name)
                    if name else references.make_reference("step", a1=0.0, a2=0.0))
     return loop.stack(out)
 

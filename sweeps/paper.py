@@ -219,7 +219,7 @@ def unreachable_rows(plant: plants_jax.Plant, pp: Any, dt: float, run_names: Seq
     lo, hi = build.acceleration_range(plant, pp, dt)
     out = {}
     for name, refs in zip(run_names, run_refs):
-        p = references.make_reference(refs[plant.channels[0]])
+        p = plant_kinds.reference(refs[plant.channels[0]])
         f = float(p.freq)
         if int(p.kind) not in (references.KIND_SQUARE, references.KIND_SAW,
                                references.KIND_SINE) or f < 0.5:

@@ -8,6 +8,8 @@ its packaged config `COMMAND_X.toml` exists (`with_config`).
 from types import MappingProxyType
 from typing import Any, Callable, Mapping, NamedTuple
 
+from gcjax import references
+from gcjax.references import RefParams
 from plants_jax import Plant, events, fwmav, hexacopter, small
 from sweeps.config import check_choice, packaged
 
@@ -21,6 +23,8 @@ class PlantKind(NamedTuple):
     reference_alias: Mapping = MappingProxyType({})
     #: the paper's own table for this plant (packaged `sweeps/data` CSV; "" = none)
     paper_table: str = ""
+    #: the plant's own reference presets (id -> `make_reference` fields), beside its module
+    references: Mapping = MappingProxyType({})
 
 
 REGISTRY = MappingProxyType({k.name: k for k in (
@@ -28,9 +32,20 @@ REGISTRY = MappingProxyType({k.name: k for k in (
               options=MappingProxyType({"fidelity": ("resolved", "averaged"),
                                         "attitude": ("hold", "free")})),
     PlantKind("hexacopter", hexacopter.hexacopter,
-              reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"})),
+              reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"}),
+              references=MappingProxyType(hexacopter.REFERENCES)),
     PlantKind("vertical_mass", small.vertical_mass),
 )})
+
+
+#: every plant's reference presets (ids are unique across plants; tested)
+REFERENCES = MappingProxyType({rid: fields for kind in REGISTRY.values()
+                               for rid, fields in kind.references.items()})
+
+
+def reference(name: str, **overrides: Any) -> RefParams:
+    """`references.make_reference` over the generic presets and every plant's own."""
+    return references.make_reference(name, presets=REFERENCES, **overrides)
 
 
 def build(exp: Mapping[str, Any]) -> Plant:

@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 
 from gcjax import references as R
+from plants_jax import hexacopter
 
 REF = jax.jit(R.reference)   # one compile per input shape, reused by every test
+HEXA = hexacopter.REFERENCES   # the hexacopter's own presets, beside the plant
 
 
 def r_at(name, t, **kw):
-    r, rdot = REF(jnp.asarray(t, float), R.make_reference(name, **kw))
+    r, rdot = REF(jnp.asarray(t, float), R.make_reference(name, HEXA, **kw))
     return float(r), float(rdot)
 
 
@@ -71,8 +73,8 @@ def test_ids_match_paper_table(paper_csv):
     with open(paper_csv) as f:
         ids = list(dict.fromkeys(row["reference"] for row in csv.DictReader(f)))
     assert set(ids) == set(R.BIFW_REFERENCES) and len(R.BIFW_REFERENCES) == 12
-    assert set(R.HEXA_REFERENCES) == {"altitude", "roll", "pitch"}
-    assert all(k in R.PRESETS for ids in R.HEXA_REFERENCES.values() for k in ids)
+    assert set(hexacopter.REFERENCE_SETS) == {"altitude", "roll", "pitch"}
+    assert all(k in HEXA for ids in hexacopter.REFERENCE_SETS.values() for k in ids)
 
 
 def test_excursion_matches_paper_max_amplitude(paper_csv):
@@ -87,8 +89,8 @@ def test_excursion_matches_paper_max_amplitude(paper_csv):
 
 @pytest.fixture(scope="module")
 def batch():
-    names = R.BIFW_REFERENCES + R.HEXA_REFERENCES["roll"]
-    return names, R.stack_references(names)
+    names = R.BIFW_REFERENCES + hexacopter.REFERENCE_SETS["roll"]
+    return names, R.stack_references(names, HEXA)
 
 
 def test_vmap_mixed_kinds_equals_single(batch):
@@ -96,7 +98,7 @@ def test_vmap_mixed_kinds_equals_single(batch):
     t = jnp.linspace(0.0, 100.0, 997)
     rb, db = jax.jit(jax.vmap(R.reference, in_axes=(None, 0)))(t, stacked)
     for i, name in enumerate(names):
-        r1, d1 = REF(t, R.make_reference(name))
+        r1, d1 = REF(t, R.make_reference(name, HEXA))
         np.testing.assert_array_equal(rb[i], r1)
         np.testing.assert_array_equal(db[i], d1)
     # scalar t under vmap (the loop's use) agrees with the [T] evaluation
@@ -119,7 +121,7 @@ def test_rdot_matches_finite_difference_on_smooth_kinds():
     t = jnp.linspace(0.013, 99.7, 301)
     h = 1e-6
     for name in ("saw1", "sine1", "custom", "hexa_alt_sine01_a1"):
-        p = R.make_reference(name)
+        p = R.make_reference(name, HEXA)
         rp, _ = REF(t + h, p)
         rm, _ = REF(t - h, p)
         _, d = REF(t, p)
@@ -146,7 +148,7 @@ def test_dtype_follows_inputs():
 
 
 def test_scale_reference_to_radians():
-    p = R.scale_reference(R.make_reference("hexa_roll_sq02_pm5"), R.DEG)
+    p = R.scale_reference(R.make_reference("hexa_roll_sq02_pm5", HEXA), R.DEG)
     assert float(REF(1.0, p)[0]) == pytest.approx(5 * math.pi / 180)
     assert float(REF(3.0, p)[0]) == pytest.approx(-5 * math.pi / 180)
 
@@ -177,3 +179,20 @@ def test_bad_input_one_line(call, field):
         call()
     msg = str(err.value)
     assert msg.startswith(field) and "\n" not in msg
+
+
+def test_a_plants_presets_live_beside_it():
+    """The hexacopter's ids are its own (`plants_jax.hexacopter.REFERENCES`): the generic
+    table does not hold them, a plain call names the id in one line, and the experiments
+    resolve them through the plant registry, every id unique across plants."""
+    from gcjax.validate import InputError
+    from sweeps import plant_kinds
+    assert not set(HEXA) & set(R.PRESETS)
+    with pytest.raises(InputError, match="name = 'hexa_alt_step2': must be a reference id"):
+        R.make_reference("hexa_alt_step2")
+    ids = [rid for kind in plant_kinds.REGISTRY.values() for rid in kind.references]
+    assert len(ids) == len(set(ids)) and set(ids) == set(plant_kinds.REFERENCES)
+    assert not set(ids) & set(R.PRESETS)
+    for rid in HEXA:
+        a, b = plant_kinds.reference(rid), R.make_reference(rid, HEXA)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))

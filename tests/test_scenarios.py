@@ -46,7 +46,8 @@ def _case(name):
         cp = loop.stack([pid.make_pid_params(kp=a, ki=b, kd=c, dt=plant.dt)
                          for a, b, c in HEXA_GAINS])
         zero = references.make_reference("step", a1=0.0, a2=0.0)
-        ref = loop.stack([references.make_reference("hexa_alt_step2")] + [zero] * 4)
+        ref = loop.stack([references.make_reference("hexa_alt_step2", hexacopter.REFERENCES)]
+                         + [zero] * 4)
     n_ch = len(plant.channels)
     sc = loop.Scenario(ref, wind.dryden("light"), jax.random.PRNGKey(3),
                        jnp.full((n_ch,), 0.01))
