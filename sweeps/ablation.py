@@ -21,8 +21,8 @@ import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
 import plants_jax
-from sweeps import (ablation_report, build, controller_kinds, execution, lawtune, plant_kinds,
-                    plotting)
+from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
+                    plant_kinds, plotting)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
 from sweeps.config import FREE, load, packaged
 
@@ -216,6 +216,8 @@ def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
     """Tune, evaluate every variant, write the outputs; return the summary."""
     t_start = time.perf_counter()
     p = prepared if prepared is not None else prepare(cfg, quick)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    sid = files.write_study_record(out, "ablation", cfg)
     say(f"ablation: {p['plant'].name}, {len(p['runs'])} runs x {len(p['variants'])} variants, "
         f"{p['steps']} steps of {p['dt']:g} s")
     tuned, tuning = tune_all(p, say)
@@ -242,7 +244,6 @@ def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
         if counter.count != 1:
             raise RuntimeError(f"{name}: traced {counter.count} times, expected one compile")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
     floors = _floors(p)
     tables = ablation_report.write(out, rows, results, p, p["variants"], floors)
@@ -255,7 +256,7 @@ def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
     timings = {**{k: t["wall_s"] for k, t in timing.items()},
                "wall": round(time.perf_counter() - t_start, 2)}
     summary = execution.summary("ablation", cfg, results_doc, timings,
-                                {k: t["traces"] for k, t in timing.items()},
+                                {k: t["traces"] for k, t in timing.items()}, study_id=sid,
                                 config_file=str(config_file))
     execution.atomic_write_json(out / "summary.json", summary)
     return summary

@@ -197,6 +197,22 @@ def run_info() -> dict:
     }
 
 
+def study_id(command: str, cfg: dict[str, Any]) -> str:
+    """A study's identity: its command and config (where it writes and whether it plots
+    are not part of what it computes)."""
+    return fingerprint({"command": command,
+                        "config": {k: v for k, v in cfg.items() if k != "output"}})
+
+
+def write_study_record(out_dir: Path | str, command: str, cfg: dict[str, Any]) -> str:
+    """config.json (the resolved config) and study.json (command, study id), the first
+    files of every study's folder; returns the study id."""
+    sid = study_id(command, cfg)
+    atomic_write_json(os.path.join(out_dir, "config.json"), cfg)
+    atomic_write_json(os.path.join(out_dir, "study.json"), {"command": command, "study_id": sid})
+    return sid
+
+
 def summary(command: str, cfg: dict[str, Any], results: dict[str, Any], timings: dict[str, Any],
             traces: dict[str, int], **run: Any) -> dict[str, Any]:
     """The summary.json of every command: `results` (what was computed) and `run` (the

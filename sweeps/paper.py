@@ -16,7 +16,7 @@ import numpy as np
 
 from gcjax import loop, metrics, references, tracking_floor
 import plants_jax
-from sweeps import build, controller_kinds, execution, plant_kinds, plotting, report
+from sweeps import build, controller_kinds, execution, files, plant_kinds, plotting, report
 from sweeps.config import FREE, ConfigError, load, packaged
 
 #: the kinds' result columns, in the order they run (a fitted kind after its base)
@@ -157,6 +157,8 @@ def run_paper(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
     t_start = time.perf_counter()
     exp = cfg["experiment"]
     p = prepared if prepared is not None else prepare(cfg, quick)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    sid = files.write_study_record(out, "paper", cfg)
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["steps"]
     run_names, run_refs, conditions, runs = (p["run_names"], p["run_refs"], p["conditions"],
                                              p["runs"])
@@ -185,7 +187,6 @@ def run_paper(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
         say(f"  {name:13s} compile {c_s:6.2f} s, run {r_s:6.2f} s")
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     rows = _rows(results, run_names, run_refs, conditions, plant)
     paper_table = report.paper_table(plant_kinds.of(plant).paper_table)
     floors = unreachable_rows(plant, pp, dt, run_names, run_refs)
@@ -201,7 +202,7 @@ def run_paper(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
         results_doc["plots"] = report.paper_plots(out, results, run_names, conditions,
                                                   cfg["paper"], plant)
     timing["wall"] = round(time.perf_counter() - t_start, 3)
-    summary = execution.summary("paper", cfg, results_doc, timing, traces,
+    summary = execution.summary("paper", cfg, results_doc, timing, traces, study_id=sid,
                                 config_file=str(config_file))
     execution.atomic_write_json(out / "summary.json", summary)
     return summary

@@ -34,7 +34,7 @@ import numpy as np
 from gcjax import loop, metrics
 from gcjax.references import RefParams
 from plants_jax import wind as wind_model
-from sweeps import build, config, controller_kinds, execution, plotting
+from sweeps import build, config, controller_kinds, execution, files, plotting
 from sweeps.config import FREE, ConfigError, check_choice
 # a study's pieces, importable from here as one namespace
 from sweeps.paths import (EVENT_SECTIONS, SCENARIO_RANGES, ParamPath,
@@ -323,9 +323,7 @@ def open_study(args: argparse.Namespace, command: str, schema: dict[str, Any],
     execution.check_out_dir(out_dir, flag)
     if not getattr(args, "distributed", False):     # a cluster checks on process 0, below
         execution.check_unlocked(out_dir, flag)
-    # plots and the folder are not part of what is computed; the rest is the study's identity
-    ident = {k: v for k, v in cfg.items() if k != "output"}
-    study_id = execution.fingerprint({"command": command, "config": ident})
+    study_id = files.study_id(command, cfg)
     if resume:
         old = os.path.join(args.resume, "study.json")
         if (os.path.exists(old) and execution.read_json_checked(
@@ -342,9 +340,7 @@ def open_study(args: argparse.Namespace, command: str, schema: dict[str, Any],
     if execution.is_writer():
         execution.acquire_lock(out_dir, flag)
         execution.remove_temp_files(out_dir)
-        execution.atomic_write_json(os.path.join(out_dir, "config.json"), cfg)
-        execution.atomic_write_json(os.path.join(out_dir, "study.json"),
-                                    {"command": command, "study_id": study_id})
+        files.write_study_record(out_dir, command, cfg)
     execution.progress.note(out_dir)
     return Study(cfg, out_dir, resume, study_id, plan)
 

@@ -170,3 +170,15 @@ def test_a_bare_config_name_reads_the_packaged_config(tmp_path, monkeypatch):
     assert config.read_toml("paper_hexacopter_scratch.toml") == {"experiment": {"plant": "fwmav"}}
     with pytest.raises(config.ConfigError, match="--config nope.toml: not found"):
         config.read_toml("nope.toml")
+
+
+def test_the_paper_folder_starts_like_every_study(small_run):
+    """config.json (the resolved config) and study.json (command, study id), as
+    `studies.open_study` writes them; the summary names the same study id."""
+    from sweeps import files
+    out, summary = small_run
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg == json.loads(json.dumps(config.load(paper.SCHEMA, DATA / "paper_small.toml")))
+    record = json.loads((out / "study.json").read_text())
+    assert record == {"command": "paper", "study_id": files.study_id("paper", cfg)}
+    assert summary["run"]["study_id"] == record["study_id"]

@@ -179,25 +179,28 @@ def test_run_chunks_segments_equal_whole_and_trace_each_stage_once(tmp_path):
         "chunk_00000.npz", "chunk_00001.npz", "chunk_00002.npz", "index.json"]
 
 
-def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch):
+@pytest.mark.parametrize("kept", (1, 2, 3))
+def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch, kept):
+    """Killed in chunk 1 after `kept` of its 4 segments: the resume continues from the
+    last one kept (its carry) with every kept segment's records."""
     ref, _ = _toy(tmp_path / "ref", 4)
     out = tmp_path / "crash"
     calls = {"n": 0}
     save = ledger.save_segment
 
-    def crash_after_six(*args):
-        if calls["n"] == 6:                         # chunk 1, after 2 of its 4 segments
+    def crash(*args):
+        if calls["n"] == 4 + kept:                  # chunk 0's four, then chunk 1's
             raise KeyboardInterrupt
         calls["n"] += 1
         save(*args)
-    monkeypatch.setattr(ledger, "save_segment", crash_after_six)
+    monkeypatch.setattr(ledger, "save_segment", crash)
     with pytest.raises(KeyboardInterrupt):
         _toy(out, 4)
     monkeypatch.setattr(ledger, "save_segment", save)
     index = json.load(open(out / "chunks" / "index.json"))
-    assert index["done"] == [0] and index["segments"] == {"1": 2}
+    assert index["done"] == [0] and index["segments"] == {"1": kept}
     res, info = _toy(out, 4)
-    assert info["chunks_done_before"] == 1 and info["segments_done_before"] == 6
+    assert info["chunks_done_before"] == 1 and info["segments_done_before"] == 4 + kept
     assert info["segments_done_before"] + info["segments_run"] == 12
     for k in ref:
         np.testing.assert_array_equal(ref[k], res[k], err_msg=k)
