@@ -214,6 +214,12 @@ def _run_chunk(st, book, i, part, segments, tick, segment_delay):
     return to_host(st.compiled["finish"](carry, whole, part, st.shared))
 
 
+def runs_per_second(segments_run: int, chunk_rows: int, segments: int, elapsed: float) -> float:
+    """The progress bar's rate: whole runs (a chunk's rows through every segment) per
+    second of running."""
+    return segments_run * chunk_rows / segments / max(elapsed, 1e-9)
+
+
 def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, shared, quiet,
                 desc, segments, segment_delay, chunk_delay, t_start):
     """The chunk loop of `run_chunks`: every chunk's horizon in `segments` saved segments
@@ -250,8 +256,8 @@ def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, share
 
     def tick():
         info["segments_run"] += 1
-        rate = info["segments_run"] * chunk_rows / segments / max(time.perf_counter() - t_run,
-                                                                    1e-9)
+        rate = runs_per_second(info["segments_run"], chunk_rows, segments,
+                               time.perf_counter() - t_run)
         bar.set_postfix(runs_per_s=f"{rate:.3g}")
         bar.update(1)
 

@@ -98,13 +98,13 @@ def run(args: argparse.Namespace) -> int:
     build.check_plant_matches(cfg, args.plant)
     out = Path(args.out or f"runs/paper_{args.plant}")
     prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
-    summary = run_paper(cfg, out, quick=args.quick, plots=not args.no_plots,
+    summary = run_study(cfg, out, quick=args.quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,
                         prepared=prepared)
     if not args.quiet:
         print((out / "table.md").read_text())
         plotted = bool(summary["results"].get("plots"))
-        print(f"wrote {out}/ (table.csv, table.md, summary.json"
+        print(f"wrote {out}/ (config.json, study.json, table.csv, table.md, summary.json"
               f"{', plots' if plotted else ''}) in {summary['run']['timings_s']['wall']:.1f} s")
         if not args.no_plots:
             plotting.available()            # one line where matplotlib is missing
@@ -149,7 +149,7 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
                 conditions=conditions, runs=runs, sc=sc, built=built)
 
 
-def run_paper(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: bool = True,
+def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: bool = True,
               say: Callable[..., Any] = print, config_file: Path | str = "",
               prepared: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run every run x condition for every controller kind; write the outputs; return the
@@ -286,4 +286,4 @@ def _counters(results, run_names, conditions):
     return {**out, "diverged_runs": div, "blown_up_runs": blown}
 
 
-__all__ = ["add_arguments", "run", "run_paper", "run_batch", "parse_run", "SCHEMA"]
+__all__ = ["add_arguments", "run", "run_study", "run_batch", "parse_run", "SCHEMA"]

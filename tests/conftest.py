@@ -36,7 +36,7 @@ from shared_data import shared_file  # noqa: E402
 SLOW_MODULES = {"test_studies.py", "test_bench.py", "test_execution.py", "test_installed.py",
                 "test_time_chunks.py"}
 #: a test (or a fixture it uses, defined in its module) that calls one of these is slow
-SLOW_CALLS = ("subprocess.", "cli.main(", "_cli(", "run_paper(", "bench.main(")
+SLOW_CALLS = ("subprocess.", "cli.main(", "_cli(", "paper.run_study(", "bench.main(")
 
 
 def _sources(item):

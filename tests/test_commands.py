@@ -1,7 +1,7 @@
 """Every command is one module and one `cli.COMMANDS` entry (docs/architecture.md,
 "Adding a study"): the module has `add_arguments(parser)` and `run(args) -> int`, and a
-study has its config `SCHEMA` and a `prepare` that makes every check and host-side
-input before anything is written or compiled."""
+study has its config `SCHEMA`, a `prepare` that makes every check and host-side input
+before anything is written or compiled, and a `run_study` that computes and writes."""
 import argparse
 import importlib
 import inspect
@@ -24,8 +24,8 @@ def test_each_command_is_one_module_with_its_arguments_and_run(name):
 
 
 @pytest.mark.parametrize("name", STUDIES)
-def test_each_study_has_a_schema_and_a_prepare(name):
+def test_each_study_has_a_schema_a_prepare_and_a_run_study(name):
     module = importlib.import_module(cli.COMMANDS[name][0])
     assert isinstance(module.SCHEMA, dict) and "experiment" in module.SCHEMA
-    params = list(inspect.signature(module.prepare).parameters)
-    assert params[0] == "cfg"
+    assert list(inspect.signature(module.prepare).parameters)[0] == "cfg"
+    assert callable(module.run_study)

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def small_run(tmp_path_factory):
     cfg = config.load(paper.SCHEMA, DATA / "paper_small.toml")
     out = tmp_path_factory.mktemp("paper")
-    summary = paper.run_paper(cfg, out, quick=True, plots=True, say=lambda *a: None)
+    summary = paper.run_study(cfg, out, quick=True, plots=True, say=lambda *a: None)
     return out, summary
 
 
@@ -144,10 +144,10 @@ def test_unreachable_rows_are_the_fast_periodic_references():
 def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypatch, capsys):
     """Without matplotlib the job runs, says the plots were skipped and why, and does
     not list them among what it wrote."""
-    def fake_run_paper(cfg, out, **kw):
+    def fake_run_study(cfg, out, **kw):
         (Path(out) / "table.md").write_text("| table |\n")
         return {"results": {"plots": []}, "run": {"timings_s": {"wall": 1.0}}}
-    monkeypatch.setattr(paper, "run_paper", fake_run_paper)
+    monkeypatch.setattr(paper, "run_study", fake_run_study)
     monkeypatch.setattr(paper.execution, "claim_out_dir",
                         lambda out, prepare: Path(out).mkdir(parents=True))
     real = importlib.util.find_spec
@@ -156,7 +156,8 @@ def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypat
     from sweeps import cli
     assert cli.main(["paper", "--plant", "fwmav", "--out", str(tmp_path / "o")]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert lines[-2].startswith(f"wrote {tmp_path / 'o'}/ (table.csv, table.md, summary.json)")
+    assert lines[-2].startswith(f"wrote {tmp_path / 'o'}/ (config.json, study.json, "
+                                "table.csv, table.md, summary.json)")
     assert lines[-1] == "plots skipped: matplotlib is not installed (pip install 'gcjax[plot]')"
 
 

@@ -305,3 +305,15 @@ def test_segmented_progress_bar_only_when_not_quiet(tmp_path, capsys):
                              quiet=quiet, time_segments=4, desc="segbar")
         err = capsys.readouterr().err
         assert ("segbar" in err and "seg" in err) == (not quiet), (quiet, err)
+
+
+def test_the_progress_bar_counts_segments_and_rates_whole_runs(tmp_path, capsys):
+    """With 3 chunks of 4 segments the bar runs to 12/12 (resumed: from what was kept);
+    its rate counts a run once, over all its segments."""
+    execution.run_chunks(_toy_split(), _BATCH, out_dir=str(tmp_path / "bar"), chunk_size=3,
+                         study_id="toy", shared=np.asarray(2.0), quiet=False,
+                         time_segments=4, desc="toybar")
+    err = capsys.readouterr().err
+    assert "12/12" in err and "runs_per_s=" in err
+    assert execution.runs_per_second(8, 3, 4, 2.0) == 3.0      # 2 chunks of 3 rows in 2 s
+    assert execution.runs_per_second(1, 3, 1, 0.0) == 3e9      # no time yet: bounded
