@@ -120,16 +120,20 @@ def _obs(e, edot):
     return gcjax.make_obs(e, edot, 0.0, 0.0, False)
 
 
+def _fresh_pair(spec_kw, pkw):
+    """(spec, params, controller, reference, initial state) of one configuration."""
+    spec = gcjax.GSpec(**spec_kw)
+    params = gcjax.make_params(spec, **pkw)
+    ctrl = gcjax.g_controller(spec)
+    return spec, params, ctrl, RefController(**spec_kw, **{**DEFAULTS, **pkw}), ctrl.init(params)
+
+
 def _two_unit_rules(mode, merge=False, **pkw_extra):
     """(spec, params, controller, reference, state) after TWO_RULES grew a rule each in
     both, every rule then given unit width (Σ⁻¹ = I), rho_b = 1/2."""
     spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode, merge=merge)
     pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "g": 1e-3, "z_scale": (1.0, 1.0), **pkw_extra}
-    spec = gcjax.GSpec(**spec_kw)
-    params = gcjax.make_params(spec, **pkw)
-    ctrl = gcjax.g_controller(spec)
-    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
-    state = ctrl.init(params)
+    spec, params, ctrl, ref, state = _fresh_pair(spec_kw, pkw)
     for e, de in TWO_RULES:
         state, _, info_j = ctrl.update(state, _obs(e, de), params)
         _, info_r = ref.step(e, de)
@@ -192,11 +196,7 @@ def test_case_three_shrink_is_capped_at_64_stages(mode):
     k_win^64 a step."""
     spec_kw = dict(capacity=3, features=("e", "edot"), g_mode=mode)
     pkw = {**BASE, "rho_a": 0.5, "rho_b": 1e-3, "k_win": 1.01}
-    spec = gcjax.GSpec(**spec_kw)
-    params = gcjax.make_params(spec, **pkw)
-    ctrl = gcjax.g_controller(spec)
-    ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
-    state = ctrl.init(params)
+    _, params, ctrl, ref, state = _fresh_pair(spec_kw, pkw)
     obs = gcjax.make_obs(0.2, 0.1, 0.0, 0.0, False)
     precs = []
     for _ in range(3):
@@ -289,11 +289,7 @@ def test_growth_on_a_tie_of_the_density_test(mode):
     spec_kw = dict(capacity=4, features=("e", "edot"), g_mode=mode)
     for g, grows in ((0.5, True), (float(np.nextafter(0.5, 1.0)), False)):
         pkw = {**BASE, "rho_a": 0.5, "rho_b": 0.5, "k_fs": 1.0, "g": g, "z_scale": (1.0, 1.0)}
-        spec = gcjax.GSpec(**spec_kw)
-        params = gcjax.make_params(spec, **pkw)
-        ctrl = gcjax.g_controller(spec)
-        ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
-        state = ctrl.init(params)
+        _, params, ctrl, ref, state = _fresh_pair(spec_kw, pkw)
         for e, de in TWO_RULES:
             state, u_j, info_j = ctrl.update(state, _obs(e, de), params)
             u_r, info_r = ref.step(e, de)
