@@ -7,10 +7,12 @@ law gets the same procedure and budget (`sweeps/lawtune.py`) on the training
 references without wind: the PID, the fixed sliding-gain law, the fixed
 feedforward + feedback law, the learner's rates γ (with its own laws and with the
 paper's). The hindsight oracle is the fixed law tuned on each held-out reference
-itself: reported, never used for a choice. Writes ablation.csv, ablation.md,
-diagnostics.npz, summary.json and plots (docs/learning.md).
+itself: reported, never used for a choice. Each tuned law and each variant's batch is
+kept as it finishes, so `--resume OUT` after a kill goes on from there. Writes
+ablation.csv, ablation.md, diagnostics.npz, summary.json and plots (docs/learning.md).
 """
 import argparse
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -22,9 +24,9 @@ import numpy as np
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
 import plants_jax
 from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
-                    plant_kinds, plotting)
+                    plant_kinds, plotting, resume)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
-from sweeps.config import FREE, load, packaged
+from sweeps.config import FREE, ConfigError, load, packaged
 
 SCHEMA = {
     "experiment": {**build.EXPERIMENT_SCHEMA, "quick_horizon": 20.0},
@@ -42,39 +44,84 @@ SCHEMA = {
     # the built controller kinds' sections: the learner (variant "g_full") and the baselines
     **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
 }
+#: what a resumed study keeps: each variant's batch, and every tuned law's values
+BATCHES, TUNED = "batches", "tuned.json"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # the reference sets are altitude references: the flapping MAV's one loop
-    p.add_argument("--plant", choices=plant_kinds.with_config("ablation"), default="fwmav")
+    p.add_argument("--plant", choices=plant_kinds.with_config("ablation"), default=None,
+                   help="the plant (default: fwmav; with --resume, the study's)")
     p.add_argument("--config", default=None,
                    help="TOML config (default: configs/ablation_PLANT.toml)")
     p.add_argument("--out", default=None, help="output folder (default: runs/ablation_PLANT)")
     p.add_argument("--quick", action="store_true",
                    help="short horizon and a small tuning grid (a smoke run)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    resume.add_argument(p, "ablation")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
+
+
+class Kept:
+    """The tuned laws of this study in `OUT/tuned.json`, written as each law finishes: a
+    resumed study takes a kept law's values instead of tuning it again."""
+
+    def __init__(self, out: Path, study_id: str, resume: bool):
+        self.path, self.study_id = out / TUNED, study_id
+        old = {}
+        if resume and self.path.exists():
+            try:
+                old = files.read_json_checked(self.path, TUNED)
+            except ConfigError:
+                execution.note(f"{TUNED} in {out}: damaged (not a JSON object); tuning every "
+                               f"law again")
+        laws = old.get("laws") if old.get("study_id") == study_id else None
+        self.laws = {k: v for k, v in laws.items() if _intact(v)} if isinstance(laws, dict) else {}
+        if self.laws:
+            execution.progress.note(str(out), len(self.laws), None, "tuned laws")
+
+    def get(self, name: str) -> dict[str, Any] | None:
+        return self.laws.get(name)
+
+    def put(self, name: str, entry: dict[str, Any]) -> None:
+        self.laws[name] = entry
+        files.atomic_write_json(self.path, {"study_id": self.study_id, "laws": self.laws})
+        execution.progress.note(str(self.path.parent), len(self.laws), None, "tuned laws")
+
+
+def _intact(entry):
+    """A kept law's entry has its values, its evaluations and its time."""
+    return (isinstance(entry, dict) and isinstance(entry.get("best"), list)
+            and isinstance(entry.get("evaluations"), int)
+            and isinstance(entry.get("wall_s"), (int, float)))
 
 
 def _subset(sc, idx):
     return jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], sc)
 
 
-def _tune_law(p, cost_fn, base, axes, scenarios, name, info, say):
-    """One law through `lawtune.tune`; its tuned params, its record in `info`."""
-    t0 = time.perf_counter()
-    best, cost, n = lawtune.tune(cost_fn, base, axes, scenarios, points=p["points"],
-                                 rounds=p["rounds"], shrink=p["shrink"], say=say, name=name)
-    info[name] = {"axes": [f"{a.field}[{a.index}]" if a.index is not None else a.field
-                           for a in axes],
-                  "best": np.asarray(best).tolist(), "train_cost": np.asarray(cost).tolist(),
-                  "evaluations": n, "wall_s": round(time.perf_counter() - t0, 2)}
-    return lawtune.set_values(base, axes, jnp.asarray(best))
+def _tune_law(p, cost_fn, base, axes, scenarios, name, info, say, kept):
+    """One law through `lawtune.tune` (or its values from `kept`); its tuned params, its
+    record in `info`."""
+    if kept.get(name) is None:
+        t0 = time.perf_counter()
+        best, cost, n = lawtune.tune(cost_fn, base, axes, scenarios, points=p["points"],
+                                     rounds=p["rounds"], shrink=p["shrink"], say=say, name=name)
+        kept.put(name, {"axes": [f"{a.field}[{a.index}]" if a.index is not None else a.field
+                                 for a in axes],
+                        "best": np.asarray(best).tolist(),
+                        "train_cost": np.asarray(cost).tolist(), "evaluations": n,
+                        "wall_s": round(time.perf_counter() - t0, 2)})
+    info[name] = kept.get(name)
+    return lawtune.set_values(base, axes, jnp.asarray(np.asarray(info[name]["best"])))
 
 
-def tune_all(p: dict[str, Any],
-             say: Callable[..., Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+def tune_all(p: dict[str, Any], say: Callable[..., Any],
+             kept: Kept) -> tuple[dict[str, Any], dict[str, Any]]:
     """Tuned params of the chosen variants' laws, on the training runs without wind (the
-    oracle: per held-out reference). Returns ({variant: params}, {variant: record})."""
+    oracle: per held-out reference), each law kept in `kept` as it is done. Returns
+    ({variant: params}, {variant: record})."""
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["tune_steps"]
     want, rng, train = set(p["variants"]), p["ranges"], p["train_sc"]
     out, info = {}, {}
@@ -83,46 +130,53 @@ def tune_all(p: dict[str, Any],
         axes = [lawtune.Axis(f, None, *rng["pid_range"])
                 for f in controller_kinds.REGISTRY[name].gains]
         out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes), base,
-                              axes, train, name, info, say)
+                              axes, train, name, info, say, kept)
     sl_cost = lawtune.make_cost(plant, sliding_law.sliding_controller(), pp, steps, dt)
     axes_a = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
     fixed_cost = sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle"} else None
     if want & {"fixed_law", "fixed_ff_fb"}:
         out["fixed_law"] = _tune_law(p, fixed_cost, p["sliding"], axes_a, train, "fixed_law",
-                                     info, say)
+                                     info, say, kept)
     if "fixed_ff_fb" in want:   # feedback centred on the fixed law's optimum
         alpha = np.asarray(out["fixed_law"].alpha)[0]
         axes = [lawtune.Axis("alpha", j, float(alpha[j]), rng["alpha_range"][1] / 2)
                 for j in range(3)] + [lawtune.Axis("k_ff", j, *rng["ff_range"]) for j in range(2)]
         out["fixed_ff_fb"] = _tune_law(p, sl_cost(axes), p["sliding"], axes, train,
-                                       "fixed_ff_fb", info, say)
+                                       "fixed_ff_fb", info, say, kept)
     axes_g = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
     for name in ("g_full", "g_paper_laws"):
         if name in want or (name == "g_full" and want & set(LEARN)):
             ctrl, base = p["variants_g"][name]
             out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
-                                  base, axes_g, train, name, info, say)
+                                  base, axes_g, train, name, info, say, kept)
     for name in want & set(LEARN):
         out[name] = out["g_full"]
     if "oracle" in want:
-        out["oracle"], info["oracle"] = _tune_oracle(p, fixed_cost, axes_a)
+        out["oracle"], info["oracle"] = _tune_oracle(p, fixed_cost, axes_a, kept)
         say(f"  tune oracle: {len(out['oracle'])} held-out references in "
             f"{info['oracle']['wall_s']} s")
     return out, info
 
 
-def _tune_oracle(p, fixed_cost, axes):
-    """The fixed law tuned on each held-out reference itself (no wind): hindsight."""
-    t0 = time.perf_counter()
-    oracle, n_total = {}, 0
+def _tune_oracle(p, fixed_cost, axes, kept):
+    """The fixed law tuned on each held-out reference itself (no wind): hindsight. Each
+    reference's values are kept in `kept` as "oracle REF"."""
+    oracle, n_total, wall = {}, 0, 0.0
     for ref in p["sets"]["heldout"]:
-        one = scenarios(p["plant"], [("heldout", ref, "none")], p["gust"], p["turb"], 0)
-        best, _, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, points=p["points"],
-                                  rounds=p["rounds"], shrink=p["shrink"])
-        oracle[ref] = lawtune.set_values(p["sliding"], axes, jnp.asarray(best))
-        n_total += n
+        name = f"oracle {ref}"
+        if kept.get(name) is None:
+            t0 = time.perf_counter()
+            one = scenarios(p["plant"], [("heldout", ref, "none")], p["gust"], p["turb"], 0)
+            best, _, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, points=p["points"],
+                                      rounds=p["rounds"], shrink=p["shrink"])
+            kept.put(name, {"best": np.asarray(best).tolist(), "evaluations": n,
+                            "wall_s": time.perf_counter() - t0})
+        entry = kept.get(name)
+        oracle[ref] = lawtune.set_values(p["sliding"], axes,
+                                         jnp.asarray(np.asarray(entry["best"])))
+        n_total, wall = n_total + entry["evaluations"], wall + entry["wall_s"]
     return oracle, {"per_reference": {r: np.asarray(v.alpha).tolist() for r, v in oracle.items()},
-                    "evaluations": n_total, "wall_s": round(time.perf_counter() - t0, 2)}
+                    "evaluations": n_total, "wall_s": round(wall, 2)}
 
 
 def with_sums(ctrl: Controller) -> Controller:
@@ -170,11 +224,13 @@ def _diag(state):
 
 
 def evaluate(p: dict[str, Any], ctrl: Controller, params: Any, sc: loop.Scenario,
-             counter: execution.TraceCounter, per_run: bool = False
-             ) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
-    """One vmapped batch (`params` shared, or one per run with `per_run`): per-run RMSE,
-    divergence, the error trace and per-window diagnostics; `counter` (an
-    execution.TraceCounter) counts its traces."""
+             out_dir: Path | str, study_id: str, per_run: bool = False
+             ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]],
+                        dict[str, Any]]:
+    """One vmapped batch (`params` shared, or one per run with `per_run`) as one chunk of
+    the chunk engine, kept in `out_dir` (`execution.run_whole_batch`): per-run RMSE,
+    divergence, the error trace and per-window diagnostics, and the engine's info (its
+    trace count: one, or none for a kept batch)."""
     plant, pp, dt, steps, window = p["plant"], p["pp"], p["dt"], p["steps"], p["window"]
     sim = loop.build_simulate(plant, with_sums(ctrl), physics=plants_jax.physics,
                               horizon_steps=steps, dt=dt)
@@ -191,7 +247,16 @@ def evaluate(p: dict[str, Any], ctrl: Controller, params: Any, sc: loop.Scenario
         tr = sim.finish(c, loop.Records(*rec))
         return loop.rmse(tr), tr.diverged, tr.e, diag
 
-    return jax.jit(jax.vmap(counter.wrap(one), in_axes=(0 if per_run else None, 0)))(params, sc)
+    if per_run:
+        def batch(rows, _):
+            return jax.vmap(one)(*rows)
+        rows, shared = (params, sc), None
+    else:
+        def batch(rows, cp):
+            return jax.vmap(one, in_axes=(None, 0))(cp, rows)
+        rows, shared = sc, params
+    return execution.run_whole_batch(batch, rows, shared=shared, out_dir=str(out_dir),
+                                     study_id=study_id, desc=f"ablation.{Path(out_dir).name}")
 
 
 def _floors(p):
@@ -212,38 +277,22 @@ def _kind_ctrl(p, name):
 
 def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: bool = True,
               say: Callable[..., Any] = print, config_file: Path | str = "",
-              prepared: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Tune, evaluate every variant, write the outputs; return the summary."""
+              prepared: dict[str, Any] | None = None, resume: bool = False) -> dict[str, Any]:
+    """Tune, evaluate every variant, write the outputs; return the summary. Each tuned law
+    is kept in `OUT/tuned.json` and each variant's batch in `OUT/batches/VARIANT/` as it
+    finishes: `resume` keeps them (else a new study starts over)."""
     t_start = time.perf_counter()
     p = prepared if prepared is not None else prepare(cfg, quick)
-    Path(out).mkdir(parents=True, exist_ok=True)
-    sid = files.write_study_record(out, "ablation", cfg)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        shutil.rmtree(out / BATCHES, ignore_errors=True)
+        (out / TUNED).unlink(missing_ok=True)
+    sid = files.write_study_record(out, "ablation", cfg, quick=bool(quick))
     say(f"ablation: {p['plant'].name}, {len(p['runs'])} runs x {len(p['variants'])} variants, "
         f"{p['steps']} steps of {p['dt']:g} s")
-    tuned, tuning = tune_all(p, say)
-    late = int(round(p["late_after"] / p["dt"]))
-    results, timing = {}, {}
-    for name in p["variants"]:
-        t0 = time.perf_counter()
-        counter = execution.TraceCounter()
-        ctrl = _kind_ctrl(p, name)
-        if name == "oracle":
-            idx = [i for i, (s, _, _) in enumerate(p["runs"]) if s == "heldout"]
-            params = loop.stack([tuned["oracle"][p["runs"][i][1]] for i in idx])
-            res = evaluate(p, ctrl, params, _subset(p["sc"], idx), counter, per_run=True)
-        else:
-            idx = list(range(len(p["runs"])))
-            res = evaluate(p, ctrl, tuned[name], p["sc"], counter)
-        rmse, diverged, e, diag = jax.block_until_ready(res)
-        e = np.asarray(e)[..., 0]
-        results[name] = dict(idx=idx, rmse=np.asarray(rmse)[:, 0], diverged=np.asarray(diverged),
-                             late=np.sqrt(np.mean(e[:, late:] ** 2, axis=1)),
-                             diag=jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :, 0], diag))
-        timing[name] = {"wall_s": round(time.perf_counter() - t0, 2), "traces": counter.count}
-        say(f"  {name:22s} {timing[name]['wall_s']:7.2f} s")
-        if counter.count != 1:
-            raise RuntimeError(f"{name}: traced {counter.count} times, expected one compile")
-    out = Path(out)
+    tuned, tuning = tune_all(p, say, Kept(out, sid, resume))
+    results, timing = _evaluate_all(p, tuned, out, sid, say)
     rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
     floors = _floors(p)
     tables = ablation_report.write(out, rows, results, p, p["variants"], floors)
@@ -257,20 +306,59 @@ def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
                "wall": round(time.perf_counter() - t_start, 2)}
     summary = execution.summary("ablation", cfg, results_doc, timings,
                                 {k: t["traces"] for k, t in timing.items()}, study_id=sid,
-                                config_file=str(config_file))
+                                config_file=str(config_file), resumed=bool(resume))
     execution.atomic_write_json(out / "summary.json", summary)
     return summary
 
 
+def _evaluate_all(p, tuned, out, sid, say):
+    """Every variant's batch with its tuned params: ({variant: results}, {variant:
+    timing}). A variant that traces more than once is an error."""
+    late = int(round(p["late_after"] / p["dt"]))
+    results, timing = {}, {}
+    for name in p["variants"]:
+        t0 = time.perf_counter()
+        ctrl = _kind_ctrl(p, name)
+        try:
+            if name == "oracle":
+                idx = [i for i, (s, _, _) in enumerate(p["runs"]) if s == "heldout"]
+                params = loop.stack([tuned["oracle"][p["runs"][i][1]] for i in idx])
+                res, info = evaluate(p, ctrl, params, _subset(p["sc"], idx),
+                                     out / BATCHES / name, sid, per_run=True)
+            else:
+                idx = list(range(len(p["runs"])))
+                res, info = evaluate(p, ctrl, tuned[name], p["sc"], out / BATCHES / name, sid)
+        finally:
+            # the Ctrl-C line names the ablation's folder and counts variants, not chunks
+            execution.progress.note(str(out), len(results), len(p["variants"]),
+                                    "variant batches (and every tuned law)")
+        rmse, diverged, e, diag = res
+        e = np.asarray(e)[..., 0]
+        results[name] = dict(idx=idx, rmse=np.asarray(rmse)[:, 0], diverged=np.asarray(diverged),
+                             late=np.sqrt(np.mean(e[:, late:] ** 2, axis=1)),
+                             diag=jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :, 0], diag))
+        timing[name] = {"wall_s": round(time.perf_counter() - t0, 2), "traces": info["traces"]}
+        say(f"  {name:22s} {timing[name]['wall_s']:7.2f} s"
+            f"{' (kept from the resumed study)' if info['traces'] == 0 else ''}")
+        if info["traces"] > 1:
+            raise RuntimeError(f"{name}: traced {info['traces']} times, expected one compile")
+    return results, timing
+
+
 def run(args: argparse.Namespace) -> int:
-    path = args.config or packaged(f"ablation_{args.plant}.toml")
-    cfg = load(SCHEMA, path, args.set)
-    build.check_plant_matches(cfg, args.plant)
-    out = Path(args.out or f"runs/ablation_{args.plant}")
-    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
-    summary = run_study(cfg, out, quick=args.quick, plots=not args.no_plots,
+    if args.resume:
+        cfg, quick, path = resume.resumed(args, "ablation", SCHEMA)
+        out = Path(args.resume)
+    else:
+        plant = args.plant or "fwmav"
+        path, quick = args.config or packaged(f"ablation_{plant}.toml"), args.quick
+        cfg = load(SCHEMA, path, args.set)
+        build.check_plant_matches(cfg, plant)
+        out = Path(args.out or f"runs/ablation_{plant}")
+    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
+    summary = run_study(cfg, out, quick=quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,
-                        prepared=prepared)
+                        prepared=prepared, resume=bool(args.resume))
     if not args.quiet:
         print((out / "ablation.md").read_text())
         print(f"wrote {out}/ in {summary['run']['timings_s']['wall']:.1f} s")

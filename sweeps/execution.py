@@ -133,6 +133,28 @@ def run_chunks(fn: TimeSplit | Callable[[Any, Any], dict[str, Any]], batch: Any,
                        segment_delay=segment_delay, chunk_delay=chunk_delay, t_start=t_start)
 
 
+def run_whole_batch(fn: Callable[[Any, Any], Any], batch: Any, *, out_dir: str, study_id: str,
+                    shared: Any = None, desc: str = "batch") -> tuple[Any, dict[str, Any]]:
+    """`fn(batch, shared) -> pytree` over the whole batch as ONE chunk of `run_chunks`, for
+    a job that needs every row's whole result at once (traces for plots and fits): the
+    result is kept in `out_dir` like any chunk's, so a resumed study reuses it. Returns
+    (the result as host arrays, `run_chunks`' info)."""
+    def chunk(rows, sh):
+        return _by_path(fn(rows, sh))
+
+    res, info = run_chunks(chunk, batch, out_dir=out_dir, chunk_size=n_rows_of(batch),
+                           study_id=study_id, shared=shared, quiet=True, desc=desc)
+    shape = jax.eval_shape(fn, batch, shared)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shape),
+                                        [res[k] for k in _by_path(shape)]), info
+
+
+def _by_path(tree):
+    """{path: leaf} of a pytree in its flattening order (the names in a chunk's file)."""
+    return {jax.tree_util.keystr(path): leaf
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
 def _gather(out_dir, n_chunks, info, t_start):
     """Every chunk's results from its file, concatenated (after every process is done)."""
     if jax.process_count() > 1:
@@ -283,5 +305,6 @@ __all__ = ["atomic_write", "atomic_write_text", "atomic_write_json", "atomic_sav
            "load_npz", "fingerprint", "add_distributed_arguments", "initialize_distributed",
            "is_writer", "batch_mesh", "to_global", "to_host", "run_info", "TraceCounter",
            "compile_once", "memory_bytes", "abstract", "rows", "pad_rows", "n_rows_of",
-           "TimeSplit", "whole_run", "check_segments", "run_chunks", "stop_on_exists", "summary",
+           "TimeSplit", "whole_run", "check_segments", "run_chunks", "run_whole_batch",
+           "stop_on_exists", "summary",
            "INDEX", "CHUNK_DIR"]

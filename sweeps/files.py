@@ -197,19 +197,21 @@ def run_info() -> dict:
     }
 
 
-def study_id(command: str, cfg: dict[str, Any]) -> str:
-    """A study's identity: its command and config (where it writes and whether it plots
-    are not part of what it computes)."""
-    return fingerprint({"command": command,
+def study_id(command: str, cfg: dict[str, Any], **options: Any) -> str:
+    """A study's identity: its command, config and the command-line options that change
+    what it computes (where it writes and whether it plots are not part of it)."""
+    return fingerprint({"command": command, **options,
                         "config": {k: v for k, v in cfg.items() if k != "output"}})
 
 
-def write_study_record(out_dir: Path | str, command: str, cfg: dict[str, Any]) -> str:
-    """config.json (the resolved config) and study.json (command, study id), the first
-    files of every study's folder; returns the study id."""
-    sid = study_id(command, cfg)
+def write_study_record(out_dir: Path | str, command: str, cfg: dict[str, Any],
+                       **options: Any) -> str:
+    """config.json (the resolved config) and study.json (command, options, study id), the
+    first files of every study's folder; returns the study id."""
+    sid = study_id(command, cfg, **options)
     atomic_write_json(os.path.join(out_dir, "config.json"), cfg)
-    atomic_write_json(os.path.join(out_dir, "study.json"), {"command": command, "study_id": sid})
+    atomic_write_json(os.path.join(out_dir, "study.json"),
+                      {"command": command, **options, "study_id": sid})
     return sid
 
 

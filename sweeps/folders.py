@@ -23,9 +23,11 @@ class _Progress:
         self.out_dir, self.done, self.total, self.unit = None, None, None, "chunks"
 
     def note(self, out_dir=None, done=None, total=None, unit=None):
+        """Where the study writes; how many of how many units it has kept (a total of None:
+        the count alone)."""
         if out_dir is not None:
             self.out_dir = out_dir
-        if total is not None:
+        if done is not None:
             self.done, self.total = done, total
         if unit is not None:
             self.unit = unit
@@ -33,10 +35,11 @@ class _Progress:
     def interrupted_line(self):
         if self.out_dir is None:
             return "interrupted; nothing kept"
-        if self.total is None:
-            return f"interrupted; nothing computed kept yet; resume with --resume {self.out_dir}"
-        return (f"interrupted; {self.done} of {self.total} {self.unit} kept; resume with "
-                f"--resume {self.out_dir}")
+        resume = f"resume with --resume {self.out_dir}"
+        if not self.done and self.total is None:
+            return f"interrupted; nothing computed kept yet; {resume}"
+        of = "" if self.total is None else f" of {self.total}"
+        return f"interrupted; {self.done}{of} {self.unit} kept; {resume}"
 
 
 progress = _Progress()

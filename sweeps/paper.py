@@ -1,10 +1,13 @@
 """`python -m sweeps paper`: PID, TS fuzzy and the G-controller on the paper's references.
 
 Every reference x {no gust, gust} runs as one vmapped batch per controller kind
-(one compile each, asserted). The TS baseline is trained on the PID batch's
-no-gust data before it runs. Writes table.csv, table.md, summary.json and plots.
+(one compile each, asserted), each one chunk of the chunk engine, kept in
+OUT/batches/KIND/ as it finishes, so `--resume OUT` after a kill keeps the finished
+kinds. The TS baseline is trained on the PID batch's no-gust data before it runs.
+Writes config.json, study.json, table.csv, table.md, summary.json and plots.
 """
 import argparse
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -16,13 +19,16 @@ import numpy as np
 
 from gcjax import loop, metrics, references, tracking_floor
 import plants_jax
-from sweeps import build, controller_kinds, execution, files, plant_kinds, plotting, report
+from sweeps import (build, controller_kinds, execution, files, plant_kinds, plotting, report,
+                    resume)
 from sweeps.config import FREE, ConfigError, load, packaged
 
 #: the kinds' result columns, in the order they run (a fitted kind after its base)
 CONTROLLERS = tuple(k.column for k in controller_kinds.REGISTRY.values())
 METRICS = ("rmse", "rmse_late", "rise_time", "settling_time")
 PAPER_METRIC = {"rmse": "rmse", "rise_time": "rise_time_s", "settling_time": "settling_time_s"}
+#: each kind's batch is kept in OUT/batches/KIND/ (the chunk engine's files)
+BATCHES = "batches"
 
 SCHEMA = {
     "experiment": {**build.EXPERIMENT_SCHEMA, "quick_horizon": 20.0},
@@ -44,12 +50,14 @@ SCHEMA = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default="fwmav")
+    p.add_argument("--plant", choices=plant_kinds.with_config("paper"), default=None,
+                   help="the plant (default: fwmav; with --resume, the study's)")
     p.add_argument("--config", default=None, help="TOML config (default: configs/paper_PLANT.toml)")
     p.add_argument("--out", default=None, help="output folder (default: runs/paper_PLANT)")
     p.add_argument("--quick", action="store_true", help="short horizon (experiment.quick_horizon)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set g.params.g0=5")
+    resume.add_argument(p, "paper")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
 
@@ -73,18 +81,19 @@ def parse_run(name: str, channels: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def run_batch(sim: loop.Simulator, pp: Any, cp: Any, sc: loop.Scenario
-              ) -> tuple[loop.Trace, dict[str, jax.Array], float, float, int]:
-    """jit(vmap(sim)) over the scenario axis: (traces, metrics, compile_s, run_s, n_traces)."""
-    counter = execution.TraceCounter()
-    fn = jax.jit(jax.vmap(counter.wrap(lambda c, s: _with_metrics(sim, pp, c, s)),
-                          in_axes=(None, 0)))
-    t0 = time.perf_counter()
-    compiled = fn.lower(cp, sc).compile()
-    t1 = time.perf_counter()
-    trace, mets = jax.block_until_ready(compiled(cp, sc))
-    t2 = time.perf_counter()
-    return trace, mets, t1 - t0, t2 - t1, counter.count
+def run_kind(sim: loop.Simulator, pp: Any, cp: Any, sc: loop.Scenario, out_dir: Path | str,
+             study_id: str) -> tuple[loop.Trace, dict[str, np.ndarray], float, float, int]:
+    """One kind's batch, vmapped over the scenario axis, as one chunk of the chunk engine
+    (`execution.run_whole_batch`): its traces and metrics are kept in `out_dir`, so a
+    resumed study keeps a finished kind. Returns (traces, metrics, compile_s, run_s,
+    traces counted); a kept kind compiles and traces nothing."""
+    def batch(rows, cp):
+        return jax.vmap(lambda s: _with_metrics(sim, pp, cp, s))(rows)
+
+    (trace, mets), info = execution.run_whole_batch(batch, sc, shared=cp, out_dir=str(out_dir),
+                                                    study_id=study_id,
+                                                    desc=f"paper.{Path(out_dir).name}")
+    return trace, mets, info["compile_s"], info["run_s"], info["traces"]
 
 
 def _with_metrics(sim, pp, cp, sc):
@@ -93,14 +102,19 @@ def _with_metrics(sim, pp, cp, sc):
 
 
 def run(args: argparse.Namespace) -> int:
-    path = args.config or default_config(args.plant)
-    cfg = load(SCHEMA, path, args.set)
-    build.check_plant_matches(cfg, args.plant)
-    out = Path(args.out or f"runs/paper_{args.plant}")
-    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=args.quick))
-    summary = run_study(cfg, out, quick=args.quick, plots=not args.no_plots,
+    if args.resume:
+        cfg, quick, path = resume.resumed(args, "paper", SCHEMA)
+        out = Path(args.resume)
+    else:
+        plant = args.plant or "fwmav"
+        path, quick = args.config or default_config(plant), args.quick
+        cfg = load(SCHEMA, path, args.set)
+        build.check_plant_matches(cfg, plant)
+        out = Path(args.out or f"runs/paper_{plant}")
+    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
+    summary = run_study(cfg, out, quick=quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,
-                        prepared=prepared)
+                        prepared=prepared, resume=bool(args.resume))
     if not args.quiet:
         print((out / "table.md").read_text())
         plotted = bool(summary["results"].get("plots"))
@@ -151,42 +165,31 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
 
 def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: bool = True,
               say: Callable[..., Any] = print, config_file: Path | str = "",
-              prepared: dict[str, Any] | None = None) -> dict[str, Any]:
+              prepared: dict[str, Any] | None = None, resume: bool = False) -> dict[str, Any]:
     """Run every run x condition for every controller kind; write the outputs; return the
-    summary (`execution.summary`: results, run)."""
+    summary (`execution.summary`: results, run). Each kind's batch is kept in
+    `out/batches/KIND/` as it finishes: `resume` keeps the finished ones (else a new
+    study starts over)."""
     t_start = time.perf_counter()
-    exp = cfg["experiment"]
     p = prepared if prepared is not None else prepare(cfg, quick)
-    Path(out).mkdir(parents=True, exist_ok=True)
-    sid = files.write_study_record(out, "paper", cfg)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        shutil.rmtree(out / BATCHES, ignore_errors=True)
+    sid = files.write_study_record(out, "paper", cfg, quick=bool(quick))
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["steps"]
     run_names, run_refs, conditions, runs = (p["run_names"], p["run_refs"], p["conditions"],
                                              p["runs"])
-    sc = p["sc"]
-
-    def sim_for(ctrl):
-        return loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
-                                   horizon_steps=steps, dt=dt, n_sub=exp["n_sub"],
-                                   record_every=exp["record_every"])
-
     say(f"paper: {plant.name}, {len(runs)} runs x {len(CONTROLLERS)} controllers, "
         f"{steps} steps of {dt:g} s")
-    results, timing, traces, fits = {}, {}, {}, {}
-    for name, kind in controller_kinds.REGISTRY.items():
-        if kind.fitted_on:
-            base = controller_kinds.REGISTRY[kind.fitted_on].column
-            ctrl, params, fits[name] = _fit(cfg, kind, plant, results[base][0], runs, dt)
-        else:
-            ctrl, params = p["built"][name]
-        results[kind.column] = run_batch(sim_for(ctrl), pp, params, sc)
+    results, fits = _run_kinds(cfg, p, out, sid)
+    timing, traces = {}, {}
     for name, (_, _, c_s, r_s, n_tr) in results.items():
-        if n_tr != 1:
-            raise RuntimeError(f"{name}: the paper batch traced {n_tr} times, expected one compile")
         timing[name] = {"compile_s": round(c_s, 3), "run_s": round(r_s, 3)}
         traces[name] = n_tr
-        say(f"  {name:13s} compile {c_s:6.2f} s, run {r_s:6.2f} s")
+        say(f"  {name:13s} compile {c_s:6.2f} s, run {r_s:6.2f} s"
+            f"{' (kept from the resumed study)' if n_tr == 0 else ''}")
 
-    out = Path(out)
     rows = _rows(results, run_names, run_refs, conditions, plant)
     paper_table = report.paper_table(plant_kinds.of(plant).paper_table)
     floors = unreachable_rows(plant, pp, dt, run_names, run_refs)
@@ -203,9 +206,37 @@ def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
                                                   cfg["paper"], plant)
     timing["wall"] = round(time.perf_counter() - t_start, 3)
     summary = execution.summary("paper", cfg, results_doc, timing, traces, study_id=sid,
-                                config_file=str(config_file))
+                                config_file=str(config_file), resumed=bool(resume))
     execution.atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def _run_kinds(cfg, p, out, sid):
+    """{column: run_kind's tuple} of every kind, in the registry's order (a fitted kind
+    after its base), and {kind: fit}. A kind that traces more than once is an error."""
+    exp, plant, dt = cfg["experiment"], p["plant"], p["dt"]
+    results, fits = {}, {}
+    for name, kind in controller_kinds.REGISTRY.items():
+        if kind.fitted_on:
+            base = controller_kinds.REGISTRY[kind.fitted_on].column
+            ctrl, params, fits[name] = _fit(cfg, kind, plant, results[base][0], p["runs"], dt)
+        else:
+            ctrl, params = p["built"][name]
+        sim = loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
+                                  horizon_steps=p["steps"], dt=dt, n_sub=exp["n_sub"],
+                                  record_every=exp["record_every"])
+        try:
+            results[kind.column] = run_kind(sim, p["pp"], params, p["sc"],
+                                            out / BATCHES / kind.column, sid)
+        finally:
+            # the Ctrl-C line names the paper's folder and counts kinds, not chunks
+            execution.progress.note(str(out), len(results), len(controller_kinds.REGISTRY),
+                                    "controller batches")
+        n_tr = results[kind.column][4]
+        if n_tr > 1:
+            raise RuntimeError(f"{kind.column}: the paper batch traced {n_tr} times, expected "
+                               f"one compile")
+    return results, fits
 
 
 def unreachable_rows(plant: plants_jax.Plant, pp: Any, dt: float, run_names: Sequence[str],
@@ -286,4 +317,4 @@ def _counters(results, run_names, conditions):
     return {**out, "diverged_runs": div, "blown_up_runs": blown}
 
 
-__all__ = ["add_arguments", "run", "run_study", "run_batch", "parse_run", "SCHEMA"]
+__all__ = ["add_arguments", "run", "run_study", "run_kind", "parse_run", "SCHEMA", "BATCHES"]

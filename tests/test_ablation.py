@@ -90,17 +90,25 @@ def test_targets_count_what_they_say():
 VARIANTS = ("g_full", "g_frozen_alpha", "fixed_law", "oracle")   # a subset: four compiles
 
 
-def test_tiny_run_writes_every_output(tmp_path):
+TINY = ["--quick", "--quiet", "--no-plots",
+        "--set", "experiment.quick_horizon=0.4", "--set", "ablation.window=0.2",
+        "--set", "tune.quick_points=2", "--set", "tune.quick_rounds=1",
+        "--set", 'ablation.train=["step_0_10", "tr_sine02_a2"]',
+        "--set", 'ablation.heldout=["ho_chirp_a1"]',
+        "--set", 'ablation.conditions=["none", "gust"]',
+        "--set", f"ablation.variants={list(VARIANTS)!r}".replace("'", '"')]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ablation") / "ab"
+    assert cli.main(["ablation", "--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_tiny_run_writes_every_output(tiny):
     """A few steps of a subset of the variants (the full set is the same code per kind)."""
-    out = tmp_path / "ab"
-    rc = cli.main(["ablation", "--quick", "--quiet", "--no-plots", "--out", str(out),
-                   "--set", "experiment.quick_horizon=0.4", "--set", "ablation.window=0.2",
-                   "--set", "tune.quick_points=2", "--set", "tune.quick_rounds=1",
-                   "--set", 'ablation.train=["step_0_10", "tr_sine02_a2"]',
-                   "--set", 'ablation.heldout=["ho_chirp_a1"]',
-                   "--set", 'ablation.conditions=["none", "gust"]',
-                   "--set", f"ablation.variants={list(VARIANTS)!r}".replace("'", '"')])
-    assert rc == 0
+    out = tiny
     rows = list(csv.DictReader((out / "ablation.csv").open()))
     n_runs = 2 * 2 + 1 * 2
     assert len(rows) == 3 * n_runs + 2          # the oracle flies the held-out runs only
@@ -120,3 +128,69 @@ def test_tiny_run_writes_every_output(tmp_path):
     assert np.all(d["g_full/G_trace"] <= bound + 1e-9) and np.all(d["g_full/G_min_eig"] > 0)
     assert np.all(np.isnan(d["fixed_law/G_trace"]))
     assert "Targets (held-out set)" in (out / "ablation.md").read_text()
+
+
+def test_a_killed_ablation_resumes_with_its_tuned_laws_and_batches_kept(tiny, tmp_path,
+                                                                         monkeypatch, capsys):
+    """Killed in the second tuning, then in the second variant's batch: each `--resume`
+    keeps what was done (the first law is not tuned again; the first variant is traced,
+    compiled and run 0 times) and the study ends with the uninterrupted run's outputs."""
+    out = tmp_path / "ab"
+    tune, evaluate = lawtune.tune, ablation.evaluate
+
+    def killed_on(n, real):
+        calls = []
+
+        def f(*args, **kw):
+            calls.append(1)
+            if len(calls) == n:
+                raise KeyboardInterrupt
+            return real(*args, **kw)
+        return f, calls
+
+    monkeypatch.setattr(lawtune, "tune", killed_on(2, tune)[0])
+    assert cli.main(["ablation", "--out", str(out), *TINY]) == 130
+    assert capsys.readouterr().err.strip() == (
+        f"interrupted; 1 tuned laws kept; resume with --resume {out}")
+    counting, tuned = killed_on(0, tune)
+    monkeypatch.setattr(lawtune, "tune", counting)
+    monkeypatch.setattr(ablation, "evaluate", killed_on(2, evaluate)[0])
+    assert cli.main(["ablation", "--resume", str(out), "--quiet", "--no-plots"]) == 130
+    assert capsys.readouterr().err.strip() == (
+        f"interrupted; 1 of {len(VARIANTS)} variant batches (and every tuned law) kept; "
+        f"resume with --resume {out}")
+    laws = json.loads((tiny / "summary.json").read_text())["results"]["tuning"]
+    n_tunes = len(laws) - 1 + len(laws["oracle"]["per_reference"])
+    assert len(tuned) == n_tunes - 1
+    monkeypatch.setattr(ablation, "evaluate", evaluate)
+    assert cli.main(["ablation", "--resume", str(out), "--quiet", "--no-plots"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["traces"] == {v: int(v != VARIANTS[0]) for v in VARIANTS}
+    assert s["run"]["resumed"] is True and len(tuned) == n_tunes - 1
+    assert (out / "ablation.csv").read_text() == (tiny / "ablation.csv").read_text()
+    whole = json.loads((tiny / "summary.json").read_text())["results"]
+    assert _numbers(s["results"]) == _numbers(whole)
+
+
+def _numbers(results):
+    """The results without wall times (a kept law reports the time of its own tuning)."""
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k != "wall_s"}
+        return x
+    return strip(json.loads(json.dumps(results)))
+
+
+def test_kept_laws_are_this_studys_intact_entries_only(tmp_path, capsys):
+    entry = {"best": [[1.0, 2.0, 3.0]], "evaluations": 8, "wall_s": 0.5}
+    kept = ablation.Kept(tmp_path, "sid", resume=False)
+    kept.put("fixed_law", entry)
+    kept.put("g_full", {**entry, "best": None})
+    assert ablation.Kept(tmp_path, "sid", resume=True).laws == {"fixed_law": entry}
+    assert ablation.Kept(tmp_path, "other", resume=True).laws == {}
+    assert ablation.Kept(tmp_path, "sid", resume=False).laws == {}
+    capsys.readouterr()
+    (tmp_path / ablation.TUNED).write_text("{ not json")
+    assert ablation.Kept(tmp_path, "sid", resume=True).laws == {}
+    assert capsys.readouterr().err.strip() == (
+        f"note: tuned.json in {tmp_path}: damaged (not a JSON object); tuning every law again")

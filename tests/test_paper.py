@@ -181,5 +181,84 @@ def test_the_paper_folder_starts_like_every_study(small_run):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg == json.loads(json.dumps(config.load(paper.SCHEMA, DATA / "paper_small.toml")))
     record = json.loads((out / "study.json").read_text())
-    assert record == {"command": "paper", "study_id": files.study_id("paper", cfg)}
+    assert record == {"command": "paper", "quick": True,
+                      "study_id": files.study_id("paper", cfg, quick=True)}
+    assert record["study_id"] != files.study_id("paper", cfg, quick=False)
     assert summary["run"]["study_id"] == record["study_id"]
+
+
+def test_a_killed_paper_study_resumes_with_its_finished_kinds_kept(small_run, tmp_path,
+                                                                    monkeypatch):
+    """Killed in the TS fit (after the PID batch), `--resume` keeps the PID batch (nothing
+    traced, compiled or run for it) and ends with the uninterrupted run's table and
+    results; without --resume the same folder starts over."""
+    from sweeps import execution
+    cfg = config.load(paper.SCHEMA, DATA / "paper_small.toml")
+    out = tmp_path / "p"
+    fit = paper._fit
+
+    def killed(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(paper, "_fit", killed)
+    execution.progress.reset()
+    with pytest.raises(KeyboardInterrupt):
+        paper.run_study(cfg, out, quick=True, plots=False, say=lambda *a: None)
+    assert execution.progress.interrupted_line() == (
+        f"interrupted; 1 of {len(paper.CONTROLLERS)} controller batches kept; "
+        f"resume with --resume {out}")
+    monkeypatch.setattr(paper, "_fit", fit)
+    done = paper.run_study(cfg, out, quick=True, plots=False, say=lambda *a: None, resume=True)
+    first = paper.CONTROLLERS[0]
+    assert done["run"]["traces"] == {c: int(c != first) for c in paper.CONTROLLERS}
+    assert done["run"]["timings_s"][first] == {"compile_s": 0.0, "run_s": 0.0}
+    assert done["run"]["resumed"] is True
+    whole_out, whole = small_run
+    assert (out / "table.csv").read_text() == (whole_out / "table.csv").read_text()
+    assert _without_plots(done["results"]) == _without_plots(whole["results"])
+    again = paper.run_study(cfg, out, quick=True, plots=False, say=lambda *a: None)
+    assert again["run"]["traces"] == {c: 1 for c in paper.CONTROLLERS}
+    assert (out / "table.csv").read_text() == (whole_out / "table.csv").read_text()
+
+
+def _without_plots(results):
+    return json.loads(json.dumps({k: v for k, v in results.items() if k != "plots"}))
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--quick"], "--quick cannot be given"),
+    (["--set", "g.params.rho_b=0.5"], "--set cannot be given"),
+    (["--config", "x.toml"], "--config cannot be given"),
+    (["--out", "elsewhere"], "--out cannot be given"),
+    (["--plant", "hexacopter"], "must match --plant hexacopter"),
+])
+def test_resume_takes_the_config_and_options_from_the_folder(small_run, extra, needle, capsys):
+    from sweeps import cli
+    out, _ = small_run
+    assert cli.main(["paper", "--resume", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+
+
+def test_resume_refuses_a_folder_without_a_paper_study(tmp_path, capsys):
+    from sweeps import cli
+    (tmp_path / "empty").mkdir()
+    grid = tmp_path / "grid"
+    grid.mkdir()
+    (grid / "config.json").write_text("{}")
+    (grid / "study.json").write_text('{"command": "grid", "study_id": "x"}')
+    half = tmp_path / "half"
+    half.mkdir()
+    (half / "study.json").write_text('{"command": "paper", "study_id": "x"}')
+    edited = tmp_path / "edited"
+    edited.mkdir()
+    (edited / "config.json").write_text("{}")
+    (edited / "study.json").write_text('{"command": "paper", "quick": true, "study_id": "x"}')
+    for folder, needle in ((tmp_path / "none", "no such folder"),
+                           (tmp_path / "empty", "no study.json and config.json there"),
+                           (half, "no study.json and config.json there"),
+                           (grid, "holds a 'grid' study, not a paper study"),
+                           (edited, "study_id does not match its config.json")):
+        assert cli.main(["paper", "--resume", str(folder)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err

@@ -1,0 +1,45 @@
+"""`--resume DIR` of the jobs that own one folder (paper, ablation): the study goes on with
+the config and options its folder records (config.json, study.json), so nothing that
+would change it may be given beside the flag."""
+import argparse
+from pathlib import Path
+from typing import Any
+
+from sweeps import build, config, files, folders
+from sweeps.config import ConfigError
+
+#: the flags a resumed job takes from its folder
+FROM_FOLDER = ("config", "set", "quick", "out")
+
+
+def add_argument(p: argparse.ArgumentParser, command: str) -> None:
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help=f"continue the {command} study in DIR with its own config and options "
+                        f"(what it finished is kept)")
+
+
+def resumed(args: argparse.Namespace, command: str,
+            schema: dict[str, Any]) -> tuple[dict[str, Any], bool, Path]:
+    """(config, quick, config.json) of the `command` study in `--resume DIR`, checked."""
+    where = f"--resume {args.resume}"
+    for name in FROM_FOLDER:
+        if getattr(args, name):
+            raise ConfigError(f"{where}: --{name} cannot be given (the study's folder holds "
+                              f"its config, options and outputs)")
+    folders.stop_on_exists(args.resume, True)
+    record_path, cfg_path = Path(args.resume) / "study.json", Path(args.resume) / "config.json"
+    if not record_path.exists() or not cfg_path.exists():
+        raise ConfigError(f"{where}: no study.json and config.json there (not a {command} "
+                          f"study)")
+    record = files.read_json_checked(record_path, f"{where}: study.json")
+    if record.get("command") != command:
+        raise ConfigError(f"{where}: holds a {record.get('command')!r} study, not a {command} "
+                          f"study")
+    cfg = config.merge(schema, files.read_json_checked(cfg_path, f"{where}: config.json"))
+    if args.plant:
+        build.check_plant_matches(cfg, args.plant)
+    quick = bool(record.get("quick", False))
+    if files.study_id(command, cfg, quick=quick) != record.get("study_id"):
+        raise ConfigError(f"{where}: study.json's study_id does not match its config.json "
+                          f"(edited by hand?); use a new --out")
+    return cfg, quick, cfg_path
