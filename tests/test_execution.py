@@ -318,6 +318,76 @@ def test_lock_owner_and_a_lock_being_written(tmp_path):
     assert folders._live_owner(path) is None
 
 
+def test_the_interrupt_line_says_what_was_kept():
+    """Nothing, nothing computed yet, k of n units, or k units where the total is not
+    known ahead (the ablation's tuned laws); naming the folder again keeps the count."""
+    p = folders._Progress()
+    assert p.interrupted_line() == "interrupted; nothing kept"
+    resume = "resume with --resume out"
+    p.note("out")
+    assert p.interrupted_line() == f"interrupted; nothing computed kept yet; {resume}"
+    p.note("out", 0, 3, "chunks")
+    assert p.interrupted_line() == f"interrupted; 0 of 3 chunks kept; {resume}"
+    p.note("out", 0, None, "tuned laws")
+    assert p.interrupted_line() == f"interrupted; nothing computed kept yet; {resume}"
+    p.note("out", 2, None, "tuned laws")
+    p.note("out")
+    assert p.interrupted_line() == f"interrupted; 2 tuned laws kept; {resume}"
+
+
+def test_an_unreadable_lock_is_held_for_less_than_5_s(tmp_path, monkeypatch):
+    """Exactly 5 s after its last write an unreadable lock is stale (the clock faked)."""
+    path = tmp_path / "x.lock"
+    path.write_text("garbage")
+    os.utime(path, (1000.0, 1000.0))
+    for now, held in ((1004.999, True), (1005.0, False)):
+        monkeypatch.setattr(folders.time, "time", lambda now=now: now)
+        assert (folders._live_owner(str(path)) is not None) is held, now
+
+
+def test_a_parent_without_write_or_search_permission_is_refused(tmp_path, monkeypatch):
+    """The output folder's nearest existing parent needs both write and search (execute)
+    permission; lacking either is one line. os.access is faked: root is granted both."""
+    real = os.access
+    for missing in (os.W_OK, os.X_OK):
+        monkeypatch.setattr(folders.os, "access",
+                            lambda p, mode, m=missing: not mode & m and real(p, mode))
+        with pytest.raises(execution.ConfigError, match="is not writable"):
+            folders.check_out_dir(tmp_path / "new" / "out")
+    monkeypatch.setattr(folders.os, "access", real)
+    folders.check_out_dir(tmp_path / "new" / "out")
+
+
+def test_the_multi_process_paths_are_taken_with_several_processes_only(monkeypatch):
+    """One process places a host array with device_put and fetches with device_get; the
+    assembly of several processes' parts (make_array_from_callback, process_allgather)
+    is taken when there are several (their count faked; the calls recorded)."""
+    from jax.experimental import multihost_utils
+    calls = []
+    monkeypatch.setattr(jax, "make_array_from_callback",
+                        lambda *a, **kw: calls.append("callback") or "assembled")
+    monkeypatch.setattr(multihost_utils, "process_allgather",
+                        lambda tree, tiled: calls.append("allgather") or tree)
+    sharding = jax.sharding.NamedSharding(execution.batch_mesh(), jax.sharding.PartitionSpec())
+    x = np.arange(4.0)
+    np.testing.assert_array_equal(np.asarray(devices.to_global(x, sharding)), x)
+    np.testing.assert_array_equal(devices.to_host({"a": jnp.arange(3.0)})["a"], np.arange(3.0))
+    assert calls == []
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    assert devices.to_global(x, sharding) == "assembled"
+    np.testing.assert_array_equal(devices.to_host({"a": np.arange(3.0)})["a"], np.arange(3.0))
+    assert calls == ["callback", "allgather"]
+
+
+def test_padding_a_full_chunk_returns_its_rows_unchanged():
+    """A chunk already `n` rows long is passed on as it is (no copy); a short one repeats
+    its last row."""
+    x = np.arange(6.0).reshape(3, 2)
+    assert devices.pad_rows({"x": x}, 3)["x"] is x
+    np.testing.assert_array_equal(devices.pad_rows({"x": x}, 5)["x"],
+                                  [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
+
+
 def test_an_index_from_before_time_segments_resumes(tmp_path):
     """An index without `n_segments` was written by whole-horizon runs: it resumes as
     n_segments = 1 (nothing recomputed)."""
