@@ -118,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print((out / "table.md").read_text())
         plotted = bool(summary["results"].get("plots"))
-        print(f"wrote {out}/ (config.json, study.json, table.csv, table.md, summary.json"
+        print(f"wrote {out}/ (config.json, study.json, batches/, table.csv, table.md, summary.json"
               f"{', plots' if plotted else ''}) in {summary['run']['timings_s']['wall']:.1f} s")
         if not args.no_plots:
             plotting.available()            # one line where matplotlib is missing

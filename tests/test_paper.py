@@ -157,7 +157,7 @@ def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypat
     assert cli.main(["paper", "--plant", "fwmav", "--out", str(tmp_path / "o")]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-2].startswith(f"wrote {tmp_path / 'o'}/ (config.json, study.json, "
-                                "table.csv, table.md, summary.json)")
+                                "batches/, table.csv, table.md, summary.json)")
     assert lines[-1] == "plots skipped: matplotlib is not installed (pip install 'gcjax[plot]')"
 
 
@@ -242,23 +242,23 @@ def test_resume_takes_the_config_and_options_from_the_folder(small_run, extra, n
 
 def test_resume_refuses_a_folder_without_a_paper_study(tmp_path, capsys):
     from sweeps import cli
-    (tmp_path / "empty").mkdir()
-    grid = tmp_path / "grid"
-    grid.mkdir()
-    (grid / "config.json").write_text("{}")
-    (grid / "study.json").write_text('{"command": "grid", "study_id": "x"}')
-    half = tmp_path / "half"
-    half.mkdir()
-    (half / "study.json").write_text('{"command": "paper", "study_id": "x"}')
-    edited = tmp_path / "edited"
-    edited.mkdir()
-    (edited / "config.json").write_text("{}")
-    (edited / "study.json").write_text('{"command": "paper", "quick": true, "study_id": "x"}')
-    for folder, needle in ((tmp_path / "none", "no such folder"),
-                           (tmp_path / "empty", "no study.json and config.json there"),
-                           (half, "no study.json and config.json there"),
-                           (grid, "holds a 'grid' study, not a paper study"),
-                           (edited, "study_id does not match its config.json")):
-        assert cli.main(["paper", "--resume", str(folder)]) == 2
+
+    def folder(name, **texts):
+        (tmp_path / name).mkdir()
+        for file, text in texts.items():
+            (tmp_path / name / f"{file}.json").write_text(text)
+        return tmp_path / name
+
+    grid = folder("grid", config="{}", study='{"command": "grid", "study_id": "x"}')
+    half = folder("half", study='{"command": "paper", "study_id": "x"}')
+    edited = folder("edited", config="{}",
+                    study='{"command": "paper", "quick": true, "study_id": "x"}')
+    folder("empty")
+    for where, needle in ((tmp_path / "none", "no such folder"),
+                          (tmp_path / "empty", "no study.json and config.json there"),
+                          (half, "no study.json and config.json there"),
+                          (grid, "holds a 'grid' study, not a paper study"),
+                          (edited, "study_id does not match its config.json")):
+        assert cli.main(["paper", "--resume", str(where)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
