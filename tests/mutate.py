@@ -151,22 +151,25 @@ class Mutant(NamedTuple):
     desc: str
     text: str      # the mutated line of the original, stripped: what names it in EQUIVALENT
     nth: int       # 1-based, among the mutants with this text and description
-    source: str    # the whole mutated module
+    index: int     # its place among the module's candidates (`mutated` builds it)
 
 
 def mutants(source):
     """All mutants of a module's source, in a fixed order."""
-    tree = ast.parse(source)
     lines = source.splitlines()
     out, seen = [], {}
-    for i, (_, kind, line, desc) in enumerate(_candidates(tree)):
-        fresh = ast.parse(source)
-        target = list(_candidates(fresh))[i][0]
-        new = _Apply(target, kind).visit(fresh)
+    for i, (_, _, line, desc) in enumerate(_candidates(ast.parse(source))):
         text = lines[line - 1].strip()
         seen[text, desc] = nth = seen.get((text, desc), 0) + 1
-        out.append(Mutant(line, desc, text, nth, ast.unparse(ast.fix_missing_locations(new))))
+        out.append(Mutant(line, desc, text, nth, i))
     return out
+
+
+def mutated(source, mutant):
+    """The whole module's source with `mutant` applied."""
+    fresh = ast.parse(source)
+    node, kind, _, _ = list(_candidates(fresh))[mutant.index]
+    return ast.unparse(ast.fix_missing_locations(_Apply(node, kind).visit(fresh)))
 
 
 def _copy_tree(src_root, dest):
@@ -291,7 +294,7 @@ def run_module(module, dirs, record, cache, log, run_listed=False):
         k, m = job
         work = free.get()        # a folder holds one mutant at a time
         try:
-            (work / module).write_text(m.source)
+            (work / module).write_text(mutated(source, m))
             rc, failed, sec = _pytest(work, order.tests_for(m.line), _env(work, cache), limit)
         finally:
             (work / module).write_text(source)

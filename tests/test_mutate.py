@@ -30,14 +30,16 @@ def test_mutants_are_each_one_edit_in_a_fixed_order():
     base = ast.unparse(ast.parse(SOURCE))
     for m in ms:
         assert m.text == SOURCE.splitlines()[m.line - 1].strip()
-        assert m.source != base and "Docstring 1.0" in m.source
-        ast.parse(m.source)
+        new = mutate.mutated(SOURCE, m)
+        assert new != base and "Docstring 1.0" in new
+        ast.parse(new)
     assert mutate.mutants(SOURCE) == ms
 
 
 def test_the_nth_mutant_of_a_line_is_the_one_listed():
     zeros = [m for m in mutate.mutants(SOURCE) if m.desc == "0.0 -> 1.0"]
-    assert "x > 0.0, x, 1.0" in zeros[0].source and "x > 1.0, x, 0.0" in zeros[1].source
+    first, second = (mutate.mutated(SOURCE, m) for m in zeros)
+    assert "x > 0.0, x, 1.0" in first and "x > 1.0, x, 0.0" in second
 
 
 def test_listed_mutants_are_skipped_and_stale_entries_reported():
