@@ -26,7 +26,7 @@ import plants_jax
 from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
                     plant_kinds, plotting, resume)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
-from sweeps.config import FREE, ConfigError, load, packaged
+from sweeps.config import FREE, ConfigError
 
 SCHEMA = {
     "experiment": {**build.EXPERIMENT_SCHEMA, "quick_horizon": 20.0},
@@ -346,15 +346,7 @@ def _evaluate_all(p, tuned, out, sid, say):
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.resume:
-        cfg, quick, path = resume.resumed(args, "ablation", SCHEMA)
-        out = Path(args.resume)
-    else:
-        plant = args.plant or "fwmav"
-        path, quick = args.config or packaged(f"ablation_{plant}.toml"), args.quick
-        cfg = load(SCHEMA, path, args.set)
-        build.check_plant_matches(cfg, plant)
-        out = Path(args.out or f"runs/ablation_{plant}")
+    cfg, quick, path, out = resume.study_of(args, "ablation", SCHEMA)
     prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
     summary = run_study(cfg, out, quick=quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,

@@ -21,7 +21,7 @@ from gcjax import loop, metrics, references, tracking_floor
 import plants_jax
 from sweeps import (build, controller_kinds, execution, files, plant_kinds, plotting, report,
                     resume)
-from sweeps.config import FREE, ConfigError, load, packaged
+from sweeps.config import FREE, ConfigError, packaged
 
 #: the kinds' result columns, in the order they run (a fitted kind after its base)
 CONTROLLERS = tuple(k.column for k in controller_kinds.REGISTRY.values())
@@ -102,15 +102,7 @@ def _with_metrics(sim, pp, cp, sc):
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.resume:
-        cfg, quick, path = resume.resumed(args, "paper", SCHEMA)
-        out = Path(args.resume)
-    else:
-        plant = args.plant or "fwmav"
-        path, quick = args.config or default_config(plant), args.quick
-        cfg = load(SCHEMA, path, args.set)
-        build.check_plant_matches(cfg, plant)
-        out = Path(args.out or f"runs/paper_{plant}")
+    cfg, quick, path, out = resume.study_of(args, "paper", SCHEMA)
     prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
     summary = run_study(cfg, out, quick=quick, plots=not args.no_plots,
                         say=(lambda *a: None) if args.quiet else print, config_file=path,

@@ -1,12 +1,13 @@
-"""`--resume DIR` of the jobs that own one folder (paper, ablation): the study goes on with
-the config and options its folder records (config.json, study.json), so nothing that
-would change it may be given beside the flag."""
+"""The command line of the jobs that own one folder (paper, ablation): a new study's config,
+options and folder from `--plant`, `--config`, `--set`, `--quick`, `--out`, or, with
+`--resume DIR`, the config and options that folder records (config.json, study.json), so
+nothing that would change it may be given beside the flag."""
 import argparse
 from pathlib import Path
 from typing import Any
 
 from sweeps import build, config, files, folders
-from sweeps.config import ConfigError
+from sweeps.config import ConfigError, load, packaged
 
 #: the flags a resumed job takes from its folder
 FROM_FOLDER = ("config", "set", "quick", "out")
@@ -16,6 +17,20 @@ def add_argument(p: argparse.ArgumentParser, command: str) -> None:
     p.add_argument("--resume", default=None, metavar="DIR",
                    help=f"continue the {command} study in DIR with its own config and options "
                         f"(what it finished is kept)")
+
+
+def study_of(args: argparse.Namespace, command: str,
+             schema: dict[str, Any]) -> tuple[dict[str, Any], bool, Path, Path]:
+    """(config, quick, config file, output folder) of the `command` study the arguments
+    name: the one in `--resume DIR`, else a new one (default plant fwmav, its packaged
+    `COMMAND_PLANT.toml`, `runs/COMMAND_PLANT`)."""
+    if args.resume:
+        return (*resumed(args, command, schema), Path(args.resume))
+    plant = args.plant or "fwmav"
+    path = args.config or packaged(f"{command}_{plant}.toml")
+    cfg = load(schema, path, args.set)
+    build.check_plant_matches(cfg, plant)
+    return cfg, args.quick, path, Path(args.out or f"runs/{command}_{plant}")
 
 
 def resumed(args: argparse.Namespace, command: str,
