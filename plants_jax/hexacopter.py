@@ -75,6 +75,19 @@ REFERENCES = {
         ("hexa_{axis}_sq01_a5", dict(kind="square", freq=0.1, amp=5.0)),
         ("hexa_{axis}_sq02_pm5", dict(kind="square", freq=0.2, amp=10.0, offset=-5.0)),
         ("hexa_{axis}_sine02_a5", dict(kind="sine", freq=0.2, amp=5.0)))},
+    # the learning ablation's held-out references (configs/ablation_hexacopter.toml):
+    # fixed before any tuning, kinds and levels no training run has
+    "hexa_alt_ho_chirp": dict(kind="sine", freq=0.05, chirp_rate=0.005, amp=0.5),
+    "hexa_alt_ho_msine": dict(kind="sine", freq=0.07, amp=0.6, amp2=0.3, freq2=0.19,
+                              amp3=0.15, freq3=0.31),
+    "hexa_alt_ho_step_1_3": dict(kind="step", t1=2.0, a1=1.5, t2=20.0, a2=-1.0),
+    "hexa_alt_ho_sq005_a05": dict(kind="square", freq=0.05, amp=0.5),
+    **{name.format(axis=axis): fields for axis in ("roll", "pitch") for name, fields in (
+        ("hexa_{axis}_ho_chirp", dict(kind="sine", freq=0.05, chirp_rate=0.01, amp=3.0)),
+        ("hexa_{axis}_ho_msine", dict(kind="sine", freq=0.11, amp=4.0, amp2=2.0, freq2=0.29,
+                                      amp3=1.0, freq3=0.47)),
+        ("hexa_{axis}_ho_step_3_m2", dict(kind="step", t1=2.0, a1=3.0, t2=20.0, a2=-5.0)),
+        ("hexa_{axis}_ho_sq005_a8", dict(kind="square", freq=0.05, amp=8.0)))},
 }
 #: channel -> the ids of its presets
 REFERENCE_SETS = {ch: tuple(k for k in REFERENCES if k.startswith(f"hexa_{tag}_"))

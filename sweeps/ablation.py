@@ -49,7 +49,6 @@ BATCHES, TUNED = "batches", "tuned.json"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    # the reference sets are altitude references: the flapping MAV's one loop
     p.add_argument("--plant", choices=plant_kinds.with_config("ablation"), default=None,
                    help="the plant (default: fwmav; with --resume, the study's)")
     p.add_argument("--config", default=None,
@@ -138,8 +137,8 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
         out["fixed_law"] = _tune_law(p, fixed_cost, p["sliding"], axes_a, train, "fixed_law",
                                      info, say, kept)
     if "fixed_ff_fb" in want:   # feedback centred on the fixed law's optimum
-        alpha = np.asarray(out["fixed_law"].alpha)[0]
-        axes = [lawtune.Axis("alpha", j, float(alpha[j]), rng["alpha_range"][1] / 2)
+        alpha = np.asarray(out["fixed_law"].alpha)            # [n_ch, 3]
+        axes = [lawtune.Axis("alpha", j, tuple(alpha[:, j]), rng["alpha_range"][1] / 2)
                 for j in range(3)] + [lawtune.Axis("k_ff", j, *rng["ff_range"]) for j in range(2)]
         out["fixed_ff_fb"] = _tune_law(p, sl_cost(axes), p["sliding"], axes, train,
                                        "fixed_ff_fb", info, say, kept)
@@ -260,12 +259,23 @@ def evaluate(p: dict[str, Any], ctrl: Controller, params: Any, sc: loop.Scenario
 
 
 def _floors(p):
-    """{held-out reference: the lowest whole-run RMSE the plant's acceleration range allows}."""
+    """{held-out run naming the first channel: the lowest whole-run RMSE on that channel
+    the plant's acceleration range allows}; plants of one loop only, as the paper job's
+    (the range is one step from rest with every actuator at a limit, which a plant with
+    rotor lag or coupled loops does not reach in one step)."""
+    if len(p["plant"].channels) != 1:
+        return {}
     lo, hi = build.acceleration_range(p["plant"], p["pp"], p["dt"])
     t = jnp.asarray(p["dt"] * np.arange(p["steps"]))
-    return {ref: tracking_floor.rmse_floor_windows(
-        np.asarray(references.reference(t, plant_kinds.reference(ref))[0]), p["dt"], lo, hi,
-        window_steps=250, iters=3000) for ref in p["sets"]["heldout"]}
+    first = p["plant"].channels[0]
+    out = {}
+    for run in p["sets"]["heldout"]:
+        ref = build.parse_run(run, p["plant"].channels).get(first)
+        if ref is not None:
+            r = np.asarray(references.reference(t, plant_kinds.reference(ref))[0])
+            out[run] = tracking_floor.rmse_floor_windows(r, p["dt"], lo, hi, window_steps=250,
+                                                         iters=3000)
+    return out
 
 
 def _kind_ctrl(p, name):
@@ -293,7 +303,8 @@ def run_study(cfg: dict[str, Any], out: Path | str, quick: bool = False, plots: 
         f"{p['steps']} steps of {p['dt']:g} s")
     tuned, tuning = tune_all(p, say, Kept(out, sid, resume))
     results, timing = _evaluate_all(p, tuned, out, sid, say)
-    rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"])
+    rows = ablation_report.rows(results, p["runs"], p["window"] * p["dt"], p["late_after"],
+                                channels=p["plant"].channels, run_channels=p["run_channels"])
     floors = _floors(p)
     tables = ablation_report.write(out, rows, results, p, p["variants"], floors)
     results_doc = {"plant": p["plant"].name, "quick": bool(quick), "horizon_steps": p["steps"],
@@ -333,10 +344,9 @@ def _evaluate_all(p, tuned, out, sid, say):
             execution.progress.note(str(out), len(results), len(p["variants"]),
                                     "variant batches (and every tuned law)")
         rmse, diverged, e, diag = res
-        e = np.asarray(e)[..., 0]
-        results[name] = dict(idx=idx, rmse=np.asarray(rmse)[:, 0], diverged=np.asarray(diverged),
-                             late=np.sqrt(np.mean(e[:, late:] ** 2, axis=1)),
-                             diag=jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :, 0], diag))
+        results[name] = dict(idx=idx, rmse=np.asarray(rmse), diverged=np.asarray(diverged),
+                             late=np.sqrt(np.mean(np.asarray(e)[:, late:] ** 2, axis=1)),
+                             diag=jax.tree_util.tree_map(np.asarray, diag))
         timing[name] = {"wall_s": round(time.perf_counter() - t0, 2), "traces": info["traces"]}
         say(f"  {name:22s} {timing[name]['wall_s']:7.2f} s"
             f"{' (kept from the resumed study)' if info['traces'] == 0 else ''}")

@@ -1,8 +1,9 @@
 """Tables, diagnostics and plots of the ablation study (`sweeps/ablation.py`).
 
-Comparisons are per set (train, heldout) over every run (reference x condition):
-the mean RMSE, its change against the fixed law, the share of runs a variant wins
-against it, and the learning targets of docs/learning.md on the held-out set.
+Comparisons are per set (train, heldout) and channel over every run (reference x
+condition) that names the channel: the mean RMSE, its change against the fixed law, the
+share of runs a variant wins against it, and the learning targets of docs/learning.md
+on the held-out set. A plant's channels keep their own units, so they are never mixed.
 """
 import csv
 import io
@@ -12,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from sweeps import execution
+from sweeps import execution, plant_kinds
 
-COLUMNS = ("variant", "reference", "set", "condition", "rmse", "rmse_late", "diverged",
+COLUMNS = ("variant", "reference", "set", "condition", "channel", "rmse", "rmse_late", "diverged",
            "final_rules", "n_grown", "n_pruned", "max_prunes_per_100s_late")
 
 
@@ -38,34 +39,49 @@ def _late_prune_rate(diag, window_s, late_s):
     n_win = pr.shape[1]
     t_end = window_s * np.arange(1, n_win + 1)
     start = int(np.searchsorted(t_end, late_s))   # first window ending after late_s
-    base = pr[:, start - 1] if start > 0 else np.zeros(pr.shape[0])
+    base = pr[:, start - 1] if start > 0 else np.zeros_like(pr[:, 0])
     span = max(1, int(round(100.0 / window_s)))
     rates = []
     for j in range(start, n_win):
         lo = pr[:, j - span] if j - span >= start else base
         rates.append((pr[:, j] - lo) * (100.0 / min(100.0, window_s * (j - start + 1))))
-    return np.max(np.stack(rates, 1), axis=1) if rates else np.zeros(pr.shape[0])
+    return np.max(np.stack(rates, 1), axis=1) if rates else np.zeros_like(pr[:, 0])
 
 
 def rows(results: dict[str, dict[str, Any]], runs: Sequence[tuple[str, str, str]],
-         window_s: float = 10.0, late_s: float = 20.0) -> list[dict[str, Any]]:
+         window_s: float, late_s: float, channels: Sequence[str],
+         run_channels: Sequence[Sequence[int]]) -> list[dict[str, Any]]:
+    """One row per variant, run and channel the run names (`results`' arrays are
+    [runs, (windows,) channels, ...])."""
     out = []
     for name, res in results.items():
         d = res["diag"]
         prune_rate = _late_prune_rate(d, window_s, late_s)
         for j, i in enumerate(res["idx"]):
             s, ref, cond = runs[i]
-            out.append(dict(variant=name, reference=ref, set=s, condition=cond,
-                            rmse=float(res["rmse"][j]), rmse_late=float(res["late"][j]),
-                            diverged=bool(res["diverged"][j]),
-                            final_rules=int(d["n_rules"][j, -1]),
-                            n_grown=int(d["n_grown"][j, -1]), n_pruned=int(d["n_pruned"][j, -1]),
-                            max_prunes_per_100s_late=float(prune_rate[j])))
+            for c in run_channels[i]:
+                out.append(dict(variant=name, reference=ref, set=s, condition=cond,
+                                channel=channels[c], rmse=float(res["rmse"][j, c]),
+                                rmse_late=float(res["late"][j, c]),
+                                diverged=bool(res["diverged"][j]),
+                                final_rules=int(d["n_rules"][j, -1, c]),
+                                n_grown=int(d["n_grown"][j, -1, c]),
+                                n_pruned=int(d["n_pruned"][j, -1, c]),
+                                max_prunes_per_100s_late=float(prune_rate[j, c])))
     return out
 
 
+def channels_of(rows_: Sequence[dict[str, Any]]) -> list[str]:
+    """The channels the rows score, in order of appearance."""
+    return list(dict.fromkeys(r["channel"] for r in rows_))
+
+
+def of_channel(rows_: Sequence[dict[str, Any]], channel: str) -> list[dict[str, Any]]:
+    return [r for r in rows_ if r["channel"] == channel]
+
+
 def _by(rows_, variant, set_):
-    return {(r["reference"], r["condition"]): r for r in rows_
+    return {(r["reference"], r["condition"], r["channel"]): r for r in rows_
             if r["variant"] == variant and r["set"] == set_}
 
 
@@ -147,7 +163,7 @@ def _write_csv_npz(out, rows_, results, p):
     execution.atomic_savez(out / "diagnostics.npz", arrays)
 
 
-def _set_section(rows_, variants, s):
+def _set_section(rows_, variants, s, title=""):
     """(markdown lines, table) of one reference set against `fixed_law`."""
     body, tab = [], {}
     for name in variants:
@@ -161,82 +177,136 @@ def _set_section(rows_, variants, s):
                      f"{c['change_pct']:+.1f} %", f"{c['geo_change_pct']:+.1f} %",
                      f"{late['change_pct']:+.1f} %", f"{100 * c['wins']:.0f} %",
                      f"{100 * late['wins']:.0f} %", div])
-    return [f"\n## {s} set\n", _md_table(
+    return [f"\n## {s} set{title}\n", _md_table(
         ["variant", "mean RMSE", "mean late RMSE", "vs fixed_law (mean)",
          "vs fixed_law (geo-mean of run ratios)", "late vs fixed_law", "runs won",
          "runs won late", "diverged"], body)], tab
 
 
-def _heldout_runs(rows_, variants, floors):
+def _heldout_runs(rows_, variants, floors, title):
     """Markdown lines: every held-out run's RMSE per variant beside its physical floor."""
-    refs = sorted({(r["reference"], r["condition"]) for r in rows_ if r["set"] == "heldout"})
+    runs = sorted({(r["reference"], r["condition"], r["channel"]) for r in rows_
+                   if r["set"] == "heldout"})
     names = [n for n in variants if _by(rows_, n, "heldout")]
-    body = [[ref, cond, f"{floors[ref]:.3f}" if ref in floors else "-"]
-            + [f"{_by(rows_, n, 'heldout')[(ref, cond)]['rmse']:.4f}" for n in names]
-            for ref, cond in refs]
-    return ["\n## Held-out runs\n",
+    body = [[_own(ref, ch), cond, f"{floors[ref]:.3f}" if ref in floors else "-"]
+            + [f"{_by(rows_, n, 'heldout')[(ref, cond, ch)]['rmse']:.4f}" for n in names]
+            for ref, cond, ch in runs]
+    return [f"\n## Held-out runs{title}\n",
             "`floor`: the lowest RMSE the vehicle's acceleration range allows on the reference "
             "(gcjax.tracking_floor, no wind); a run near it is limited by physics, not by "
             "its controller.\n",
             _md_table(["reference", "condition", "floor"] + names, body)]
 
 
-def write(out: Path, rows_: list[dict[str, Any]], results: dict[str, dict[str, Any]],
-          p: dict[str, Any], variants: Sequence[str],
-          floors: dict[str, float] | None = None) -> dict[str, Any]:
-    """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json."""
-    _write_csv_npz(out, rows_, results, p)
-    tables = {"sets": {}, "targets": targets(rows_)}
-    md = [f"# Ablation: {p['plant'].name}, {len(p['runs'])} runs, "
-          f"{p['steps'] * p['dt']:g} s each\n",
-          "RMSE in m (whole run; `late`: after the first "
-          f"{p['late_after']:g} s). Change and wins are against `fixed_law` on the same runs; "
-          "the geometric mean of the per-run ratios weighs every run alike (the plain mean "
-          "is dominated by the runs with the largest RMSE). Every law was tuned on the "
-          "training set without wind only.\n"]
+def _own(run, channel):
+    """A run's reference id on `channel` ("z=a;roll=b", "roll" -> "b"); else the run."""
+    parts = dict(map(str.strip, p.split("=", 1)) for p in run.split(";")) if "=" in run else {}
+    return parts.get(channel, run)
+
+
+def _channel_sections(rows_, variants, floors, title):
+    """(markdown lines, tables) of one channel's rows: each set, the targets, the runs."""
+    md, tables = [], {"sets": {}, "targets": targets(rows_)}
     for s in ("train", "heldout"):
-        lines, tables["sets"][s] = _set_section(rows_, variants, s)
+        lines, tables["sets"][s] = _set_section(rows_, variants, s, title)
         md += lines
-    md += ["\n## Targets (held-out set)\n",
+    md += [f"\n## Targets (held-out set){title}\n",
            _md_table(["target", "measured", "met"], _target_rows(tables["targets"]))]
-    floors = floors or {}
-    md += _heldout_runs(rows_, variants, floors)
-    tables["floors"] = floors
+    md += _heldout_runs(rows_, variants, floors, title)
     g = [r for r in rows_ if r["variant"] == "g_full"]
-    md += [] if not g else ["\n## Structure of g_full\n",
+    md += [] if not g else [f"\n## Structure of g_full{title}\n",
            f"Most rules at the end of a run: {max(r['final_rules'] for r in g)}; most prunes in "
            f"any 100 s after the first 20 s: {max(r['max_prunes_per_100s_late'] for r in g):g}; "
            f"rules grown per run: {min(r['n_grown'] for r in g)} to "
            f"{max(r['n_grown'] for r in g)}.\n"]
+    return md, tables
+
+
+def write(out: Path, rows_: list[dict[str, Any]], results: dict[str, dict[str, Any]],
+          p: dict[str, Any], variants: Sequence[str],
+          floors: dict[str, float] | None = None) -> dict[str, Any]:
+    """ablation.csv, ablation.md, diagnostics.npz; returns the tables for summary.json:
+    {"channels": {channel: {"sets", "targets"}}, "floors"}. `floors` (by held-out run)
+    are the first channel's."""
+    _write_csv_npz(out, rows_, results, p)
+    floors = floors or {}
+    chans = channels_of(rows_)
+    md = [f"# Ablation: {p['plant'].name}, {len(p['runs'])} runs, "
+          f"{p['steps'] * p['dt']:g} s each\n",
+          "RMSE in the channel's output units (whole run; `late`: after the first "
+          f"{p['late_after']:g} s). Change and wins are against `fixed_law` on the same runs; "
+          "the geometric mean of the per-run ratios weighs every run alike (the plain mean "
+          "is dominated by the runs with the largest RMSE). Every law was tuned on the "
+          "training set without wind only."
+          + ("" if len(chans) == 1 else " Each channel is scored on the runs that name its "
+             "reference; a run's channels were tuned jointly.") + "\n"]
+    tables = {"channels": {}, "floors": floors}
+    first = p["plant"].channels[0]
+    for ch in chans:
+        lines, tables["channels"][ch] = _channel_sections(
+            of_channel(rows_, ch), variants, floors if ch == first else {},
+            "" if len(chans) == 1 else f", {ch}")
+        md += lines
     execution.atomic_write_text(out / "ablation.md", "\n".join(md) + "\n")
     return tables
 
 
+def _scored(p, c):
+    """The indices of the held-out runs that name channel c (the ones it is scored on)."""
+    return {i for i, (s, _, _) in enumerate(p["runs"])
+            if s == "heldout" and c in p["run_channels"][i]}
+
+
 def plots(out: Path, results: dict[str, dict[str, Any]], p: dict[str, Any]) -> list[str]:
-    """diagnostics.png (learners on the held-out runs) and rmse.png; [] without matplotlib."""
+    """diagnostics.png (the learners on the held-out runs; diagnostics_CH.png for each
+    further scored channel) and rmse.png; [] without matplotlib."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         return []
+    chans = [c for c in plant_kinds.plotted_channels(p["plant"]) if _scored(p, c)]
+    names = []
+    for k, c in enumerate(chans):
+        name = "diagnostics.png" if k == 0 else f"diagnostics_{p['plant'].channels[c]}.png"
+        _diagnostics_plot(plt, out / name, results, p, c)
+        names.append(name)
+    fig, axs = plt.subplots(1, len(chans), figsize=(9 * len(chans), 4), squeeze=False)
+    variants = list(results)
+    for a, c in zip(axs[0], chans):
+        held = _scored(p, c)
+        means = [float(np.mean([results[n]["rmse"][j, c] for j, i in enumerate(results[n]["idx"])
+                                if i in held])) for n in variants]
+        a.bar(range(len(variants)), means)
+        a.set_xticks(range(len(variants)), variants, rotation=30, ha="right", fontsize=8)
+        a.set_ylabel(f"mean held-out RMSE, {p['plant'].channels[c]}")
+    fig.tight_layout()
+    fig.savefig(out / "rmse.png", dpi=110)
+    plt.close(fig)
+    return names + ["rmse.png"]
+
+
+def _diagnostics_plot(plt, path, results, p, c):
+    """Channel c's learning diagnostics, median over its scored held-out runs."""
     window_s = p["window"] * p["dt"]
-    learners = [(n, c) for n, c in (("g_full", "C0"), ("g_paper_laws", "C3")) if n in results]
-    held = [j for j, i in enumerate(results[learners[0][0]]["idx"])
-            if p["runs"][i][0] == "heldout"] if learners else []
+    learners = [(n, col) for n, col in (("g_full", "C0"), ("g_paper_laws", "C3")) if n in results]
+    held = _scored(p, c)
     fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     for name, color in learners:
-        s = window_series(results[name]["diag"], window_s)
+        rows_ = [j for j, i in enumerate(results[name]["idx"]) if i in held]
+        s = {k: v[rows_][:, :, c] for k, v in window_series(results[name]["diag"],
+                                                              window_s).items()}
         t = window_s * np.arange(1, s["u_arc_rms"].shape[1] + 1)
         for key, a, label in (("u_arc_rms", ax[0, 0], "|u_ARC| RMS per window"),
                               ("u_g_share", ax[0, 1], "share of u carried by u_g"),
                               ("G_trace", ax[1, 1], "trace of G (active slots)")):
-            a.plot(t, np.median(s[key][held], axis=0), color=color, label=name)
+            a.plot(t, np.median(s[key], axis=0), color=color, label=name)
             a.set_title(label)
         for j in range(3):
-            ax[1, 0].plot(t, np.median(s["alpha"][held][:, :, j], axis=0), color=color,
+            ax[1, 0].plot(t, np.median(s["alpha"][:, :, j], axis=0), color=color,
                           ls=("-", "--", ":")[j], label=f"{name} α{j + 1}")
-    ax[1, 0].set_title("α (median over held-out runs)")
+    ax[1, 0].set_title(f"α (median over held-out runs), {p['plant'].channels[c]}")
     ax[0, 0].set_yscale("log")
     ax[1, 1].set_yscale("log")
     for a in ax.flat:
@@ -244,16 +314,5 @@ def plots(out: Path, results: dict[str, dict[str, Any]], p: dict[str, Any]) -> l
     for a in ax[1]:
         a.set_xlabel("t [s]")
     fig.tight_layout()
-    fig.savefig(out / "diagnostics.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    names = list(results)
-    means = [float(np.mean([results[n]["rmse"][j] for j, i in enumerate(results[n]["idx"])
-                            if p["runs"][i][0] == "heldout"])) for n in names]
-    fig, a = plt.subplots(figsize=(9, 4))
-    a.bar(range(len(names)), means)
-    a.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
-    a.set_ylabel("mean held-out RMSE [m]")
-    fig.tight_layout()
-    fig.savefig(out / "rmse.png", dpi=110)
-    plt.close(fig)
-    return ["diagnostics.png", "rmse.png"]

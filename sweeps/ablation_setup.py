@@ -52,19 +52,33 @@ def _range(t, key):
     return lawtune.log_center(*t[key])
 
 
-def _check_sets(ab):
-    """The training and held-out references: named, valid and disjoint."""
+def _check_sets(ab, channels):
+    """The training and held-out runs: each a reference id (the first channel's) or
+    "ch=id;ch=id", every id valid, no id of a channel in both sets."""
     sets = {"train": list(ab["train"]), "heldout": list(ab["heldout"])}
-    for name, refs in sets.items():
-        if not refs:
+    used = {}
+    for name, runs in sets.items():
+        if not runs:
             raise ConfigError(f"config key ablation.{name} = []: must name at least one reference")
-        for i, r in enumerate(refs):
-            build.check_reference_id(r, f"ablation.{name}[{i}]")
-    shared = sorted(set(sets["train"]) & set(sets["heldout"]))
+        used[name] = set()
+        for i, r in enumerate(runs):
+            if not isinstance(r, str):
+                build.check_reference_id(r, f"ablation.{name}[{i}]")
+            for ch, ref in build.parse_run(r, channels, key=f"ablation.{name}[{i}]").items():
+                build.check_reference_id(ref, f"ablation.{name}[{i}]")
+                used[name].add((ch, ref))
+    shared = sorted(used["train"] & used["heldout"])
     if shared:
-        raise ConfigError(f"config key ablation.heldout: {shared[0]!r} is also a training "
+        raise ConfigError(f"config key ablation.heldout: {shared[0][1]!r} is also a training "
                           f"reference (the sets must be disjoint)")
     return sets
+
+
+def run_channels(plant: Plant, runs: Sequence[tuple[str, str, str]]) -> list[list[int]]:
+    """Per run, the indices of the channels its reference names (the ones it is scored on;
+    the others hold 0 or follow another channel's reference)."""
+    return [[plant.channels.index(ch) for ch in build.parse_run(ref, plant.channels)]
+            for _, ref, _ in runs]
 
 
 def _check_names(ab):
@@ -126,11 +140,18 @@ def _learner_variants(cfg, plant, dt):
     return variants_g
 
 
+def _ff_scale(g_params, c, default):
+    """The fixed feedforward's input scales on channel c: the learner's (its consequents
+    on ṙ, r̈ see the same signals), else tune.x_scale."""
+    own = np.asarray(g_params.x_scale)[c]
+    return tuple(float(x) for x in own) if own.shape == (2,) else tuple(default)
+
+
 def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
     """Every check and host-side input of the study (nothing compiles)."""
     exp, ab, t = cfg["experiment"], cfg["ablation"], cfg["tune"]
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    sets = _check_sets(ab)
+    sets = _check_sets(ab, plant.channels)
     conds, variants = _check_names(ab)
     steps, tune_steps, window, late_after = _horizons(exp, ab, t, dt, quick)
     ranges = _check_tune(t)
@@ -140,7 +161,8 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
     sl = loop.stack([sliding_law.make_sliding_params(
         alpha=np.asarray(g_params.alpha_init)[c],
         u_arc_max=float(np.asarray(g_params.u_arc_max)[c]),
-        x_scale=tuple(t["x_scale"]), dt=dt) for c in range(len(plant.channels))])
+        x_scale=_ff_scale(g_params, c, t["x_scale"]), dt=dt)
+        for c in range(len(plant.channels))])
     runs = [(s, r, c) for s in ("train", "heldout") for c in conds for r in sets[s]]
     turb = wind_model.dryden(level=ab["turbulence"])
     sc = scenarios(plant, runs, cfg["gust"], turb, exp["seed"])
@@ -149,7 +171,8 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
     return dict(plant=plant, pp=pp, dt=dt, gust=cfg["gust"], late_after=late_after,
                 variants=variants,
                 tune_steps=tune_steps, steps=steps, window=window, sets=sets, conds=conds,
-                runs=runs, sc=sc, train_sc=train_sc, turb=turb, ranges=ranges,
+                runs=runs, run_channels=run_channels(plant, runs), sc=sc, train_sc=train_sc,
+                turb=turb, ranges=ranges,
                 variants_g=variants_g, baselines=baselines, sliding=sl,
                 points=t["quick_points"] if quick else t["points"],
                 rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"])
@@ -160,7 +183,8 @@ def scenarios(plant: Plant, runs: Sequence[tuple[str, str, str]], gust_cfg: dict
     """Scenario batch of (set, reference, condition) runs; run i draws key seed + i."""
     dtype = jnp.asarray(0.0).dtype
     winds = {"none": wind_model.none(), "gust": build.wind_for(gust_cfg, True), "dryden": turb}
-    items = [loop.Scenario(build.reference_set(plant, {plant.channels[0]: ref}), winds[cond],
-                           jax.random.PRNGKey(seed + i), jnp.zeros((len(plant.channels),), dtype))
+    items = [loop.Scenario(build.reference_set(plant, build.parse_run(ref, plant.channels)),
+                           winds[cond], jax.random.PRNGKey(seed + i),
+                           jnp.zeros((len(plant.channels),), dtype))
              for i, (_, ref, cond) in enumerate(runs)]
     return loop.stack(items)

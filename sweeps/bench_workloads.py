@@ -118,13 +118,13 @@ class Setup(NamedTuple):
 
 def loop_setup(group: str) -> Setup:
     """Plant, params, step and the paper's scenario list for a closed-loop group."""
-    from sweeps import build, paper
+    from sweeps import build
 
     name, overrides = LOOP_GROUPS[group]
     cfg = paper_config(name)
     exp = {**cfg["experiment"], **overrides}
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
-    refs = [paper.parse_run(n, plant.channels) for n in cfg["paper"]["runs"]]
+    refs = [build.parse_run(n, plant.channels) for n in cfg["paper"]["runs"]]
     runs = [(r, bool(g)) for g in cfg["paper"]["gust"] for r in refs]
     return Setup(plant, pp, dt, cfg["g"], runs, cfg["gust"])
 

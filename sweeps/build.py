@@ -202,6 +202,22 @@ def wind_for(gust_cfg: dict[str, Any], with_gust: bool) -> wind.WindParams:
                      start=g["start"], ramp_up=g["ramp_up"], hold=g["hold"])
 
 
+def parse_run(name: str, channels: Sequence[str], key: str = "paper.runs") -> dict[str, str]:
+    """A run's references by channel: 'id' -> {first channel: id}; 'z=a;roll=b' ->
+    {'z': 'a', 'roll': 'b'}."""
+    if "=" not in name:
+        return {channels[0]: name}
+    out = {}
+    for part in name.split(";"):
+        ch, _, ref = part.partition("=")
+        ch, ref = ch.strip(), ref.strip()
+        if ch not in channels or not ref:
+            raise ConfigError(f"config key {key}: {name!r}: each part must be channel=id "
+                              f"with a channel in {', '.join(channels)}")
+        out[ch] = ref
+    return out
+
+
 def reference_set(plant: Plant, run_refs: Mapping[str, str]) -> references.RefParams:
     """Per-channel RefParams for one run: `run_refs` maps channel -> reference id.
 

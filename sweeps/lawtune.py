@@ -30,11 +30,12 @@ import plants_jax
 
 class Axis(NamedTuple):
     """One tuned entry: params field, index into its last axis (None: a scalar field),
-    the centre of the first grid and the half-span in decades."""
+    the centre of the first grid (one value, or one per channel) and the half-span in
+    decades."""
 
     field: str
     index: int | None
-    center: float
+    center: float | Sequence[float]
     span: float
 
 
@@ -81,7 +82,8 @@ def tune(cost_fn: Callable[..., jax.Array], base: Any, axes: Sequence[Axis], sce
     d = len(axes)
     n = axis_points(points, d)
     span = np.array([a.span for a in axes], float)
-    best = np.tile(np.array([a.center for a in axes], float), (n_ch, 1))   # grid centres
+    best = np.stack([np.broadcast_to(np.asarray(a.center, float), (n_ch,)) for a in axes],
+                    axis=1)                                               # grid centres
     best_cost = np.full((n_ch,), np.inf)
     evaluated = 0
 

@@ -66,21 +66,6 @@ def default_config(plant: str) -> Path:
     return packaged(f"paper_{plant}.toml")
 
 
-def parse_run(name: str, channels: Sequence[str]) -> dict[str, str]:
-    """'id' -> {first channel: id}; 'z=a;roll=b' -> {'z': 'a', 'roll': 'b'}."""
-    if "=" not in name:
-        return {channels[0]: name}
-    out = {}
-    for part in name.split(";"):
-        ch, _, ref = part.partition("=")
-        ch, ref = ch.strip(), ref.strip()
-        if ch not in channels or not ref:
-            raise ConfigError(f"config key paper.runs: {name!r}: each part must be channel=id "
-                              f"with a channel in {', '.join(channels)}")
-        out[ch] = ref
-    return out
-
-
 def run_kind(sim: loop.Simulator, pp: Any, cp: Any, sc: loop.Scenario, out_dir: Path | str,
              study_id: str) -> tuple[loop.Trace, dict[str, np.ndarray], float, float, int]:
     """One kind's batch, vmapped over the scenario axis, as one chunk of the chunk engine
@@ -131,7 +116,7 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
         raise ConfigError("config key paper.runs = []: must name at least one run")
     if len(set(run_names)) != len(run_names):
         raise ConfigError(f"config key paper.runs = {run_names!r}: names a run twice")
-    run_refs = [parse_run(n, plant.channels) for n in run_names]
+    run_refs = [build.parse_run(n, plant.channels) for n in run_names]
     for i, refs in enumerate(run_refs):
         for ref in refs.values():
             build.check_reference_id(ref, f"paper.runs[{i}]")
@@ -309,4 +294,4 @@ def _counters(results, run_names, conditions):
     return {**out, "diverged_runs": div, "blown_up_runs": blown}
 
 
-__all__ = ["add_arguments", "run", "run_study", "run_kind", "parse_run", "SCHEMA", "BATCHES"]
+__all__ = ["add_arguments", "run", "run_study", "run_kind", "SCHEMA", "BATCHES"]

@@ -51,7 +51,7 @@ def tune_setup(cfg: dict[str, Any]) -> tuple[Plant, Any, float, int, loop.Scenar
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
     steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"],
                                 key="tune.horizon")
-    runs = [(paper.parse_run(r, plant.channels), False) for r in tcfg["references"]]
+    runs = [(build.parse_run(r, plant.channels), False) for r in tcfg["references"]]
     for i, (refs, _) in enumerate(runs):
         for ref in refs.values():
             build.check_reference_id(ref, f"tune.references[{i}]")

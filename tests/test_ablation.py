@@ -32,6 +32,21 @@ def test_bad_config_is_one_line_before_anything_runs(override, field, tmp_path, 
     assert not out.exists()
 
 
+@pytest.mark.parametrize("override, field", [
+    ('ablation.heldout=["z=hexa_alt_ho_chirp;roll=hexa_roll_step5"]', "ablation.heldout"),
+    ('ablation.train=["yaw=hexa_alt_step2"]', "ablation.train[0]"),
+    ('ablation.heldout=["z=hexa_alt_ho_chirp;pitch=nope"]', "ablation.heldout[0]"),
+])
+def test_bad_hexacopter_runs_are_one_line_before_anything_runs(override, field, tmp_path,
+                                                               capsys):
+    """A run names a reference per channel; no channel's id may be in both sets."""
+    out = tmp_path / "out"
+    rc = cli.main(["ablation", "--plant", "hexacopter", "--out", str(out), "--set", override])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and field in err[0], err
+    assert not out.exists()
+
+
 class _Params:
     def __init__(self, x):
         self.x = x
@@ -71,8 +86,65 @@ def test_several_channels_are_tuned_jointly():
     assert n == 8 * 2 * (g + 1)      # per round, per channel: its grid and the incumbent
 
 
+def test_each_channel_starts_from_its_own_centre():
+    """A per-channel centre is where each channel's first grid sits (a span of ~0 keeps
+    the tuner there)."""
+    centre = np.array([[0.3, 5.0], [3.0, 0.02]])           # [n_ch, d]
+
+    def cost(base, values, scenarios):
+        return jnp.sum(jnp.log(values / centre[None]) ** 2, axis=-1)
+    axes = [lawtune.Axis("x", j, tuple(centre[:, j]), 1e-9) for j in range(2)]
+    best, c, _ = lawtune.tune(cost, _Params(jnp.zeros((2, 2))), axes, None, points=2,
+                              rounds=1, shrink=2.0)
+    np.testing.assert_allclose(best, centre, rtol=1e-6)
+
+
+def _fake_results(rmse, n_win=2):
+    """Results of len(rmse) runs on 2 channels (rmse [runs, 2]) with flat diagnostics."""
+    r = np.asarray(rmse, float)
+    z = np.zeros((len(r), n_win, 2))
+    diag = {k: z for k in ("sum_u_arc2", "sum_u_g2", "sum_u2", "G_trace", "G_min_eig",
+                           "n_rules", "n_grown", "n_pruned", "n_merged")}
+    diag["alpha"] = np.zeros((len(r), n_win, 2, 3))
+    return dict(idx=list(range(len(r))), rmse=r, late=r / 2, diverged=np.zeros(len(r), bool),
+                diag=diag)
+
+
+def test_a_channel_is_scored_on_the_runs_that_name_it(tmp_path):
+    """Three runs name channel a, channel b and both: each channel's rows, comparisons
+    and tables hold its own runs only (units are never mixed)."""
+    runs = [("heldout", "a=r1", "none"), ("heldout", "b=r2", "none"),
+            ("heldout", "a=r3;b=r4", "none")]
+    run_ch = [[0], [1], [0, 1]]
+    results = {"g_full": _fake_results([[1.0, 9.0], [9.0, 10.0], [3.0, 30.0]]),
+               "fixed_law": _fake_results([[2.0, 9.0], [9.0, 20.0], [3.0, 20.0]])}
+    rows_ = ablation_report.rows(results, runs, 1.0, 0.5, ("a", "b"), run_ch)
+    assert [(r["reference"], r["channel"], r["rmse"]) for r in rows_[:4]] == [
+        ("a=r1", "a", 1.0), ("b=r2", "b", 10.0), ("a=r3;b=r4", "a", 3.0),
+        ("a=r3;b=r4", "b", 30.0)]
+    assert len(rows_) == 8
+    a = ablation_report.compare(ablation_report.of_channel(rows_, "a"), "g_full", "fixed_law",
+                                "heldout")
+    b = ablation_report.compare(ablation_report.of_channel(rows_, "b"), "g_full", "fixed_law",
+                                "heldout")
+    assert (a["mean"], a["against"], a["wins"]) == (2.0, 2.5, 0.5)
+    assert (b["mean"], b["against"], b["wins"]) == (20.0, 20.0, 0.5)
+
+    class Plant:
+        name, channels = "two", ("a", "b")
+    p = dict(plant=Plant, runs=runs, run_channels=run_ch, steps=100, dt=0.01, window=50,
+             late_after=0.5)
+    tables = ablation_report.write(tmp_path, rows_, results, p, list(results), {"a=r1": 0.5})
+    assert set(tables["channels"]) == {"a", "b"}
+    assert tables["channels"]["b"]["sets"]["heldout"]["g_full"]["mean"] == 20.0
+    md = (tmp_path / "ablation.md").read_text()
+    assert "## heldout set, b" in md and "| r4 | none | - | 30.0000 | 20.0000 |" in md
+    assert "| r1 | none | 0.500 | 1.0000 | 2.0000 |" in md
+
+
 def _rows(values):
-    return [dict(variant=v, reference=f"r{i}", set="heldout", condition="none", rmse=x,
+    return [dict(variant=v, reference=f"r{i}", set="heldout", condition="none",
+                 channel="z", rmse=x,
                  rmse_late=x) for v, xs in values.items() for i, x in enumerate(xs)]
 
 
@@ -120,7 +192,7 @@ def test_tiny_run_writes_every_output(tiny):
     assert s["run"]["traces"] == {v: 1 for v in VARIANTS}
     assert set(s["results"]["tuning"]) == {"fixed_law", "g_full", "oracle"}
     d = np.load(out / "diagnostics.npz")
-    assert d["g_full/alpha"].shape == (n_runs, 2, 3)
+    assert d["g_full/alpha"].shape == (n_runs, 2, 1, 3)   # runs, windows, channels, α
     frozen = d["g_frozen_alpha/alpha"]
     np.testing.assert_array_equal(frozen, np.broadcast_to(frozen[:, :1], frozen.shape))
     g = s["run"]["config"]["g"]
@@ -194,3 +266,27 @@ def test_kept_laws_are_this_studys_intact_entries_only(tmp_path, capsys):
     assert ablation.Kept(tmp_path, "sid", resume=True).laws == {}
     assert capsys.readouterr().err.strip() == (
         f"note: tuned.json in {tmp_path}: damaged (not a JSON object); tuning every law again")
+
+
+def test_tiny_hexacopter_run_scores_each_named_loop(tmp_path):
+    """The hexacopter's runs name several loops, all five tuned jointly: every named loop
+    gets its rows, its tables and its diagnostics (one variant: the fixed law)."""
+    out = tmp_path / "ab"
+    assert cli.main([
+        "ablation", "--plant", "hexacopter", "--out", str(out), "--quick", "--quiet",
+        "--no-plots", "--set", "experiment.quick_horizon=0.1", "--set", "ablation.window=0.05",
+        "--set", "tune.quick_points=2", "--set", "tune.quick_rounds=1",
+        "--set", 'ablation.train=["z=hexa_alt_step2;roll=hexa_roll_step5"]',
+        "--set", 'ablation.heldout=["z=hexa_alt_ho_chirp;pitch=hexa_pitch_ho_sq005_a8"]',
+        "--set", 'ablation.conditions=["none"]',
+        "--set", 'ablation.variants=["fixed_law"]']) == 0
+    rows = list(csv.DictReader((out / "ablation.csv").open()))
+    assert [(r["set"], r["channel"]) for r in rows] == [
+        ("train", "z"), ("train", "roll"), ("heldout", "z"), ("heldout", "pitch")]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["results"]["tables"]["channels"]) == {"z", "roll", "pitch"}
+    assert np.asarray(s["results"]["tuning"]["fixed_law"]["best"]).shape == (5, 3)
+    d = np.load(out / "diagnostics.npz")
+    assert d["fixed_law/alpha"].shape == (2, 2, 5, 3)
+    md = (out / "ablation.md").read_text()
+    assert "## heldout set, pitch" in md and "| hexa_pitch_ho_sq005_a8 | none | - |" in md

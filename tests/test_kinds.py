@@ -82,7 +82,7 @@ def test_unknown_plant_and_option_are_one_line_errors():
 
 def test_command_choices_and_event_plants_come_from_the_registry():
     assert plant_kinds.with_config("paper") == list(plant_kinds.REGISTRY)
-    assert plant_kinds.with_config("ablation") == ["fwmav"]
+    assert plant_kinds.with_config("ablation") == ["fwmav", "hexacopter"]
     assert plant_kinds.with_events() == ["fwmav", "hexacopter"]
     for name in plant_kinds.with_events():
         plant = plant_kinds.REGISTRY[name].factory()

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sweeps import config, paper, plant_kinds, report
+from sweeps import build, config, paper, plant_kinds, report
 
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,10 +69,10 @@ def test_paper_table_is_packaged():
 
 
 def test_parse_run():
-    assert paper.parse_run("sine1", ("z",)) == {"z": "sine1"}
-    assert paper.parse_run("z=a;roll=b", ("z", "roll")) == {"z": "a", "roll": "b"}
+    assert build.parse_run("sine1", ("z",)) == {"z": "sine1"}
+    assert build.parse_run("z=a;roll=b", ("z", "roll")) == {"z": "a", "roll": "b"}
     with pytest.raises(ValueError, match="paper.runs"):
-        paper.parse_run("yaw=a", ("z", "roll"))
+        build.parse_run("yaw=a", ("z", "roll"))
 
 
 def _cli(*args):

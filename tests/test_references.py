@@ -99,8 +99,9 @@ def test_vmap_mixed_kinds_equals_single(batch):
     rb, db = jax.jit(jax.vmap(R.reference, in_axes=(None, 0)))(t, stacked)
     for i, name in enumerate(names):
         r1, d1 = REF(t, R.make_reference(name, HEXA))
-        np.testing.assert_array_equal(rb[i], r1)
-        np.testing.assert_array_equal(db[i], d1)
+        # jit may fuse a sum of sines' terms in another order: equal to a few ulps
+        np.testing.assert_allclose(rb[i], r1, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(db[i], d1, rtol=1e-13, atol=1e-13)
     # scalar t under vmap (the loop's use) agrees with the [T] evaluation
     per_run = jax.vmap(jax.vmap(R.reference, in_axes=(0, None)), in_axes=(None, 0))
     rs, _ = jax.jit(per_run)(t, stacked)
