@@ -13,7 +13,9 @@ by a new test or argued equivalent (docs/testing.md). Needs only the test extra.
 The tests run in the order most likely to kill soon (`KillOrder`: those that reach the
 mutated line in a traced unmutated run, and those that killed earlier mutants, first),
 and mutants argued equivalent (tests/mutants_equivalent.py) are skipped unless `--all`:
-every mutant that is run faces every test before it counts as a survivor.
+every mutant that is run faces every test before it counts as a survivor. Each worker
+folder's mutants run in children of one fork server (tests/mutate_fork.py) that has
+imported JAX and pytest once; `--no-fork` starts a new interpreter for each.
 """
 import argparse
 import ast
@@ -30,6 +32,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from mutants_equivalent import EQUIVALENT
+from mutate_fork import Server
 
 ROOT = Path(__file__).resolve().parents[1]
 TREE = ("gcjax", "plants_jax", "sweeps", "tests", "configs", "pyproject.toml")
@@ -189,11 +192,16 @@ def _env(workdir, cache, **extra):
             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", **extra}
 
 
-def _pytest(workdir, args, env, timeout, stop_first=True):
-    """(return code or "timeout", the first failing test's id or None, seconds)."""
-    cmd = [sys.executable, "-m", "pytest", "-q", *(["-x"] if stop_first else []), "-rfE",
-           "-p", "no:cacheprovider", *args]
+def _pytest(workdir, args, env, timeout, stop_first=True, server=None):
+    """(return code or "timeout", the first failing test's id or None, seconds); in a
+    child of `server` (a `mutate_fork.Server`) where given, else in a new interpreter."""
+    pargs = ["-q", *(["-x"] if stop_first else []), "-rfE", "-p", "no:cacheprovider", *args]
+    cmd = [sys.executable, "-m", "pytest", *pargs]
     t0 = time.perf_counter()
+    if server is not None:
+        out = workdir / "pytest.out"
+        rc = server.run(workdir, pargs, env, timeout, out)
+        return rc, _first_failure(out.read_text()), time.perf_counter() - t0
     try:
         done = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,
                               timeout=timeout)
@@ -272,9 +280,10 @@ def _module_tests(record, module):
     return {t: r for t, r in record.items() if any(named(t, e) for e in TARGETS[module])}
 
 
-def run_module(module, dirs, record, cache, log, run_listed=False):
+def run_module(module, dirs, record, cache, log, run_listed=False, servers=None):
     """Mutate one module in the worker folders `dirs` (copies of one tree); returns a
-    `Result`. `record`: `trace_tests`' record of the unmutated tests."""
+    `Result`. `record`: `trace_tests`' record of the unmutated tests; `servers`: {folder:
+    its fork server} (else each mutant's tests start a new interpreter)."""
     source = (dirs[0] / module).read_text()
     todo, listed, stale = split_listed(module, mutants(source),
                                        EQUIVALENT.get(module, ()))
@@ -295,7 +304,8 @@ def run_module(module, dirs, record, cache, log, run_listed=False):
         work = free.get()        # a folder holds one mutant at a time
         try:
             (work / module).write_text(mutated(source, m))
-            rc, failed, sec = _pytest(work, order.tests_for(m.line), _env(work, cache), limit)
+            rc, failed, sec = _pytest(work, order.tests_for(m.line), _env(work, cache), limit,
+                                      server=(servers or {}).get(work))
         finally:
             (work / module).write_text(source)
             free.put(work)
@@ -362,6 +372,8 @@ def main(argv=None):
     ap.add_argument("--all", action="store_true",
                     help="run the mutants listed as equivalent too")
     ap.add_argument("--report", type=Path, help="write the markdown report here")
+    ap.add_argument("--no-fork", action="store_true",
+                    help="start a new interpreter for every mutant (no fork server)")
     args = ap.parse_args(argv)
     bad = [m for m in args.modules if m not in TARGETS]
     if bad:
@@ -376,11 +388,17 @@ def main(argv=None):
             _copy_tree(ROOT, d)
         cache = Path(tmp) / "xla-cache"
         record = trace_tests(dirs[0], args.modules, cache, jobs, log)
-        for module in args.modules:
-            r = run_module(module, dirs, record, cache, log, run_listed=args.all)
-            results[module] = r
-            log(f"{module}: {r.killed} of {r.n} killed, {len(r.listed)} listed "
-                f"equivalent, {len(r.survivors)} survived, {r.seconds / 60:.1f} min")
+        servers = {} if args.no_fork else {d: Server(_env(d, cache)) for d in dirs}
+        try:
+            for module in args.modules:
+                r = run_module(module, dirs, record, cache, log, run_listed=args.all,
+                               servers=servers)
+                results[module] = r
+                log(f"{module}: {r.killed} of {r.n} killed, {len(r.listed)} listed "
+                    f"equivalent, {len(r.survivors)} survived, {r.seconds / 60:.1f} min")
+        finally:
+            for s in servers.values():
+                s.close()
     text = report(results, time.perf_counter() - t0)
     if args.report:
         args.report.write_text(text)

@@ -118,3 +118,28 @@ def test_report_counts_every_mutant_once():
     assert "| `a.py` | 10 | 7 | 2 | 1 | 70 % | 1.0 |" in text
     assert "| all | 15 | 12 | 2 | 1 | 80 % | 2.0 |" in text
     assert "- `a.py:3` Add -> Sub" in text and "- b.py: 'x = 1.0' 1.0 -> 2.0" in text
+
+
+def test_the_fork_server_runs_pytest_in_the_folder_with_the_given_environment(tmp_path):
+    """A child per request: pytest's code, its output in `out`, the request's folder and
+    environment (not the server's), and "timeout" once the limit is passed."""
+    (tmp_path / "test_x.py").write_text(
+        "import os, time\n"
+        "def test_env():\n    assert os.environ['MUTATE_X'] == '1'\n"
+        "def test_local():\n    import helper_x\n    assert helper_x.VALUE == 2\n"
+        "def test_slow():\n    time.sleep(30)\n")
+    (tmp_path / "helper_x.py").write_text("VALUE = 2\n")
+    env = {**mutate.os.environ, "PYTHONPATH": str(tmp_path)}
+    server = mutate.Server(env)
+    out = tmp_path / "out.txt"
+    try:
+        assert server.run(tmp_path, ["-q", "-p", "no:cacheprovider", "-k", "env or local"],
+                          {**env, "MUTATE_X": "1"}, 60, out) == 0
+        assert "2 passed" in out.read_text()
+        assert server.run(tmp_path, ["-q", "-rfE", "-p", "no:cacheprovider", "-k", "env"],
+                          {**env, "MUTATE_X": "0"}, 60, out) == 1
+        assert mutate._first_failure(out.read_text()) == "test_x.py::test_env"
+        assert server.run(tmp_path, ["-q", "-p", "no:cacheprovider", "-k", "slow"], env, 1,
+                          out) == "timeout"
+    finally:
+        server.close()
