@@ -77,6 +77,7 @@ def channels_of(rows_: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def of_channel(rows_: Sequence[dict[str, Any]], channel: str) -> list[dict[str, Any]]:
+    """The rows that score `channel`."""
     return [r for r in rows_ if r["channel"] == channel]
 
 
@@ -204,7 +205,7 @@ def _own(run, channel):
     return parts.get(channel, run)
 
 
-def _channel_sections(rows_, variants, floors, title):
+def _channel_sections(rows_, variants, floors, title, late_s):
     """(markdown lines, tables) of one channel's rows: each set, the targets, the runs."""
     md, tables = [], {"sets": {}, "targets": targets(rows_)}
     for s in ("train", "heldout"):
@@ -216,7 +217,8 @@ def _channel_sections(rows_, variants, floors, title):
     g = [r for r in rows_ if r["variant"] == "g_full"]
     md += [] if not g else [f"\n## Structure of g_full{title}\n",
            f"Most rules at the end of a run: {max(r['final_rules'] for r in g)}; most prunes in "
-           f"any 100 s after the first 20 s: {max(r['max_prunes_per_100s_late'] for r in g):g}; "
+           f"any 100 s after the first {late_s:g} s: "
+           f"{max(r['max_prunes_per_100s_late'] for r in g):g}; "
            f"rules grown per run: {min(r['n_grown'] for r in g)} to "
            f"{max(r['n_grown'] for r in g)}.\n"]
     return md, tables
@@ -245,7 +247,7 @@ def write(out: Path, rows_: list[dict[str, Any]], results: dict[str, dict[str, A
     for ch in chans:
         lines, tables["channels"][ch] = _channel_sections(
             of_channel(rows_, ch), variants, floors if ch == first else {},
-            "" if len(chans) == 1 else f", {ch}")
+            "" if len(chans) == 1 else f", {ch}", p["late_after"])
         md += lines
     execution.atomic_write_text(out / "ablation.md", "\n".join(md) + "\n")
     return tables

@@ -67,7 +67,8 @@ TARGETS = {
     "sweeps/resume.py": (
         "tests/test_paper.py::test_resume_refuses_a_folder_without_a_paper_study",
         "tests/test_paper.py::test_resume_takes_the_config_and_options_from_the_folder",
-        "tests/test_paper.py::test_a_killed_paper_study_resumes_with_its_finished_kinds_kept"),
+        "tests/test_paper.py::test_a_killed_paper_study_resumes_with_its_finished_kinds_kept",
+        "tests/test_paper.py::test_a_new_study_takes_its_plant_config_and_folder_from_the_flags"),
 }
 SWAP_OPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
             ast.Eq: ast.NotEq, ast.NotEq: ast.Eq, ast.Add: ast.Sub, ast.Sub: ast.Add,

@@ -262,3 +262,25 @@ def test_resume_refuses_a_folder_without_a_paper_study(tmp_path, capsys):
         assert cli.main(["paper", "--resume", str(where)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
+
+
+def test_a_new_study_takes_its_plant_config_and_folder_from_the_flags(tmp_path):
+    """Without --resume: --plant picks the packaged config and the default folder
+    (fwmav when absent); --config and --out replace them."""
+    import argparse
+    from sweeps import resume
+    from sweeps.config import packaged
+
+    def args(**kw):
+        return argparse.Namespace(**{**dict(resume=None, plant=None, config=None, set=[],
+                                            quick=False, out=None), **kw})
+    cfg, quick, path, out = resume.study_of(args(plant="hexacopter"), "paper", paper.SCHEMA)
+    assert (cfg["experiment"]["plant"], path, out) == (
+        "hexacopter", packaged("paper_hexacopter.toml"), Path("runs/paper_hexacopter"))
+    cfg, quick, path, out = resume.study_of(args(), "paper", paper.SCHEMA)
+    assert (cfg["experiment"]["plant"], path, out, quick) == (
+        "fwmav", packaged("paper_fwmav.toml"), Path("runs/paper_fwmav"), False)
+    mine = packaged("paper_fwmav_pid_seeded.toml")
+    cfg, quick, path, out = resume.study_of(args(config=mine, out=str(tmp_path), quick=True),
+                                            "paper", paper.SCHEMA)
+    assert (path, out, quick) == (mine, tmp_path, True)
