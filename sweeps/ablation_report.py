@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from sweeps import execution, plant_kinds
+from sweeps import build, execution, plant_kinds
 
 COLUMNS = ("variant", "reference", "set", "condition", "channel", "rmse", "rmse_late", "diverged",
            "final_rules", "n_grown", "n_pruned", "max_prunes_per_100s_late")
@@ -184,12 +184,13 @@ def _set_section(rows_, variants, s, title=""):
          "runs won late", "diverged"], body)], tab
 
 
-def _heldout_runs(rows_, variants, floors, title):
+def _heldout_runs(rows_, variants, floors, title, channels):
     """Markdown lines: every held-out run's RMSE per variant beside its physical floor."""
     runs = sorted({(r["reference"], r["condition"], r["channel"]) for r in rows_
                    if r["set"] == "heldout"})
     names = [n for n in variants if _by(rows_, n, "heldout")]
-    body = [[_own(ref, ch), cond, f"{floors[ref]:.3f}" if ref in floors else "-"]
+    body = [[build.parse_run(ref, channels).get(ch, ref), cond,
+             f"{floors[ref]:.3f}" if ref in floors else "-"]
             + [f"{_by(rows_, n, 'heldout')[(ref, cond, ch)]['rmse']:.4f}" for n in names]
             for ref, cond, ch in runs]
     return [f"\n## Held-out runs{title}\n",
@@ -199,13 +200,7 @@ def _heldout_runs(rows_, variants, floors, title):
             _md_table(["reference", "condition", "floor"] + names, body)]
 
 
-def _own(run, channel):
-    """A run's reference id on `channel` ("z=a;roll=b", "roll" -> "b"); else the run."""
-    parts = dict(map(str.strip, p.split("=", 1)) for p in run.split(";")) if "=" in run else {}
-    return parts.get(channel, run)
-
-
-def _channel_sections(rows_, variants, floors, title, late_s):
+def _channel_sections(rows_, variants, floors, title, p):
     """(markdown lines, tables) of one channel's rows: each set, the targets, the runs."""
     md, tables = [], {"sets": {}, "targets": targets(rows_)}
     for s in ("train", "heldout"):
@@ -213,11 +208,11 @@ def _channel_sections(rows_, variants, floors, title, late_s):
         md += lines
     md += [f"\n## Targets (held-out set){title}\n",
            _md_table(["target", "measured", "met"], _target_rows(tables["targets"]))]
-    md += _heldout_runs(rows_, variants, floors, title)
+    md += _heldout_runs(rows_, variants, floors, title, p["plant"].channels)
     g = [r for r in rows_ if r["variant"] == "g_full"]
     md += [] if not g else [f"\n## Structure of g_full{title}\n",
            f"Most rules at the end of a run: {max(r['final_rules'] for r in g)}; most prunes in "
-           f"any 100 s after the first {late_s:g} s: "
+           f"any 100 s after the first {p['late_after']:g} s: "
            f"{max(r['max_prunes_per_100s_late'] for r in g):g}; "
            f"rules grown per run: {min(r['n_grown'] for r in g)} to "
            f"{max(r['n_grown'] for r in g)}.\n"]
@@ -247,7 +242,7 @@ def write(out: Path, rows_: list[dict[str, Any]], results: dict[str, dict[str, A
     for ch in chans:
         lines, tables["channels"][ch] = _channel_sections(
             of_channel(rows_, ch), variants, floors if ch == first else {},
-            "" if len(chans) == 1 else f", {ch}", p["late_after"])
+            "" if len(chans) == 1 else f", {ch}", p)
         md += lines
     execution.atomic_write_text(out / "ablation.md", "\n".join(md) + "\n")
     return tables

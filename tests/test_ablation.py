@@ -15,33 +15,24 @@ def _cfg(*sets):
     return load(ablation.SCHEMA, packaged("ablation_fwmav.toml"), list(sets))
 
 
-@pytest.mark.parametrize("override, field", [
-    ('ablation.heldout=["ho_chirp_a1", "custom"]', "ablation.heldout"),
-    ('ablation.conditions=["none", "rain"]', "ablation.conditions"),
-    ("ablation.window=7.0", "ablation.window"),
-    ("tune.horizon=0.01", "tune.horizon"),
-    ("tune.alpha_range=[1.0, 0.1]", "tune.alpha_range"),
-    ('ablation.variants=["g_full", "g_nope"]', "ablation.variants"),
-    ('g.spec.learn=["alpha", "rules"]', "learn"),
+@pytest.mark.parametrize("plant, override, field", [
+    ("fwmav", 'ablation.heldout=["ho_chirp_a1", "custom"]', "ablation.heldout"),
+    ("fwmav", 'ablation.conditions=["none", "rain"]', "ablation.conditions"),
+    ("fwmav", "ablation.window=7.0", "ablation.window"),
+    ("fwmav", "tune.horizon=0.01", "tune.horizon"),
+    ("fwmav", "tune.alpha_range=[1.0, 0.1]", "tune.alpha_range"),
+    ("fwmav", 'ablation.variants=["g_full", "g_nope"]', "ablation.variants"),
+    ("fwmav", 'g.spec.learn=["alpha", "rules"]', "learn"),
+    # a run names a reference per channel; no channel's id may be in both sets
+    ("hexacopter", 'ablation.heldout=["z=hexa_alt_ho_chirp;roll=hexa_roll_step5"]',
+     "ablation.heldout"),
+    ("hexacopter", 'ablation.train=["yaw=hexa_alt_step2"]', "ablation.train[0]"),
+    ("hexacopter", 'ablation.heldout=["z=hexa_alt_ho_chirp;pitch=nope"]',
+     "ablation.heldout[0]"),
 ])
-def test_bad_config_is_one_line_before_anything_runs(override, field, tmp_path, capsys):
+def test_bad_config_is_one_line_before_anything_runs(plant, override, field, tmp_path, capsys):
     out = tmp_path / "out"
-    rc = cli.main(["ablation", "--out", str(out), "--set", override])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and len(err) == 1 and field in err[0], err
-    assert not out.exists()
-
-
-@pytest.mark.parametrize("override, field", [
-    ('ablation.heldout=["z=hexa_alt_ho_chirp;roll=hexa_roll_step5"]', "ablation.heldout"),
-    ('ablation.train=["yaw=hexa_alt_step2"]', "ablation.train[0]"),
-    ('ablation.heldout=["z=hexa_alt_ho_chirp;pitch=nope"]', "ablation.heldout[0]"),
-])
-def test_bad_hexacopter_runs_are_one_line_before_anything_runs(override, field, tmp_path,
-                                                               capsys):
-    """A run names a reference per channel; no channel's id may be in both sets."""
-    out = tmp_path / "out"
-    rc = cli.main(["ablation", "--plant", "hexacopter", "--out", str(out), "--set", override])
+    rc = cli.main(["ablation", "--plant", plant, "--out", str(out), "--set", override])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and field in err[0], err
     assert not out.exists()
