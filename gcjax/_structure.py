@@ -47,26 +47,16 @@ def _new_width(spec, z, center_win, params):
     return eye * (1.0 / sigma**2)[None, :], 2.0 * jnp.sum(jnp.log(sigma))
 
 
-def vigilance(spec, state: GState, z, m, logv, L, rising, params):
-    """Step 8: first rule, or winner + vigilance case I..IV with grow/adapt/shrink.
-
-    `m`, `logv`, `L` describe the rules before this step's change (step 3).
-    """
-    R, k = spec.capacity, spec.n_features
-    dtype = z.dtype
-    idx = jnp.arange(R)
+def _winner_case(state: GState, m, logv, count, params):
+    """(winner, case 0..4, its log volume, log V_max): the argmax of the log posterior
+    over active rules (ties: lowest slot) and its vigilance case (0: no rule yet)."""
     act = state.active
     any_act = jnp.any(act)
-    center, prec, omega = safe_rules(spec, state, params)
-    count = jnp.where(act, state.count, 1.0)
-    eye = jnp.eye(k, dtype=dtype)
-
-    # Winner: argmax of the log posterior over active rules (ties: lowest slot).
     total_n = jnp.sum(jnp.where(act, state.count, 0.0))
     total_n = jnp.where(any_act, total_n, 1.0)
     log_post = -0.5 * (LOG_2PI + logv) - m + jnp.log(count / total_n)
     win = jnp.argmax(jnp.where(act, log_post, -jnp.inf)).astype(jnp.int32)
-    oh_win = idx == win
+    oh_win = jnp.arange(act.shape[0]) == win
     r_win = jnp.exp(-pick(m, oh_win))
     logv_win = pick(logv, oh_win)
     log_vmax = jnp.log(params.rho_b) + masked_logsumexp(logv, act)
@@ -74,15 +64,37 @@ def vigilance(spec, state: GState, z, m, logv, L, rising, params):
     small = logv_win <= log_vmax
     case = jnp.where(fires, jnp.where(small, 1, 3), jnp.where(small, 4, 2))
     case = jnp.where(any_act, case, 0).astype(jnp.int32)
+    return win, case, logv_win, log_vmax
 
-    # Candidate: adapt the winner (exact inverse of Σ' = (1-a)Σ + a d dᵀ).
-    th, P, N = pick(center, oh_win), pick(prec, oh_win), pick(count, oh_win)
+
+def _adapted(th, P, N, z):
+    """The winner adapted to z: centre and the exact inverse of Σ' = (1-a)Σ + a d dᵀ."""
     a = 1.0 / (N + 1.0)
     th_a = th + a * (z - th)
     d = z - th_a
     Pd = P @ d
     P_a = sym(P / (1.0 - a) - (a / (1.0 - a)) * jnp.outer(Pd, Pd)
               / ((1.0 - a) + a * jnp.dot(d, Pd)))
+    return th_a, P_a
+
+
+def vigilance(spec, state: GState, z, m, logv, L, rising, params):
+    """Step 8: first rule, or winner + vigilance case I..IV with grow/adapt/shrink.
+
+    `m`, `logv`, `L` describe the rules before this step's change (step 3).
+    """
+    R, k = spec.capacity, spec.n_features
+    idx = jnp.arange(R)
+    act = state.active
+    any_act = jnp.any(act)
+    center, prec, omega = safe_rules(spec, state, params)
+    count = jnp.where(act, state.count, 1.0)
+    eye = jnp.eye(k, dtype=z.dtype)
+
+    win, case, logv_win, log_vmax = _winner_case(state, m, logv, count, params)
+    oh_win = idx == win
+    th, P, N = pick(center, oh_win), pick(prec, oh_win), pick(count, oh_win)
+    th_a, P_a = _adapted(th, P, N, z)
 
     # Candidate: replace and shrink, Σ⁻¹ · k_win^m in closed form.
     n_shrink = jnp.clip(jnp.ceil((logv_win - log_vmax) / (k * jnp.log(params.k_win))), 1, 64)

@@ -185,132 +185,161 @@ def build_simulate(plant: Any, controller: Controller, *, physics: Physics,
         fail("dt", dt, "> 0")
     if horizon_steps % record_every:
         fail("record_every", record_every, f"a divisor of horizon_steps = {horizon_steps}")
-    n_rec = horizon_steps // record_every
-    ref_fn = reference_fn or default_reference()
-    n_ch = len(plant.channels)
     # the plant under events: its params are (params, EventInputs) of the step
     ev_plant = None if plant.dynamics_ev is None else plant._replace(
         dynamics=lambda s, a, w, p: plant.dynamics_ev(s, a, w, p[0], p[1]))
+    lp = _Loop(plant, ev_plant, controller, physics, reference_fn or default_reference(),
+               dt, n_sub, record_every, checkpoint, diverge_bound, max_latency,
+               len(plant.channels))
+    return Simulator(lp.start, lp.advance, lp.finish, horizon_steps, dt, lp.n_ch,
+                     record_every, horizon_steps // record_every, max_latency)
 
-    def _event_model():
-        if physics.events is None:
+
+def _parts(sc: Scenario) -> tuple[Any, Any]:
+    """(plant events, sensing events) of a scenario; (None, None) without events."""
+    ev = sc.events
+    return (None, None) if ev is None else (ev.plant, ev.sensing)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Loop:
+    """The static structure of one built loop; its `start`, `advance` and `finish` are
+    the `Simulator`'s."""
+
+    plant: Any
+    ev_plant: Any               # the plant whose params are (params, EventInputs); or None
+    controller: Controller
+    physics: Physics
+    ref_fn: Callable
+    dt: float
+    n_sub: int
+    record_every: int
+    checkpoint: bool
+    diverge_bound: float
+    max_latency: int
+    n_ch: int
+
+    def _event_model(self):
+        if self.physics.events is None:
             raise ValueError("physics.events = None: a scenario with plant events needs a "
                              "physics with an event model (plants_jax.physics has one)")
-        return physics.events
+        return self.physics.events
 
-    def _parts(sc):
-        ev = sc.events
-        return (None, None) if ev is None else (ev.plant, ev.sensing)
-
-    def _plant_at(pp, t, pev):
+    def _plant_at(self, pp, t, pev):
         """(plant, params) of the dynamics at time t (pp: the run's randomised params)."""
         if pev is None:
-            return plant, pp
-        if ev_plant is None:
-            raise ValueError(f"plant {plant.name!r} has no payload or actuator-fault model "
-                             f"(Plant.dynamics_ev); its scenario events must be sensing only")
-        return ev_plant, (pp, _event_model().at(t, pev))
+            return self.plant, pp
+        if self.ev_plant is None:
+            raise ValueError(f"plant {self.plant.name!r} has no payload or actuator-fault "
+                             f"model (Plant.dynamics_ev); its scenario events must be "
+                             f"sensing only")
+        return self.ev_plant, (pp, self._event_model().at(t, pev))
 
-    def _run_params(pp, sc):
+    def _run_params(self, pp, sc):
         """The run's plant params: randomised (once, outside the time loop) with events."""
         pev = _parts(sc)[0]
-        return pp if pev is None else _event_model().randomised(pp, pev)
+        return pp if pev is None else self._event_model().randomised(pp, pev)
 
-    def one_step(c: Carry, pp, cp, sc: Scenario):
-        dtype = c.sum_e2.dtype
-        t = c.k.astype(dtype) * dt
-        pev, sev = _parts(sc)
-        dyn_plant, dyn_params = _plant_at(pp, t, pev)
-        ref = jax.vmap(ref_fn, in_axes=(None, 0))(t, sc.ref)
+    def _observe(self, c: Carry, pp, sc: Scenario, t, sev):
+        """(sensing state, key, Obs) of step k: the reference and the measured output."""
+        ref = jax.vmap(self.ref_fn, in_axes=(None, 0))(t, sc.ref)
         r, rdot = ref[0], ref[1]
         rddot = ref[2] if len(ref) > 2 else jnp.zeros_like(r)
-        y, ydot = plant.outputs(c.plant, pp)
+        y, ydot = self.plant.outputs(c.plant, pp)
         key, k_noise = jax.random.split(c.key)
-        y_meas = y + sc.noise_std * jax.random.normal(k_noise, y.shape, dtype)
+        y_meas = y + sc.noise_std * jax.random.normal(k_noise, y.shape, c.sum_e2.dtype)
         ydot_meas, sense = ydot, c.sense
         if sev is not None:
             sense, y_meas, ydot_meas = sensing.measure(sense, sev, c.k, t, y_meas, ydot,
-                                                       k_noise, max_latency)
+                                                       k_noise, self.max_latency)
         obs = Obs(e=r - y_meas, edot=rdot - ydot_meas, y=y_meas, r=r, saturated=c.saturated,
                   rdot=rdot, rddot=rddot)
-        ctrl, u, info = jax.vmap(controller.update)(c.ctrl, obs, cp)
-        u_act = u
-        if sev is not None:
-            sense, u_act, limited = sensing.rate_limit(sense, sev, c.k, t, u, dt)
-        act, sat = plant.actuator(u_act, pp)
-        if sev is not None:
-            sat = sat | limited
-        wstate, w = physics.disturbance.step(c.wind, t, dt, sc.wind)
-        new_plant = physics.integrator(dyn_plant, c.plant, act, w, dyn_params, dt, n_sub)
+        return sense, key, obs, y
+
+    def _integrate(self, c: Carry, pp, sc: Scenario, t, act):
+        """(wind state, next plant state, diverged): a diverged run's plant is frozen so
+        nothing non-finite spreads (also into gradients)."""
+        dyn_plant, dyn_params = self._plant_at(pp, t, _parts(sc)[0])
+        wstate, w = self.physics.disturbance.step(c.wind, t, self.dt, sc.wind)
+        new_plant = self.physics.integrator(dyn_plant, c.plant, act, w, dyn_params, self.dt,
+                                            self.n_sub)
         leaves = jax.tree_util.tree_leaves(new_plant)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-        big = jnp.any(jnp.stack([jnp.any(jnp.abs(x) > diverge_bound) for x in leaves]))
+        big = jnp.any(jnp.stack([jnp.any(jnp.abs(x) > self.diverge_bound) for x in leaves]))
         diverged = c.diverged | ~finite | big
-        # A diverged run freezes its plant so nothing non-finite spreads (also into gradients).
         new_plant = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), c.plant,
                                            new_plant)
-        e = r - y
+        return wstate, new_plant, diverged
+
+    def _one_step(self, c: Carry, pp, cp, sc: Scenario):
+        t = c.k.astype(c.sum_e2.dtype) * self.dt
+        sev = _parts(sc)[1]
+        sense, key, obs, y = self._observe(c, pp, sc, t, sev)
+        ctrl, u, info = jax.vmap(self.controller.update)(c.ctrl, obs, cp)
+        u_act = u
+        if sev is not None:
+            sense, u_act, limited = sensing.rate_limit(sense, sev, c.k, t, u, self.dt)
+        act, sat = self.plant.actuator(u_act, pp)
+        if sev is not None:
+            sat = sat | limited
+        wstate, new_plant, diverged = self._integrate(c, pp, sc, t, act)
+        e = obs.r - y
         carry = Carry(new_plant, ctrl, wstate, key, sat,
                       c.sum_e2 + jnp.where(diverged, 0.0, e * e),
                       jnp.maximum(c.max_abs_u, jnp.abs(u)), diverged, c.k + 1,
                       c.sum_u2 + jnp.where(diverged, 0.0, u * u), sense)
-        rec = (t, r, y, obs.e, obs.edot, u, info["n_rules"], c.saturated)
+        rec = (t, obs.r, y, obs.e, obs.edot, u, info["n_rules"], c.saturated)
         return carry, rec
 
-    def block(c, pp, cp, sc):
-        if record_every == 1:
-            return one_step(c, pp, cp, sc)
+    def _block(self, c, pp, cp, sc):
+        if self.record_every == 1:
+            return self._one_step(c, pp, cp, sc)
 
-        # One scan over the block keeps the step's record at i = 0, so `one_step` is
+        # One scan over the block keeps the step's record at i = 0, so `_one_step` is
         # traced (and compiled) once, not once more for a peeled first step.
         def body(carry, i):
             cc, first = carry
-            cc, rec = one_step(cc, pp, cp, sc)
+            cc, rec = self._one_step(cc, pp, cp, sc)
             return (cc, jax.tree_util.tree_map(lambda f, x: jnp.where(i == 0, x, f), first,
                                                rec)), None
 
-        shapes = jax.eval_shape(lambda: one_step(c, pp, cp, sc)[1])
+        shapes = jax.eval_shape(lambda: self._one_step(c, pp, cp, sc)[1])
         first = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
-        (c1, first), _ = jax.lax.scan(body, (c, first), jnp.arange(record_every))
+        (c1, first), _ = jax.lax.scan(body, (c, first), jnp.arange(self.record_every))
         return c1, first
 
-    if checkpoint:
-        block = jax.checkpoint(block)
-
-    def start(plant_params, ctrl_params, scenario: Scenario) -> Carry:
+    def start(self, plant_params, ctrl_params, scenario: Scenario) -> Carry:
         """The carry at t = 0 (step k = 0)."""
-        check_dt(ctrl_params, dt)
+        check_dt(ctrl_params, self.dt)
         sev = _parts(scenario)[1]
-        pp0 = _run_params(plant_params, scenario)
-        pstate = plant.init_state(pp0)
+        pp0 = self._run_params(plant_params, scenario)
+        pstate = self.plant.init_state(pp0)
         dtype = jnp.asarray(jax.tree_util.tree_leaves(pstate)[0]).dtype
-        cstate = jax.vmap(controller.init)(ctrl_params)
+        cstate = jax.vmap(self.controller.init)(ctrl_params)
         key, k_wind = jax.random.split(scenario.key)
-        wstate = physics.disturbance.init(k_wind, scenario.wind)
-        zeros = jnp.zeros((n_ch,), dtype)
+        wstate = self.physics.disturbance.init(k_wind, scenario.wind)
+        zeros = jnp.zeros((self.n_ch,), dtype)
         sense = None
         if sev is not None:
-            y0, ydot0 = plant.outputs(pstate, pp0)
-            sense = sensing.init(y0, ydot0, max_latency)
-        return Carry(pstate, cstate, wstate, key, jnp.zeros((n_ch,), bool), zeros, zeros,
-                     jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros, sense)
+            y0, ydot0 = self.plant.outputs(pstate, pp0)
+            sense = sensing.init(y0, ydot0, self.max_latency)
+        return Carry(pstate, cstate, wstate, key, jnp.zeros((self.n_ch,), bool), zeros,
+                     zeros, jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros, sense)
 
-    def advance(carry: Carry, plant_params, ctrl_params, scenario: Scenario,
+    def advance(self, carry: Carry, plant_params, ctrl_params, scenario: Scenario,
                 n_blocks: int) -> tuple[Carry, Records]:
         """Run `n_blocks` (static) recorded blocks of `record_every` steps from `carry`."""
         n_blocks = integer("n_blocks", n_blocks, lo=1)
-        plant_params = _run_params(plant_params, scenario)
+        plant_params = self._run_params(plant_params, scenario)
+        block = jax.checkpoint(self._block) if self.checkpoint else self._block
         carry, rec = jax.lax.scan(lambda c, _: block(c, plant_params, ctrl_params, scenario),
                                   carry, None, length=n_blocks)
         return carry, Records(*rec)
 
-    def finish(carry: Carry, records: Records) -> Trace:
+    def finish(self, carry: Carry, records: Records) -> Trace:
         """The Trace of a run from its final carry and all its records (time-concatenated)."""
         return Trace(*records, carry.sum_e2, carry.k, carry.max_abs_u, carry.diverged,
                      carry.ctrl, carry.plant, carry.sum_u2, carry.sense)
-
-    return Simulator(start, advance, finish, horizon_steps, dt, n_ch, record_every, n_rec,
-                     max_latency)
 
 
 def check_dt(ctrl_params: Any, dt: float) -> None:

@@ -73,6 +73,36 @@ def _logsumexp(a):
     return float(top + np.log(np.sum(np.exp(a - top))))
 
 
+def _check_options(capacity, features, g_mode, width_init, consequent_inputs, g_law,
+                   alpha_law, alpha_leak, learn):
+    """One line per bad option; returns (features, consequent_inputs, learn) as tuples."""
+    if int(capacity) < 1:
+        raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
+    features = tuple(features)
+    if not features or any(f not in FEATURES for f in features) \
+            or len(set(features)) != len(features):
+        raise ValueError(f"features={features!r}: distinct names from {FEATURES}")
+    if g_mode not in ("global", "local"):
+        raise ValueError(f"g_mode={g_mode!r}: must be 'global' or 'local'")
+    if width_init not in ("kfs", "distance"):
+        raise ValueError(f"width_init={width_init!r}: must be 'kfs' or 'distance'")
+    if consequent_inputs is not None:
+        consequent_inputs = tuple(consequent_inputs)
+        if any(c not in CONSEQUENT_INPUTS for c in consequent_inputs):
+            raise ValueError(f"consequent_inputs={consequent_inputs!r}: names from "
+                             f"{CONSEQUENT_INPUTS}")
+    if g_law not in ("paper", "leak"):
+        raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
+    if alpha_law not in ("paper", "gradient"):
+        raise ValueError(f"alpha_law={alpha_law!r}: must be 'paper' or 'gradient'")
+    if alpha_leak not in ("sigma", "emod"):
+        raise ValueError(f"alpha_leak={alpha_leak!r}: must be 'sigma' or 'emod'")
+    learn = tuple(learn)
+    if any(part not in ("consequents", "alpha", "structure") for part in learn):
+        raise ValueError(f"learn={learn!r}: names from consequents, alpha, structure")
+    return features, consequent_inputs, learn
+
+
 class RefController:
     """List-based G-controller. `step(e, edot, y, r, saturated) -> (u, info)`.
 
@@ -87,30 +117,9 @@ class RefController:
                  prune=False, merge=False, width_init="kfs", consequent_inputs=None,
                  g_law="paper", alpha_law="paper", alpha_leak="sigma",
                  learn=("consequents", "alpha", "structure"), **params):
-        if int(capacity) < 1:
-            raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
-        features = tuple(features)
-        if not features or any(f not in FEATURES for f in features) \
-                or len(set(features)) != len(features):
-            raise ValueError(f"features={features!r}: distinct names from {FEATURES}")
-        if g_mode not in ("global", "local"):
-            raise ValueError(f"g_mode={g_mode!r}: must be 'global' or 'local'")
-        if width_init not in ("kfs", "distance"):
-            raise ValueError(f"width_init={width_init!r}: must be 'kfs' or 'distance'")
-        if consequent_inputs is not None:
-            consequent_inputs = tuple(consequent_inputs)
-            if any(c not in CONSEQUENT_INPUTS for c in consequent_inputs):
-                raise ValueError(f"consequent_inputs={consequent_inputs!r}: names from "
-                                 f"{CONSEQUENT_INPUTS}")
-        if g_law not in ("paper", "leak"):
-            raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
-        if alpha_law not in ("paper", "gradient"):
-            raise ValueError(f"alpha_law={alpha_law!r}: must be 'paper' or 'gradient'")
-        if alpha_leak not in ("sigma", "emod"):
-            raise ValueError(f"alpha_leak={alpha_leak!r}: must be 'sigma' or 'emod'")
-        learn = tuple(learn)
-        if any(part not in ("consequents", "alpha", "structure") for part in learn):
-            raise ValueError(f"learn={learn!r}: names from consequents, alpha, structure")
+        features, consequent_inputs, learn = _check_options(
+            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law,
+            alpha_leak, learn)
         unknown = set(params) - set(DEFAULTS)
         if unknown:
             raise ValueError(f"params {sorted(unknown)!r}: unknown, allowed {sorted(DEFAULTS)}")
@@ -380,6 +389,33 @@ class RefController:
         self.n_merged += 1
         return True
 
+    def _infer(self, z, xe):
+        """Step 3: (u_g, m, λ); (0, None, None) without rules."""
+        if not self.rules:
+            return 0.0, None, None
+        centers = np.array([rule.center for rule in self.rules])
+        precs = np.array([rule.prec for rule in self.rules])
+        d = z - centers
+        m = np.einsum("ri,rij,rj->r", d, precs, d)
+        fire = np.exp(-m)
+        total = fire.sum()
+        lam = fire / total if total > 0 else np.zeros_like(fire)
+        u_g = float(sum(li * (xe @ rule.omega) for li, rule in zip(lam, self.rules)))
+        return u_g, m, lam
+
+    def _adapt_alpha(self, e, edot, u_arc):
+        """Step 6: the sliding gains' law, clipped to [alpha_min, alpha_max]."""
+        p = self.p
+        if self.alpha_law == "paper":
+            drive = abs(u_arc)
+        else:   # sliding variable s = u_ARC / α1 times each gain's own signal
+            drive = (u_arc / self.alpha[0]) * np.array([e, edot, self.int_e])
+        leak = p["nu"] * self.alpha       # sigma-modification
+        if self.alpha_leak == "emod":     # e-modification: scaled by |u_ARC|
+            leak = leak * abs(u_arc)
+        self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"] * (drive - leak),
+                             p["alpha_min"], p["alpha_max"])
+
     def step(self, e: float, edot: float, y: float = 0.0, r: float = 0.0,
              saturated: bool = False, rdot: float = 0.0,
              rddot: float = 0.0) -> tuple[float, dict[str, float | int | bool]]:
@@ -402,17 +438,7 @@ class RefController:
             self.int_e += p["dt"] * e
         z = self._features(e, edot, y, r)                               # 2
         xe = np.concatenate(([1.0], self._consequent_input(z, e, edot, y, r, rdot, rddot)))
-        if self.rules:                                                  # 3
-            centers = np.array([rule.center for rule in self.rules])
-            precs = np.array([rule.prec for rule in self.rules])
-            d = z - centers
-            m = np.einsum("ri,rij,rj->r", d, precs, d)
-            fire = np.exp(-m)
-            total = fire.sum()
-            lam = fire / total if total > 0 else np.zeros_like(fire)
-            u_g = float(sum(li * (xe @ rule.omega) for li, rule in zip(lam, self.rules)))
-        else:
-            u_g, m, lam = 0.0, None, None
+        u_g, m, lam = self._infer(z, xe)                                # 3
         a1, a2, a3 = self.alpha                                         # 4
         u_arc = float(np.clip(a1 * e + a2 * edot + a3 * self.int_e,
                               -p["u_arc_max"], p["u_arc_max"]))
@@ -425,15 +451,7 @@ class RefController:
                 rule.omega = rule.omega * (1.0 - p["omega_sat_leak"] * p["dt"])
         if not sat:
             if "alpha" in self.learn:                                   # 6
-                if self.alpha_law == "paper":
-                    drive = abs(u_arc)
-                else:   # sliding variable s = u_ARC / α1 times each gain's own signal
-                    drive = (u_arc / a1) * np.array([e, edot, self.int_e])
-                leak = p["nu"] * self.alpha       # sigma-modification
-                if self.alpha_leak == "emod":     # e-modification: scaled by |u_ARC|
-                    leak = leak * abs(u_arc)
-                self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"] * (drive - leak),
-                                     p["alpha_min"], p["alpha_max"])
+                self._adapt_alpha(e, edot, u_arc)
         rising = self._error_trend(u_arc)                               # 7
         pruned = merged = False
         if self.rules and "structure" not in self.learn:   # frozen: the rules stay as they are

@@ -93,6 +93,38 @@ REFERENCES = {
 REFERENCE_SETS = {ch: tuple(k for k in REFERENCES if k.startswith(f"hexa_{tag}_"))
                   for ch, tag in (("altitude", "alt"), ("roll", "roll"), ("pitch", "pitch"))}
 
+def _init_state(params):
+    """Hover at z0: rotors at the hover speed, everything else at rest."""
+    z = jnp.zeros_like(params.z0)
+    z3 = jnp.zeros((3,), z.dtype)
+    z2 = jnp.zeros((2,), z.dtype)
+    w = jnp.clip(hover_omega(params), params.omega_min, params.omega_max)
+    return HexaState(t=z, pos=jnp.stack([z, z, params.z0]), vel=z3,
+                     quat=jnp.asarray([1.0, 0.0, 0.0, 0.0], z.dtype), omega=z3,
+                     rotor=jnp.full((6,), w, z.dtype), mass_pos=z2, mass_vel=z2,
+                     rate_int=z3, rate_filt=z3)
+
+
+def _actuator(u, params, ang, attitude_mode):
+    """(HexaCommand, saturated[5]) of the five channels' u (ang: output units per rad)."""
+    u = jnp.asarray(u, params.thrust_0.dtype)
+    if u.shape != (5,):   # static: checked while tracing
+        raise ValueError(f"hexacopter.actuator u has shape {u.shape}: must be (5,), one "
+                         f"entry per channel {CHANNELS}")
+    t_raw = params.thrust_0 + params.thrust_gain * u[0]
+    thrust = jnp.clip(t_raw, params.thrust_min, params.thrust_max)
+    att_raw = params.att_gain * u[1:3] / ang
+    lim = params.att_max if attitude_mode else params.rate_max[:2]
+    att = jnp.clip(att_raw, -lim, lim)
+    sign = jnp.asarray([1.0, -1.0], u.dtype)       # cg_y: +u moves the mass to −y
+    m_raw = params.cg_gain * sign * u[3:5]
+    mass = jnp.clip(m_raw, -params.rail_limit, params.rail_limit)
+    sat = jnp.concatenate([
+        jnp.reshape((t_raw < params.thrust_min) | (t_raw > params.thrust_max), (1,)),
+        jnp.abs(att_raw) > lim, jnp.abs(m_raw) > params.rail_limit])
+    return HexaCommand(thrust, att, mass), sat
+
+
 def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "deg",
                cg_output: str = "attitude") -> Plant:
     """Build the hexacopter plant.
@@ -112,33 +144,8 @@ def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "d
     attitude_mode = inner_loop == "attitude"
     ang = 180.0 / math.pi if angle_unit == "deg" else 1.0   # output units per rad
 
-    def init_state(params):
-        z = jnp.zeros_like(params.z0)
-        z3 = jnp.zeros((3,), z.dtype)
-        z2 = jnp.zeros((2,), z.dtype)
-        w = jnp.clip(hover_omega(params), params.omega_min, params.omega_max)
-        return HexaState(t=z, pos=jnp.stack([z, z, params.z0]), vel=z3,
-                         quat=jnp.asarray([1.0, 0.0, 0.0, 0.0], z.dtype), omega=z3,
-                         rotor=jnp.full((6,), w, z.dtype), mass_pos=z2, mass_vel=z2,
-                         rate_int=z3, rate_filt=z3)
-
     def actuator(u, params):
-        u = jnp.asarray(u, params.thrust_0.dtype)
-        if u.shape != (5,):   # static: checked while tracing
-            raise ValueError(f"hexacopter.actuator u has shape {u.shape}: must be (5,), one "
-                             f"entry per channel {CHANNELS}")
-        t_raw = params.thrust_0 + params.thrust_gain * u[0]
-        thrust = jnp.clip(t_raw, params.thrust_min, params.thrust_max)
-        att_raw = params.att_gain * u[1:3] / ang
-        lim = params.att_max if attitude_mode else params.rate_max[:2]
-        att = jnp.clip(att_raw, -lim, lim)
-        sign = jnp.asarray([1.0, -1.0], u.dtype)       # cg_y: +u moves the mass to −y
-        m_raw = params.cg_gain * sign * u[3:5]
-        mass = jnp.clip(m_raw, -params.rail_limit, params.rail_limit)
-        sat = jnp.concatenate([
-            jnp.reshape((t_raw < params.thrust_min) | (t_raw > params.thrust_max), (1,)),
-            jnp.abs(att_raw) > lim, jnp.abs(m_raw) > params.rail_limit])
-        return HexaCommand(thrust, att, mass), sat
+        return _actuator(u, params, ang, attitude_mode)
 
     def dynamics(state, cmd, wind, params):
         return derivative(state, cmd, wind, params, attitude_mode)
@@ -161,7 +168,7 @@ def hexacopter(dt: float = 0.005, inner_loop: str = "rate", angle_unit: str = "d
         ydot = jnp.concatenate([state.vel[2:], rp_dot, cg_dot])
         return y, ydot
 
-    return Plant("hexacopter", CHANNELS, make_params, init_state, dynamics, actuator,
+    return Plant("hexacopter", CHANNELS, make_params, _init_state, dynamics, actuator,
                  outputs, normalize_quat, float(dt), dynamics_ev, EVENTS)
 
 
