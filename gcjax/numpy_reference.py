@@ -73,9 +73,10 @@ def _logsumexp(a):
     return float(top + np.log(np.sum(np.exp(a - top))))
 
 
-def _check_options(capacity, features, g_mode, width_init, consequent_inputs, g_law,
+def check_options(capacity, features, g_mode, width_init, consequent_inputs, g_law,
                    alpha_law, alpha_leak, learn):
-    """One line per bad option; returns (features, consequent_inputs, learn) as tuples."""
+    """One line per bad option (the Numba peer checks its options here too); returns
+    (features, consequent_inputs, learn) as tuples."""
     if int(capacity) < 1:
         raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
     features = tuple(features)
@@ -117,7 +118,7 @@ class RefController:
                  prune=False, merge=False, width_init="kfs", consequent_inputs=None,
                  g_law="paper", alpha_law="paper", alpha_leak="sigma",
                  learn=("consequents", "alpha", "structure"), **params):
-        features, consequent_inputs, learn = _check_options(
+        features, consequent_inputs, learn = check_options(
             capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law,
             alpha_leak, learn)
         unknown = set(params) - set(DEFAULTS)

@@ -117,25 +117,9 @@ class NumbaController:
     def __init__(self, capacity, features=("e", "edot"), g_mode="global", prune=False,
                  merge=False, width_init="kfs", consequent_inputs=None, g_law="paper",
                  alpha_law="paper", batch=1, **params):
-        features = tuple(features)
-        if int(capacity) < 1:
-            raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
-        if not features or any(f not in FEATURES for f in features) \
-                or len(set(features)) != len(features):
-            raise ValueError(f"features={features!r}: distinct names from {FEATURES}")
-        if g_mode not in ("global", "local"):
-            raise ValueError(f"g_mode={g_mode!r}: must be 'global' or 'local'")
-        if width_init not in ("kfs", "distance"):
-            raise ValueError(f"width_init={width_init!r}: must be 'kfs' or 'distance'")
-        if consequent_inputs is not None:
-            consequent_inputs = tuple(consequent_inputs)
-            if any(c not in _ref.CONSEQUENT_INPUTS for c in consequent_inputs):
-                raise ValueError(f"consequent_inputs={consequent_inputs!r}: names from "
-                                 f"{_ref.CONSEQUENT_INPUTS}")
-        if g_law not in ("paper", "leak"):
-            raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
-        if alpha_law not in ("paper", "gradient"):
-            raise ValueError(f"alpha_law={alpha_law!r}: must be 'paper' or 'gradient'")
+        features, consequent_inputs, _ = _ref.check_options(
+            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law,
+            "sigma", ("consequents", "alpha", "structure"))
         R, k, B = int(capacity), len(features), int(batch)
         ci = () if consequent_inputs is None else consequent_inputs
         n = 1 + (len(ci) if consequent_inputs is not None else k)
