@@ -73,8 +73,10 @@ def _logsumexp(a):
     return float(top + np.log(np.sum(np.exp(a - top))))
 
 
-def check_options(capacity, features, g_mode, width_init, consequent_inputs, g_law,
-                   alpha_law, alpha_leak, learn):
+def check_options(capacity: int, features: Sequence[str], g_mode: str, width_init: str,
+                  consequent_inputs: Sequence[str] | None, g_law: str, alpha_law: str,
+                  alpha_leak: str, learn: Sequence[str]
+                  ) -> tuple[tuple[str, ...], tuple[str, ...] | None, tuple[str, ...]]:
     """One line per bad option (the Numba peer checks its options here too); returns
     (features, consequent_inputs, learn) as tuples."""
     if int(capacity) < 1:

@@ -130,9 +130,13 @@ def _learner_variants(cfg, plant, dt):
     learner = controller_kinds.REGISTRY[LEARNER]
     gcfg = cfg[LEARNER]
     variants_g = {"g_full": learner.build(cfg, plant, dt)}
+    def paper(values):   # our additions dropped, from the shared params and every channel's
+        return {k: v for k, v in values.items() if k not in PAPER_DROP}
+
     paper_cfg = {**gcfg, "spec": {**gcfg["spec"], "consequent_inputs": [], "g_law": "paper",
                                   "alpha_law": "paper", "alpha_leak": "sigma", "prune": False},
-                 "params": {k: v for k, v in gcfg["params"].items() if k not in PAPER_DROP}}
+                 "params": paper(gcfg["params"]),
+                 "channels": {ch: paper(v) for ch, v in gcfg["channels"].items()}}
     variants_g["g_paper_laws"] = learner.build({**cfg, LEARNER: paper_cfg}, plant, dt)
     for name, learn in LEARN.items():
         variants_g[name] = learner.build(

@@ -281,3 +281,18 @@ def test_tiny_hexacopter_run_scores_each_named_loop(tmp_path):
     assert d["fixed_law/alpha"].shape == (2, 2, 5, 3)
     md = (out / "ablation.md").read_text()
     assert "## heldout set, pitch" in md and "| hexa_pitch_ho_sq005_a8 | none | - |" in md
+
+
+@pytest.mark.parametrize("plant", ["fwmav", "hexacopter"])
+def test_the_paper_laws_variant_has_no_leak_on_any_channel(plant):
+    """`g_paper_laws` drops our additions from the shared params and from every channel's
+    overrides (the hexacopter's loops set their own ν): the print's laws, no leak."""
+    from sweeps import ablation_setup, build
+    cfg = load(ablation.SCHEMA, packaged(f"ablation_{plant}.toml"), [])
+    plant, _, dt = build.build_plant(cfg["experiment"], cfg["plant"])
+    variants = ablation_setup._learner_variants(cfg, plant, dt)
+    full, paper = variants["g_full"][1], variants["g_paper_laws"][1]
+    assert np.all(np.asarray(paper.nu) == 0) and np.all(np.asarray(paper.g_leak) == 0)
+    assert np.all(np.asarray(paper.omega_sat_leak) == 0)
+    assert np.any(np.asarray(full.nu) > 0)
+    np.testing.assert_array_equal(paper.alpha_max, full.alpha_max)   # the same α box
