@@ -125,18 +125,20 @@ def _horizons(exp, ab, t, dt, quick):
     return steps, tune_steps, window, late_after
 
 
+def _without_ours(values):
+    """Params (shared or one channel's) without what the print does not have."""
+    return {k: v for k, v in values.items() if k not in PAPER_DROP}
+
+
 def _learner_variants(cfg, plant, dt):
     """The learner as configured, under the paper's own laws, and with each part frozen."""
     learner = controller_kinds.REGISTRY[LEARNER]
     gcfg = cfg[LEARNER]
     variants_g = {"g_full": learner.build(cfg, plant, dt)}
-    def paper(values):   # our additions dropped, from the shared params and every channel's
-        return {k: v for k, v in values.items() if k not in PAPER_DROP}
-
     paper_cfg = {**gcfg, "spec": {**gcfg["spec"], "consequent_inputs": [], "g_law": "paper",
                                   "alpha_law": "paper", "alpha_leak": "sigma", "prune": False},
-                 "params": paper(gcfg["params"]),
-                 "channels": {ch: paper(v) for ch, v in gcfg["channels"].items()}}
+                 "params": _without_ours(gcfg["params"]),
+                 "channels": {ch: _without_ours(v) for ch, v in gcfg["channels"].items()}}
     variants_g["g_paper_laws"] = learner.build({**cfg, LEARNER: paper_cfg}, plant, dt)
     for name, learn in LEARN.items():
         variants_g[name] = learner.build(

@@ -289,8 +289,8 @@ def test_the_paper_laws_variant_has_no_leak_on_any_channel(plant):
     overrides (the hexacopter's loops set their own ν): the print's laws, no leak."""
     from sweeps import ablation_setup, build
     cfg = load(ablation.SCHEMA, packaged(f"ablation_{plant}.toml"), [])
-    plant, _, dt = build.build_plant(cfg["experiment"], cfg["plant"])
-    variants = ablation_setup._learner_variants(cfg, plant, dt)
+    built, _, dt = build.build_plant(cfg["experiment"], cfg["plant"])
+    variants = ablation_setup._learner_variants(cfg, built, dt)
     full, paper = variants["g_full"][1], variants["g_paper_laws"][1]
     assert np.all(np.asarray(paper.nu) == 0) and np.all(np.asarray(paper.g_leak) == 0)
     assert np.all(np.asarray(paper.omega_sat_leak) == 0)
