@@ -48,8 +48,9 @@ def _new_width(spec, z, center_win, params):
 
 
 def _winner_case(state: GState, m, logv, count, params):
-    """(winner, case 0..4, its log volume, log V_max): the argmax of the log posterior
-    over active rules (ties: lowest slot) and its vigilance case (0: no rule yet)."""
+    """(winner, its one-hot, case 0..4, its log volume, log V_max): the argmax of the
+    log posterior over active rules (ties: lowest slot) and its vigilance case (0: no
+    rule yet)."""
     act = state.active
     any_act = jnp.any(act)
     total_n = jnp.sum(jnp.where(act, state.count, 0.0))
@@ -64,7 +65,7 @@ def _winner_case(state: GState, m, logv, count, params):
     small = logv_win <= log_vmax
     case = jnp.where(fires, jnp.where(small, 1, 3), jnp.where(small, 4, 2))
     case = jnp.where(any_act, case, 0).astype(jnp.int32)
-    return win, case, logv_win, log_vmax
+    return win, oh_win, case, logv_win, log_vmax
 
 
 def _adapted(th, P, N, z):
@@ -91,8 +92,7 @@ def vigilance(spec, state: GState, z, m, logv, L, rising, params):
     count = jnp.where(act, state.count, 1.0)
     eye = jnp.eye(k, dtype=z.dtype)
 
-    win, case, logv_win, log_vmax = _winner_case(state, m, logv, count, params)
-    oh_win = idx == win
+    win, oh_win, case, logv_win, log_vmax = _winner_case(state, m, logv, count, params)
     th, P, N = pick(center, oh_win), pick(prec, oh_win), pick(count, oh_win)
     th_a, P_a = _adapted(th, P, N, z)
 

@@ -241,7 +241,8 @@ class _Loop:
         return pp if pev is None else self._event_model().randomised(pp, pev)
 
     def _observe(self, c: Carry, pp, sc: Scenario, t, sev):
-        """(sensing state, key, Obs) of step k: the reference and the measured output."""
+        """(sensing state, key, Obs, true output y) of step k: the reference and the
+        measured output."""
         ref = jax.vmap(self.ref_fn, in_axes=(None, 0))(t, sc.ref)
         r, rdot = ref[0], ref[1]
         rddot = ref[2] if len(ref) > 2 else jnp.zeros_like(r)
@@ -256,10 +257,10 @@ class _Loop:
                   rdot=rdot, rddot=rddot)
         return sense, key, obs, y
 
-    def _integrate(self, c: Carry, pp, sc: Scenario, t, act):
+    def _integrate(self, c: Carry, pp, sc: Scenario, t, act, pev):
         """(wind state, next plant state, diverged): a diverged run's plant is frozen so
         nothing non-finite spreads (also into gradients)."""
-        dyn_plant, dyn_params = self._plant_at(pp, t, _parts(sc)[0])
+        dyn_plant, dyn_params = self._plant_at(pp, t, pev)
         wstate, w = self.physics.disturbance.step(c.wind, t, self.dt, sc.wind)
         new_plant = self.physics.integrator(dyn_plant, c.plant, act, w, dyn_params, self.dt,
                                             self.n_sub)
@@ -273,7 +274,7 @@ class _Loop:
 
     def _one_step(self, c: Carry, pp, cp, sc: Scenario):
         t = c.k.astype(c.sum_e2.dtype) * self.dt
-        sev = _parts(sc)[1]
+        pev, sev = _parts(sc)
         sense, key, obs, y = self._observe(c, pp, sc, t, sev)
         ctrl, u, info = jax.vmap(self.controller.update)(c.ctrl, obs, cp)
         u_act = u
@@ -282,7 +283,7 @@ class _Loop:
         act, sat = self.plant.actuator(u_act, pp)
         if sev is not None:
             sat = sat | limited
-        wstate, new_plant, diverged = self._integrate(c, pp, sc, t, act)
+        wstate, new_plant, diverged = self._integrate(c, pp, sc, t, act, pev)
         e = obs.r - y
         carry = Carry(new_plant, ctrl, wstate, key, sat,
                       c.sum_e2 + jnp.where(diverged, 0.0, e * e),

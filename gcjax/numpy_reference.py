@@ -75,7 +75,8 @@ def _logsumexp(a):
 
 def check_options(capacity: int, features: Sequence[str], g_mode: str, width_init: str,
                   consequent_inputs: Sequence[str] | None, g_law: str, alpha_law: str,
-                  alpha_leak: str, learn: Sequence[str]
+                  alpha_leak: str = "sigma",
+                  learn: Sequence[str] = ("consequents", "alpha", "structure")
                   ) -> tuple[tuple[str, ...], tuple[str, ...] | None, tuple[str, ...]]:
     """One line per bad option (the Numba peer checks its options here too); returns
     (features, consequent_inputs, learn) as tuples."""

@@ -118,8 +118,7 @@ class NumbaController:
                  merge=False, width_init="kfs", consequent_inputs=None, g_law="paper",
                  alpha_law="paper", batch=1, **params):
         features, consequent_inputs, _ = _ref.check_options(
-            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law,
-            "sigma", ("consequents", "alpha", "structure"))
+            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law)
         R, k, B = int(capacity), len(features), int(batch)
         ci = () if consequent_inputs is None else consequent_inputs
         n = 1 + (len(ci) if consequent_inputs is not None else k)
