@@ -16,7 +16,7 @@ import numpy as np
 from sweeps import build, execution, plant_kinds
 
 COLUMNS = ("variant", "reference", "set", "condition", "channel", "rmse", "rmse_late", "diverged",
-           "final_rules", "n_grown", "n_pruned", "max_prunes_per_100s_late")
+           "final_rules", "n_grown", "n_pruned", "n_pruned_late", "max_prunes_per_100s_late")
 
 
 def window_series(diag: Mapping[str, np.ndarray], window_s: float) -> dict[str, np.ndarray]:
@@ -33,19 +33,25 @@ def window_series(diag: Mapping[str, np.ndarray], window_s: float) -> dict[str, 
     return out
 
 
-def _late_prune_rate(diag, window_s, late_s):
-    """Most prunes in any 100 s after `late_s` (per run), from the cumulative counter."""
+def late_prunes(diag: Mapping[str, np.ndarray], window_s: float,
+                late_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Prunes after `late_s` per run and channel: (count, most in any 100 s).
+
+    The rate is counted over windows of min(100 s, the late span) that lie wholly after
+    `late_s`, scaled to 100 s: a run with 20 s after `late_s` is judged on those 20 s, not
+    extrapolated from one diagnostic window."""
     pr = np.asarray(diag["n_pruned"], float)
-    n_win = pr.shape[1]
-    t_end = window_s * np.arange(1, n_win + 1)
-    start = int(np.searchsorted(t_end, late_s))   # first window ending after late_s
-    base = pr[:, start - 1] if start > 0 else np.zeros_like(pr[:, 0])
-    span = max(1, int(round(100.0 / window_s)))
-    rates = []
-    for j in range(start, n_win):
-        lo = pr[:, j - span] if j - span >= start else base
-        rates.append((pr[:, j] - lo) * (100.0 / min(100.0, window_s * (j - start + 1))))
-    return np.max(np.stack(rates, 1), axis=1) if rates else np.zeros_like(pr[:, 0])
+    snap = np.concatenate([np.zeros_like(pr[:, :1]), pr], axis=1)   # at 0, w, 2w, ...
+    t = window_s * np.arange(snap.shape[1])
+    a0 = int(np.searchsorted(t, late_s - 1e-9 * window_s))   # first snapshot at or after
+    n_late = snap.shape[1] - 1 - a0
+    if n_late <= 0:
+        zero = np.zeros_like(pr[:, 0])
+        return zero, zero
+    span = min(max(1, int(round(100.0 / window_s))), n_late)
+    counts = np.stack([snap[:, a + span] - snap[:, a]
+                       for a in range(a0, snap.shape[1] - span)], 1)
+    return snap[:, -1] - snap[:, a0], counts.max(axis=1) * (100.0 / (span * window_s))
 
 
 def rows(results: dict[str, dict[str, Any]], runs: Sequence[tuple[str, str, str]],
@@ -56,7 +62,7 @@ def rows(results: dict[str, dict[str, Any]], runs: Sequence[tuple[str, str, str]
     out = []
     for name, res in results.items():
         d = res["diag"]
-        prune_rate = _late_prune_rate(d, window_s, late_s)
+        late_count, prune_rate = late_prunes(d, window_s, late_s)
         for j, i in enumerate(res["idx"]):
             s, ref, cond = runs[i]
             for c in run_channels[i]:
@@ -67,6 +73,7 @@ def rows(results: dict[str, dict[str, Any]], runs: Sequence[tuple[str, str, str]
                                 final_rules=int(d["n_rules"][j, -1, c]),
                                 n_grown=int(d["n_grown"][j, -1, c]),
                                 n_pruned=int(d["n_pruned"][j, -1, c]),
+                                n_pruned_late=int(late_count[j, c]),
                                 max_prunes_per_100s_late=float(prune_rate[j, c])))
     return out
 
@@ -120,6 +127,12 @@ def targets(rows_: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             if gap > 0 else float("nan")
         t["hindsight"] = dict(oracle_change_pct=oracle["change_pct"], gap_closed=float(closed),
                               met=bool(closed >= 0.5))
+    g = [r for r in rows_ if r["variant"] == "g_full"]
+    if g:
+        rate = max(r["max_prunes_per_100s_late"] for r in g)
+        rules = max(r["final_rules"] for r in g)
+        t["ers"] = dict(max_prunes_per_100s_late=rate, max_final_rules=rules,
+                        met=bool(rate <= 5 and rules <= 10))
     return t
 
 
@@ -138,6 +151,11 @@ def _target_rows(t):
         h = t["hindsight"]
         rows_.append(["half the hindsight gap closed", f"oracle {h['oracle_change_pct']:+.1f} %, "
                       f"closed {100 * h['gap_closed']:.0f} %", h["met"]])
+    if "ers" in t:
+        e = t["ers"]
+        rows_.append(["ERS, every run: ≤ 5 prunes per 100 s late, ≤ 10 rules at the end",
+                      f"{e['max_prunes_per_100s_late']:g} per 100 s, {e['max_final_rules']} "
+                      "rules", e["met"]])
     return rows_
 
 

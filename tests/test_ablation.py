@@ -133,10 +133,11 @@ def test_a_channel_is_scored_on_the_runs_that_name_it(tmp_path):
     assert "| r1 | none | 0.500 | 1.0000 | 2.0000 |" in md
 
 
-def _rows(values):
+def _rows(values, prunes=(0.0, 5.0, 0.0, 0.0)):
     return [dict(variant=v, reference=f"r{i}", set="heldout", condition="none",
-                 channel="z", rmse=x,
-                 rmse_late=x) for v, xs in values.items() for i, x in enumerate(xs)]
+                 channel="z", rmse=x, rmse_late=x, final_rules=3,
+                 max_prunes_per_100s_late=prunes[i])
+            for v, xs in values.items() for i, x in enumerate(xs)]
 
 
 def test_targets_count_what_they_say():
@@ -148,7 +149,23 @@ def test_targets_count_what_they_say():
     assert t["vs_fixed_law"]["wins"] == 0.75 and not t["vs_fixed_law"]["met"]
     assert t["vs_fixed_ff_fb"]["change_pct"] == pytest.approx(100 * (0.85 / 0.975 - 1))
     assert t["hindsight"]["gap_closed"] == pytest.approx(0.15 / 0.2)
+    assert t["ers"]["met"]
+    rows[1]["max_prunes_per_100s_late"] = 5.5
+    assert not ablation_report.targets(rows)["ers"]["met"]
 
+
+
+def test_late_prunes_count_only_after_late_and_over_the_late_span():
+    # cumulative prunes at the ends of 10 s windows: 0-10 s: 3, 10-20 s: 2, 20-30 s: 1
+    pr = np.array([3, 5, 6, 6], float)[None, :, None]
+    count, rate = ablation_report.late_prunes({"n_pruned": pr}, 10.0, 20.0)
+    assert count[0, 0] == 1 and rate[0, 0] == pytest.approx(5.0)   # 1 in 20 s, not 1 in 10
+    # 300 s of 10 s windows, late after 20 s: one prune in every window from 100 s on
+    pr = np.concatenate([np.zeros(10), np.arange(1, 21)])[None, :, None]
+    count, rate = ablation_report.late_prunes({"n_pruned": pr}, 10.0, 20.0)
+    assert count[0, 0] == 20 and rate[0, 0] == pytest.approx(10.0)   # 10 in any 100 s
+    count, rate = ablation_report.late_prunes({"n_pruned": pr}, 10.0, 300.0)
+    assert count[0, 0] == 0 and rate[0, 0] == 0.0
 
 VARIANTS = ("g_full", "g_frozen_alpha", "fixed_law", "oracle")   # a subset: four compiles
 
