@@ -24,7 +24,7 @@ import numpy as np
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
 import plants_jax
 from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
-                    plant_kinds, plotting, resume)
+                    plant_kinds, resume)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
 from sweeps.config import FREE, ConfigError
 
@@ -355,19 +355,13 @@ def _evaluate_all(p, tuned, out, sid, say):
     return results, timing
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg, quick, path, out = resume.study_of(args, "ablation", SCHEMA)
-    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
-    summary = run_study(cfg, out, quick=quick, plots=not args.no_plots,
-                        say=(lambda *a: None) if args.quiet else print, config_file=path,
-                        prepared=prepared, resume=bool(args.resume))
-    if not args.quiet:
-        print((out / "ablation.md").read_text())
-        print(f"wrote {out}/ in {summary['run']['timings_s']['wall']:.1f} s")
-        if not args.no_plots:
-            plotting.available()            # one line where matplotlib is missing
-    return 0
+def _report(f: resume.Folder, summary: dict[str, Any]) -> None:
+    print((f.out / "ablation.md").read_text())
+    print(f"wrote {f.out}/ in {summary['run']['timings_s']['wall']:.1f} s")
 
 
-__all__ = ["add_arguments", "run", "run_study", "prepare", "tune_all", "evaluate", "with_sums",
+STUDY = resume.folder_study("ablation", SCHEMA, prepare, run_study, add_arguments, _report)
+
+
+__all__ = ["add_arguments", "STUDY", "run_study", "prepare", "tune_all", "evaluate", "with_sums",
            "VARIANTS", "SCHEMA"]

@@ -45,6 +45,7 @@ from sweeps.bench_peers import (NUMBA_THREADS, bench_numba, bench_reference_loop
 from sweeps.bench_timing import machine_peak
 from sweeps.bench_workloads import (LOOP_GROUPS, Workload, bench_grad, bench_loop, bench_update,
                                     default_steps, matrix)
+from sweeps.study import Study
 
 GROUPS = ("update", "fwmav_averaged", "fwmav_resolved", "hexacopter_loops", "reference", "grad",
           "numba")
@@ -248,10 +249,9 @@ def _use_devices(n):
              f"set XLA_FLAGS={flag if n > 1 else ''} before JAX starts")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Check the flags, run the matrix, print the table, write the JSON: exit status 0."""
+def _open(args: argparse.Namespace) -> tuple[list[Workload], int]:
+    """The flags checked (one line naming the flag otherwise): (workloads, repeats)."""
     from gcjax.validate import fail
-    from sweeps import execution
 
     only = tuple(g.strip() for g in args.only.split(",") if g.strip())
     for g in only:
@@ -262,9 +262,16 @@ def run(args: argparse.Namespace) -> int:
         fail("--steps", args.steps, ">= 2")
     if args.repeats is not None and args.repeats < 1:
         fail("--repeats", args.repeats, ">= 1")
-    repeats = args.repeats or (3 if args.quick else 5)
     _use_devices(args.devices)
     work = [w for w in matrix(args.quick, batches) if not only or w.group in only]
+    return work, args.repeats or (3 if args.quick else 5)
+
+
+def _execute(plan: tuple[list[Workload], int], args: argparse.Namespace) -> None:
+    """Run the matrix (a line per workload as it goes), print the table, write the JSON."""
+    from sweeps import execution
+
+    work, repeats = plan
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
@@ -282,7 +289,10 @@ def run(args: argparse.Namespace) -> int:
             "machine_peak": peak, "load_avg_end": os.getloadavg(), "rows": rows,
             "table_md": table, **execution.run_info()})
         say(f"wrote {path}")
-    return 0
 
 
-__all__ = ["GROUPS", "add_arguments", "run", "run_matrix", "markdown"]
+#: the bench prints as it runs; it has no config
+STUDY = Study(add_arguments, _open, _execute, lambda plan, results, args: None)
+
+
+__all__ = ["GROUPS", "add_arguments", "STUDY", "run_matrix", "markdown"]

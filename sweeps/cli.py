@@ -1,9 +1,9 @@
 """Argument parsing and dispatch for `python -m sweeps COMMAND`.
 
-Each command lives in its own module exposing `add_arguments(parser)` and
-`run(args) -> int`; one entry of `COMMANDS` registers it. Bad input (any `InputError`,
-or a bad argument) exits with status 2 and one line on stderr; Ctrl-C exits with
-status 130 and one line saying what was kept and how to resume.
+Each command is one module exposing `STUDY` (a `sweeps.study.Study`: its flags, then
+open, execute, report) and one entry of `COMMANDS`; only the chosen module is imported.
+Bad input (any `InputError`, or a bad argument) exits with status 2 and one line on
+stderr; Ctrl-C exits with status 130 and one line saying what was kept and how to resume.
 """
 import argparse
 import importlib
@@ -49,7 +49,7 @@ def _parser(chosen):
     for name, (module, helptext) in COMMANDS.items():
         sp = sub.add_parser(name, help=helptext, description=helptext)
         if name == chosen:
-            importlib.import_module(module).add_arguments(sp)
+            importlib.import_module(module).STUDY.add_arguments(sp)
     return p
 
 
@@ -65,8 +65,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sweeps import execution
     execution.progress.reset()
     try:
-        module = importlib.import_module(COMMANDS[args.command][0])
-        return module.run(args) or 0
+        from sweeps import study
+        return study.run(importlib.import_module(COMMANDS[args.command][0]).STUDY, args)
     except InputError as exc:
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2

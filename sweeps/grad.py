@@ -28,6 +28,7 @@ from gcjax import loop
 from plants_jax.wind import WindParams
 from sweeps import controller_kinds, execution, grad_check, grad_tune, studies
 from sweeps.config import ConfigError, check_choice
+from sweeps.study import chunked
 
 GRAD_SCHEMA = {
     "controller": "g",                              # a kind in controller_kinds.BUILT
@@ -302,7 +303,7 @@ def _evaluator(study, pl):
                      len(pl["ents"]), forward=need_fwd), dtype
 
 
-def run_study(study: studies.Study, quiet: bool = False,
+def run_study(study: studies.Opened, quiet: bool = False,
               chunk_delay: float = 0.0) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     gcfg = study.cfg["grad"]
@@ -374,23 +375,18 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    studies.add_common_arguments(parser)
+def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
+    print(f"grad: cost {results['cost']} = {results['value']:.8g} over "
+          f"{results['horizon_steps']} steps (blocks of {results['block']}) -> {study.out_dir}")
+    print(format_table(results["gradient"]))
+    ratio = results["grad_over_forward"]
+    print(f"gradient / forward time: {'-' if ratio is None else f'{ratio:.2f}'}; "
+          f"gradient temp memory {results['memory_bytes']['grad_temp'] / 2**20:.3f} MiB")
+    if results["tuned"]:
+        t = results["tuned"]
+        print(f"tuned {t['steps']} steps: loss {t['losses'][0]:.6g} -> best "
+              f"{t['best_loss']:.6g} at step {t['best_step']}, last {t['losses'][-1]:.6g} "
+              f"(tuned.toml: the best)")
 
 
-def run(args: argparse.Namespace) -> int:
-    study = studies.open_study(args, "grad", SCHEMA, prepare)
-    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay)
-    if results is not None:
-        print(f"grad: cost {results['cost']} = {results['value']:.8g} over "
-              f"{results['horizon_steps']} steps (blocks of {results['block']}) -> {study.out_dir}")
-        print(format_table(results["gradient"]))
-        ratio = results["grad_over_forward"]
-        print(f"gradient / forward time: {'-' if ratio is None else f'{ratio:.2f}'}; "
-              f"gradient temp memory {results['memory_bytes']['grad_temp'] / 2**20:.3f} MiB")
-        if results["tuned"]:
-            t = results["tuned"]
-            print(f"tuned {t['steps']} steps: loss {t['losses'][0]:.6g} -> best "
-                  f"{t['best_loss']:.6g} at step {t['best_step']}, last {t['losses'][-1]:.6g} "
-                  f"(tuned.toml: the best)")
-    return 0
+STUDY = chunked("grad", SCHEMA, prepare, run_study, _report, segments=False)

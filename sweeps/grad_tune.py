@@ -104,7 +104,7 @@ def _save(path, step, phi, state, losses, thetas):
                                          for i, x in enumerate(leaves)}})
 
 
-def tune(study: studies.Study, setup: studies.Setup, ents: list[studies.ParamPath],
+def tune(study: studies.Opened, setup: studies.Setup, ents: list[studies.ParamPath],
          theta0: np.ndarray, scales: np.ndarray, ev: "Evaluator", quiet: bool,
          step_delay: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
     """K optimiser steps on φ = (θ - θ0) / scale, projected after each step, the state

@@ -22,6 +22,7 @@ from gcjax import loop
 from plants_jax.wind import WindParams
 from sweeps import controller_kinds, execution, studies
 from sweeps.config import ConfigError
+from sweeps.study import chunked
 
 GRID_SCHEMA = {
     "controller": "g",            # the controller every run uses (controller_kinds.BUILT)
@@ -152,7 +153,7 @@ def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
             "max_latency": studies.max_latency(paths, points)}
 
 
-def run_study(study: studies.Study, quiet: bool = False, chunk_delay: float = 0.0,
+def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0,
               segment_delay: float = 0.0) -> dict[str, Any] | None:
     """Run the grid of an opened study; returns the summary's results section."""
     t0 = time.perf_counter()
@@ -213,7 +214,7 @@ def _mean_ok(v, axis):
     return np.where(n > 0, np.nansum(v, axis=axis) / np.maximum(n, 1), np.nan)
 
 
-def summarize(study: studies.Study, paths: list[studies.ParamPath], points: np.ndarray,
+def summarize(study: studies.Opened, paths: list[studies.ParamPath], points: np.ndarray,
               axis_vals: list[list[float]], refs: list[str], S: int,
               res: dict[str, np.ndarray], mode: str) -> dict[str, Any]:
     P, R = len(points), len(refs)
@@ -292,19 +293,13 @@ def plot(out_dir: Path | str, paths: list[studies.ParamPath], points: np.ndarray
         plt.close(fig)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    studies.add_common_arguments(parser)
+def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
+    best = results["best"]
+    print(f"grid: {results['n_runs']} runs ({results['n_points']} points) -> "
+          f"{study.out_dir}; best {best['point'] if best else None} "
+          f"RMSE {best['rmse_mean'] if best else float('nan'):.4g}; "
+          f"compile {results['execution']['compile_s']:.1f} s, "
+          f"chunks {results['execution']['run_s']:.1f} s")
 
 
-def run(args: argparse.Namespace) -> int:
-    study = studies.open_study(args, "grid", SCHEMA, prepare)
-    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
-                        segment_delay=args.segment_delay)
-    if results is not None:
-        best = results["best"]
-        print(f"grid: {results['n_runs']} runs ({results['n_points']} points) -> "
-              f"{study.out_dir}; best {best['point'] if best else None} "
-              f"RMSE {best['rmse_mean'] if best else float('nan'):.4g}; "
-              f"compile {results['execution']['compile_s']:.1f} s, "
-              f"chunks {results['execution']['run_s']:.1f} s")
-    return 0
+STUDY = chunked("grid", SCHEMA, prepare, run_study, _report)

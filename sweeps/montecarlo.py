@@ -25,6 +25,7 @@ from gcjax import Controller, loop
 from plants_jax import wind as wind_model
 from sweeps import build, controller_kinds, execution, studies
 from sweeps.config import FREE, ConfigError, check_choice
+from sweeps.study import chunked
 
 MC_SCHEMA = {
     "seeds": 1000,                     # N wind keys
@@ -228,7 +229,7 @@ def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
             "draws": draws, "ref_params": ref_params}
 
 
-def run_study(study: studies.Study, quiet: bool = False, chunk_delay: float = 0.0,
+def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0,
               segment_delay: float = 0.0) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     cfg = study.cfg
@@ -376,19 +377,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=None, help="N wind keys (montecarlo.seeds)")
 
 
-def run(args: argparse.Namespace) -> int:
+def _flags(args: argparse.Namespace) -> None:
     if args.seeds is not None:
         args.set = list(args.set) + [f"montecarlo.seeds={args.seeds}"]
-    study = studies.open_study(args, "montecarlo", SCHEMA, prepare)
-    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
-                        segment_delay=args.segment_delay)
-    if results is not None:
-        print(f"montecarlo: {results['n_keys']} keys x {len(results['references'])} references "
-              f"x {len(results['controllers'])} controllers -> {study.out_dir}")
-        for name, per_ref in results["stats"].items():
-            for ref, m in per_ref.items():
-                s = m["rmse"]
-                print(f"  {name:4s} {ref:10s} RMSE mean {s['mean']:.4g} std {s['std']:.3g} "
-                      f"q05/50/95 {s['q05']:.4g}/{s['q50']:.4g}/{s['q95']:.4g} worst "
-                      f"{s['worst']:.4g} failed {s['n_failed']}")
-    return 0
+
+
+def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
+    print(f"montecarlo: {results['n_keys']} keys x {len(results['references'])} references "
+          f"x {len(results['controllers'])} controllers -> {study.out_dir}")
+    for name, per_ref in results["stats"].items():
+        for ref, m in per_ref.items():
+            s = m["rmse"]
+            print(f"  {name:4s} {ref:10s} RMSE mean {s['mean']:.4g} std {s['std']:.3g} "
+                  f"q05/50/95 {s['q05']:.4g}/{s['q50']:.4g}/{s['q95']:.4g} worst "
+                  f"{s['worst']:.4g} failed {s['n_failed']}")
+
+
+STUDY = chunked("montecarlo", SCHEMA, prepare, run_study, _report, add_arguments, _flags)

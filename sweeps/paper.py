@@ -19,7 +19,7 @@ import numpy as np
 
 from gcjax import loop, metrics, references, tracking_floor
 import plants_jax
-from sweeps import (build, controller_kinds, execution, files, plant_kinds, plotting, report,
+from sweeps import (build, controller_kinds, execution, files, plant_kinds, report,
                     resume)
 from sweeps.config import FREE, ConfigError, packaged
 
@@ -84,22 +84,6 @@ def run_kind(sim: loop.Simulator, pp: Any, cp: Any, sc: loop.Scenario, out_dir: 
 def _with_metrics(sim, pp, cp, sc):
     trace = sim(pp, cp, sc)
     return trace, metrics.summarize_trace(trace, sc.ref)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg, quick, path, out = resume.study_of(args, "paper", SCHEMA)
-    prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
-    summary = run_study(cfg, out, quick=quick, plots=not args.no_plots,
-                        say=(lambda *a: None) if args.quiet else print, config_file=path,
-                        prepared=prepared, resume=bool(args.resume))
-    if not args.quiet:
-        print((out / "table.md").read_text())
-        plotted = bool(summary["results"].get("plots"))
-        print(f"wrote {out}/ (config.json, study.json, batches/, table.csv, table.md, summary.json"
-              f"{', plots' if plotted else ''}) in {summary['run']['timings_s']['wall']:.1f} s")
-        if not args.no_plots:
-            plotting.available()            # one line where matplotlib is missing
-    return 0
 
 
 def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
@@ -294,4 +278,13 @@ def _counters(results, run_names, conditions):
     return {**out, "diverged_runs": div, "blown_up_runs": blown}
 
 
-__all__ = ["add_arguments", "run", "run_study", "run_kind", "SCHEMA", "BATCHES"]
+def _report(f: resume.Folder, summary: dict[str, Any]) -> None:
+    print((f.out / "table.md").read_text())
+    plotted = bool(summary["results"].get("plots"))
+    print(f"wrote {f.out}/ (config.json, study.json, batches/, table.csv, table.md, summary.json"
+          f"{', plots' if plotted else ''}) in {summary['run']['timings_s']['wall']:.1f} s")
+
+
+STUDY = resume.folder_study("paper", SCHEMA, prepare, run_study, add_arguments, _report)
+
+__all__ = ["add_arguments", "STUDY", "run_study", "run_kind", "SCHEMA", "BATCHES"]

@@ -1,13 +1,16 @@
 """The command line of the jobs that own one folder (paper, ablation): a new study's config,
 options and folder from `--plant`, `--config`, `--set`, `--quick`, `--out`, or, with
 `--resume DIR`, the config and options that folder records (config.json, study.json), so
-nothing that would change it may be given beside the flag."""
+nothing that would change it may be given beside the flag; and the `Study` of such a job
+(`folder_study`)."""
 import argparse
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-from sweeps import build, config, files, folders
+from sweeps import build, config, execution, files, folders, plotting
 from sweeps.config import ConfigError, load, packaged
+from sweeps.study import Study
 
 #: the flags a resumed job takes from its folder
 FROM_FOLDER = ("config", "set", "quick", "out")
@@ -58,3 +61,38 @@ def resumed(args: argparse.Namespace, command: str,
         raise ConfigError(f"{where}: study.json's study_id does not match its config.json "
                           f"(edited by hand?); use a new --out")
     return cfg, quick, cfg_path
+
+
+class Folder(NamedTuple):
+    """An opened folder study: config, quick, config file, folder, what `prepare` built."""
+    cfg: dict[str, Any]
+    quick: bool
+    config_file: Path
+    out: Path
+    prepared: Any
+
+
+def folder_study(command: str, schema: dict[str, Any], prepare: Callable[..., Any],
+                 run_study: Callable[..., dict[str, Any]],
+                 add_arguments: Callable[[argparse.ArgumentParser], None],
+                 report: Callable[[Folder, dict[str, Any]], None]) -> Study:
+    """A job that owns one folder (`study_of`): `prepare(cfg, quick=)` runs before the
+    folder is claimed; `run_study(cfg, out, ...)` returns summary.json's content;
+    `report(folder, summary)` prints unless --quiet."""
+    def open_(args):
+        cfg, quick, path, out = study_of(args, command, schema)
+        prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
+        return Folder(cfg, quick, path, out, prepared)
+
+    def execute(f, args):
+        return run_study(f.cfg, f.out, quick=f.quick, plots=not args.no_plots,
+                         say=(lambda *a: None) if args.quiet else print,
+                         config_file=f.config_file, prepared=f.prepared,
+                         resume=bool(args.resume))
+
+    def report_(f, summary, args):
+        if not args.quiet:
+            report(f, summary)
+            if not args.no_plots:
+                plotting.available()            # one line where matplotlib is missing
+    return Study(add_arguments, open_, execute, report_, schema)

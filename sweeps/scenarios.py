@@ -17,6 +17,7 @@ the 5-95 % band of the error before and after the event).
 import argparse
 import os
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -30,6 +31,7 @@ from sweeps import (build, controller_kinds, execution, montecarlo, plant_kinds,
 from sweeps.config import FREE, ConfigError, packaged
 from sweeps.scenario_classes import (check_class, draw_events, per_channel, scalar,
                                      suite_winds)
+from sweeps.study import chunked
 
 SC_SCHEMA = {
     "seeds": 100,                      # N seeds per class
@@ -154,7 +156,7 @@ def make_chunk_fn(sims: dict[str, loop.Simulator], dt: float, dt_rec: float, ban
     return studies.time_split(sims, inputs, finish)
 
 
-def run_study(study: studies.Study, quiet: bool = False, chunk_delay: float = 0.0,
+def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0,
               segment_delay: float = 0.0) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     cfg, pl = study.cfg, study.plan if study.plan is not None else prepare(study.cfg)
@@ -222,7 +224,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a smoke run: 4 seeds per class, no plots")
 
 
-def run(args: argparse.Namespace) -> int:
+def _flags(args: argparse.Namespace) -> Callable[[dict[str, Any]], None] | None:
     if args.config is None and args.resume is None:
         if args.plant is None:
             raise ConfigError("scenarios: --plant fwmav|hexacopter or --config FILE is "
@@ -233,18 +235,16 @@ def run(args: argparse.Namespace) -> int:
         args.no_plots = True
     if args.seeds is not None:
         args.set = list(args.set) + [f"scenarios.seeds={args.seeds}"]
+    if args.plant is None:
+        return None
+    return lambda cfg: build.check_plant_matches(cfg, args.plant)
 
-    def prepare_checked(cfg):
-        if args.plant is not None:
-            build.check_plant_matches(cfg, args.plant)
-        return prepare(cfg)
 
-    study = studies.open_study(args, "scenarios", SCHEMA, prepare_checked)
-    results = run_study(study, quiet=args.quiet, chunk_delay=args.chunk_delay,
-                        segment_delay=args.segment_delay)
-    if results is not None:
-        print(f"scenarios: {results['plant']}, {results['n_seeds']} seeds x "
-              f"{len(results['classes'])} classes x {len(results['controllers'])} "
-              f"controllers in {results['timings']['wall']:.1f} s -> {study.out_dir}")
-        print(open(os.path.join(study.out_dir, "table.md")).read())
-    return 0
+def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
+    print(f"scenarios: {results['plant']}, {results['n_seeds']} seeds x "
+          f"{len(results['classes'])} classes x {len(results['controllers'])} "
+          f"controllers in {results['timings']['wall']:.1f} s -> {study.out_dir}")
+    print(open(os.path.join(study.out_dir, "table.md")).read())
+
+
+STUDY = chunked("scenarios", SCHEMA, prepare, run_study, _report, add_arguments, _flags)

@@ -88,7 +88,7 @@ def time_segments(cfg: dict[str, Any], setup: Setup) -> int:
     return n_blocks // blocks
 
 
-def run_chunks(study: "Study", split: execution.TimeSplit, batch: Any, shared: Any, segments: int,
+def run_chunks(study: "Opened", split: execution.TimeSplit, batch: Any, shared: Any, segments: int,
                desc: str, **kw: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """`execution.run_chunks` of a study's batch: its folder, identity and chunk size
     from `study`, `segments` from `time_segments`; `kw`: quiet and the test delays."""
@@ -279,7 +279,8 @@ def load_config(schema: dict[str, Any] | str, user: dict[str, Any],
     return config.merge(schema, config.apply_sets(user, sets))
 
 
-class Study(NamedTuple):
+class Opened(NamedTuple):
+    """An opened study: its checked config, folder, whether it resumes, its id and plan."""
     cfg: dict
     out_dir: str
     resume: bool
@@ -288,7 +289,7 @@ class Study(NamedTuple):
 
 
 def open_study(args: argparse.Namespace, command: str, schema: dict[str, Any],
-               prepare: Callable[[dict[str, Any]], Any] | None = None) -> Study:
+               prepare: Callable[[dict[str, Any]], Any] | None = None) -> Opened:
     """Load and check the config, check the output folder, set x64, join the cluster, run
     `prepare(cfg)` (the command's whole validation and host-side setup), and only then
     lock the folder and write config.json and study.json.
@@ -342,10 +343,10 @@ def open_study(args: argparse.Namespace, command: str, schema: dict[str, Any],
         execution.remove_temp_files(out_dir)
         files.write_study_record(out_dir, command, cfg)
     execution.progress.note(out_dir)
-    return Study(cfg, out_dir, resume, study_id, plan)
+    return Opened(cfg, out_dir, resume, study_id, plan)
 
 
-def write_summary(study: Study, command: str, results: dict[str, Any], timings: dict[str, Any],
+def write_summary(study: Opened, command: str, results: dict[str, Any], timings: dict[str, Any],
                   traces: dict[str, int], chunks: dict[str, Any] | None = None) -> None:
     """summary.json: `results` (what was computed, identical on resume) and `run` (config,
     versions, git revision, devices, wall and compile times, trace counts, chunk counts)."""
@@ -354,7 +355,7 @@ def write_summary(study: Study, command: str, results: dict[str, Any], timings: 
         resumed=study.resume, chunks=chunks))
 
 
-def plots_enabled(study: Study) -> bool:
+def plots_enabled(study: Opened) -> bool:
     """The config asks for plots, this process writes, and matplotlib is installed."""
     return bool(study.cfg["output"]["plots"]) and execution.is_writer() and plotting.available()
 
@@ -367,6 +368,6 @@ __all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_
            "parse_path", "Setup", "build_setup", "simulator", "check_path", "entries",
            "base_value", "apply_paths", "validate_point", "scenario_wind", "check_references",
            "reference_params", "keys", "stack_host", "run_metrics", "failed_runs", "params_of",
-           "channel_columns", "write_csv", "add_common_arguments", "Study", "load_config",
+           "channel_columns", "write_csv", "add_common_arguments", "Opened", "load_config",
            "open_study", "write_summary", "plots_enabled", "pyplot", "G_COUNTERS", "METRICS",
            "EVENT_SECTIONS", "neutral_events", "max_latency", "SCENARIO_RANGES"]

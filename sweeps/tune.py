@@ -15,6 +15,7 @@ from gcjax import loop
 from plants_jax import Plant
 from sweeps import build, controller_kinds, lawtune, paper, plant_kinds
 from sweeps.config import ConfigError, load
+from sweeps.study import Study
 
 SCHEMA = paper.SCHEMA
 
@@ -64,12 +65,18 @@ def pid_axes(tcfg: dict[str, Any]) -> list[lawtune.Axis]:
             for f in controller_kinds.REGISTRY["pid"].gains]
 
 
-def tune(cfg: dict[str, Any], say: Callable[..., Any] = print
+def prepare(cfg: dict[str, Any]) -> tuple[Any, ...]:
+    """Every check and host-side input of a tuning run: `tune_setup` and the PID built."""
+    plant, pp, dt, steps, sc = tune_setup(cfg)
+    return (plant, pp, dt, steps, sc, *build.build_pid(cfg["pid"], plant, dt))
+
+
+def tune(cfg: dict[str, Any], say: Callable[..., Any] = print,
+         prepared: tuple[Any, ...] | None = None
          ) -> tuple[dict[str, tuple[float, ...]], dict[str, float], int]:
     """Tuned {channel: (kp, ki, kd)}, {channel: cost at them} and the runs flown."""
     tcfg = cfg["tune"]
-    plant, pp, dt, steps, sc = tune_setup(cfg)
-    ctrl, base = build.build_pid(cfg["pid"], plant, dt)
+    plant, pp, dt, steps, sc, ctrl, base = prepared or prepare(cfg)
     axes = pid_axes(tcfg)
     cost = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
     best, best_cost, n = lawtune.tune(cost, base, axes, sc, points=int(tcfg["points"]),
@@ -80,12 +87,22 @@ def tune(cfg: dict[str, Any], say: Callable[..., Any] = print
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
 
 
-def run(args: argparse.Namespace) -> int:
-    path = args.config or paper.default_config(args.plant)
-    cfg = load(SCHEMA, path, args.set)
-    say = (lambda *a: None) if args.quiet else print
-    best, costs, n = tune(cfg, say)
-    t = cfg["tune"]
+def _open(args: argparse.Namespace) -> tuple[dict[str, Any], tuple[Any, ...]]:
+    cfg = load(SCHEMA, args.config or paper.default_config(args.plant), args.set)
+    build.check_plant_matches(cfg, args.plant)
+    return cfg, prepare(cfg)
+
+
+def _execute(opened: tuple[dict[str, Any], tuple[Any, ...]], args: argparse.Namespace
+             ) -> tuple[dict[str, tuple[float, ...]], dict[str, float], int]:
+    cfg, prepared = opened
+    return tune(cfg, (lambda *a: None) if args.quiet else print, prepared)
+
+
+def _report(opened: tuple[dict[str, Any], tuple[Any, ...]], found: tuple[Any, ...],
+            args: argparse.Namespace) -> None:
+    best, costs, n = found
+    t = opened[0]["tune"]
     joint = ", loops tuned jointly" if len(best) > 1 else ""
     print(f"# found by: python -m sweeps tune-pid --plant {args.plant} (vmapped log grid "
           f"{t['points']}^3 over {t['span']}, {t['rounds']} rounds, shrink {t['shrink']}"
@@ -94,4 +111,6 @@ def run(args: argparse.Namespace) -> int:
     for ch, (kp, ki, kd) in best.items():
         print(f"[pid.channels.{ch}]  # mean RMSE {costs[ch]:.4g}")
         print(f"kp = {kp:.6g}\nki = {ki:.6g}\nkd = {kd:.6g}")
-    return 0
+
+
+STUDY = Study(add_arguments, _open, _execute, _report, SCHEMA)

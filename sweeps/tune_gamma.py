@@ -16,6 +16,7 @@ import numpy as np
 
 from sweeps import build, lawtune, paper, plant_kinds
 from sweeps.config import ConfigError, load
+from sweeps.study import Study
 from sweeps.tune import tune_setup
 
 SCHEMA = paper.SCHEMA
@@ -36,13 +37,19 @@ def check_range(lo: float, hi: float) -> None:
         raise ConfigError(f"--range = {lo!r} {hi!r}: must be LO HI with 0 < LO < HI")
 
 
+def prepare(cfg: dict[str, Any]) -> tuple[Any, ...]:
+    """Every check and host-side input of a tuning run: `tune_setup` and the learner built."""
+    plant, pp, dt, steps, sc = tune_setup(cfg)
+    return (plant, pp, dt, steps, sc, *build.build_g(cfg["g"], plant, dt))
+
+
 def tune(cfg: dict[str, Any], gamma_range: tuple[float, float],
-         say: Callable[..., Any] = print) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
+         say: Callable[..., Any] = print, prepared: tuple[Any, ...] | None = None
+         ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
     """({channel: γ (3,)}, {channel: mean RMSE}, evaluations) on the [tune] references."""
     tcfg = cfg["tune"]
     check_range(*gamma_range)
-    plant, pp, dt, steps, sc = tune_setup(cfg)
-    ctrl, base = build.build_g(cfg["g"], plant, dt)
+    plant, pp, dt, steps, sc, ctrl, base = prepared or prepare(cfg)
     axes = [lawtune.Axis("gamma", j, *lawtune.log_center(*gamma_range)) for j in range(3)]
     cost = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
     best, best_cost, n = lawtune.tune(cost, base, axes, sc, points=int(tcfg["points"]),
@@ -53,21 +60,34 @@ def tune(cfg: dict[str, Any], gamma_range: tuple[float, float],
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
 
 
-def run(args: argparse.Namespace) -> int:
-    path = args.config or paper.default_config(args.plant)
-    cfg = load(SCHEMA, path, args.set)
+def _open(args: argparse.Namespace) -> tuple[dict[str, Any], tuple[Any, ...]]:
+    cfg = load(SCHEMA, args.config or paper.default_config(args.plant), args.set)
     check_range(*args.range)
     build.check_plant_matches(cfg, args.plant)
-    say = (lambda *a: None) if args.quiet else print
+    return cfg, prepare(cfg)
+
+
+def _execute(opened: tuple[dict[str, Any], tuple[Any, ...]], args: argparse.Namespace
+             ) -> tuple[Any, ...]:
     t0 = time.perf_counter()
-    best, costs, n = tune(cfg, tuple(args.range), say)
-    t = cfg["tune"]
+    cfg, prepared = opened
+    best, costs, n = tune(cfg, tuple(args.range), (lambda *a: None) if args.quiet else print,
+                          prepared)
+    return best, costs, n, time.perf_counter() - t0
+
+
+def _report(opened: tuple[dict[str, Any], tuple[Any, ...]], found: tuple[Any, ...],
+            args: argparse.Namespace) -> None:
+    best, costs, n, wall = found
+    t = opened[0]["tune"]
     print(f"# found by: python -m sweeps tune-gamma --plant {args.plant} (sweeps/lawtune.py: "
           f"log grid {t['points']}^3 over gamma in {list(args.range)}, {t['rounds']} rounds, "
           f"shrink {t['shrink']}{', loops tuned jointly' if len(best) > 1 else ''}; "
           f"cost = mean RMSE over {', '.join(t['references'])}, "
-          f"{t['horizon']} s, no gust; {n} evaluations, {time.perf_counter() - t0:.0f} s)")
+          f"{t['horizon']} s, no gust; {n} evaluations, {wall:.0f} s)")
     for ch, g in best.items():
         print(f"[g.channels.{ch}]  # mean RMSE {costs[ch]:.4g}")
         print(f"gamma = [{', '.join(f'{x:.6g}' for x in g)}]")
-    return 0
+
+
+STUDY = Study(add_arguments, _open, _execute, _report, SCHEMA)

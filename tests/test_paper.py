@@ -144,10 +144,10 @@ def test_unreachable_rows_are_the_fast_periodic_references():
 def test_the_last_line_names_plots_only_when_some_were_drawn(tmp_path, monkeypatch, capsys):
     """Without matplotlib the job runs, says the plots were skipped and why, and does
     not list them among what it wrote."""
-    def fake_run_study(cfg, out, **kw):
-        (Path(out) / "table.md").write_text("| table |\n")
+    def fake_execute(folder, args):
+        (folder.out / "table.md").write_text("| table |\n")
         return {"results": {"plots": []}, "run": {"timings_s": {"wall": 1.0}}}
-    monkeypatch.setattr(paper, "run_study", fake_run_study)
+    monkeypatch.setattr(paper, "STUDY", paper.STUDY._replace(execute=fake_execute))
     monkeypatch.setattr(paper.execution, "claim_out_dir",
                         lambda out, prepare: Path(out).mkdir(parents=True))
     real = importlib.util.find_spec

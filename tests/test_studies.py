@@ -250,10 +250,10 @@ def test_tuning_resumes_where_it_stopped(tmp_path):
                ["grad.tune_steps=6", 'grad.params=["pid.kp", "pid.kd"]'])
     setup, ents, theta0, scales = grad.plan(cfg)
     target = theta0 * 1.3
-    whole = studies.Study(cfg, str(tmp_path / "a"), False, "x")
+    whole = studies.Opened(cfg, str(tmp_path / "a"), False, "x")
     os.makedirs(whole.out_dir)
     th_a, loss_a, _ = grad_tune.tune(whole, setup, ents, theta0, scales, _Quadratic(target), True)
-    cut = studies.Study(cfg, str(tmp_path / "b"), True, "x")
+    cut = studies.Opened(cfg, str(tmp_path / "b"), True, "x")
     os.makedirs(cut.out_dir)
     with pytest.raises(KeyboardInterrupt):
         grad_tune.tune(cut, setup, ents, theta0, scales, _Quadratic(target, crash_after=2), True)
@@ -294,7 +294,7 @@ def test_backtracking_tuning_never_raises_the_cost(tmp_path, search):
     target = theta0 * 1.5
     scale = float(np.sum((theta0 - target) ** 2))
     ev = _Rough(target, pitch=0.07 * theta0, height=0.3 * scale)
-    study = studies.Study(cfg, str(tmp_path / search), False, "x")
+    study = studies.Opened(cfg, str(tmp_path / search), False, "x")
     os.makedirs(study.out_dir)
     _, losses, _ = grad_tune.tune(study, setup, ents, theta0, scales, ev, True)
     rises = np.diff(losses) > 0
