@@ -42,6 +42,15 @@ def consequents(spec, G, Gpsi, omega, psi, u_arc, dt):
     return G_new, omega - step
 
 
+def forget_omega(active, lam, omega, params):
+    """Step 5c: ω_i <- ω_i (1 - dt·omega_leak·(1 - λ_i)) in the active rules: a rule forgets
+    what it learned while it does not fire, so an offset learned under a disturbance
+    that has ended fades instead of striking when the rule fires again (0: off, and ω
+    is left bit-identical). Masked slots are untouched."""
+    c = params.dt * params.omega_leak * (1.0 - lam)
+    return jnp.where(active[:, None], omega * (1.0 - c)[:, None], omega)
+
+
 def leak_G(spec, G, params):
     """Step 5b (g_law="leak"): G <- G + c (g0·I - G), c = g_leak·dt in [0, 1].
 

@@ -40,6 +40,7 @@ class GParams(NamedTuple):
     x_scale: jax.Array          # (n-1,) consequent inputs x = clip(x_raw / x_scale, -1, 1)
     g_leak: jax.Array           # g_law="leak": rate (1/s) of G's pull back to g0·I
     omega_sat_leak: jax.Array   # rate (1/s) at which ω decays to 0 while the actuator saturates
+    omega_leak: jax.Array       # rate (1/s) at which a rule's ω decays to 0 while it does not fire
 
 
 #: Defaults (starting points; tune per plant in configs/). z_scale defaults to ones(k).
@@ -49,7 +50,7 @@ DEFAULTS = dict(
     merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
     gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
     alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=None, dt=1e-3,
-    x_scale=None, g_leak=0.0, omega_sat_leak=0.0,
+    x_scale=None, g_leak=0.0, omega_sat_leak=0.0, omega_leak=0.0,
 )
 VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -69,6 +70,46 @@ def _scalar(field, value):
     if arr.ndim != 0:
         fail(field, value, "a scalar")
     return arr
+
+
+def _check(v):
+    """The ranges of the coerced values, and how they must relate (one line each)."""
+    positive("dt", v["dt"])
+    in_range("rho_a", v["rho_a"], 0.0, 1.0, lo_open=True)
+    in_range("rho_b", v["rho_b"], 0.0, 1.0, lo_open=True, hi_open=True)
+    in_range("g", v["g"], 0.0, 1.0)
+    positive("k_fs", v["k_fs"])
+    positive("volume_power", v["volume_power"])
+    nonnegative("prune_min_count", v["prune_min_count"])
+    in_range("prune_utility", v["prune_utility"], 0.0, 1.0, lo_open=True)
+    in_range("k_win", v["k_win"], 1.0, lo_open=True)
+    in_range("eps", v["eps"], 0.0, 1.0, lo_open=True, hi_open=True)
+    positive("sigma_min", v["sigma_min"])
+    nonnegative("k_e", v["k_e"])
+    in_range("merge_threshold", v["merge_threshold"], 0.0, 1.0, lo_open=True)
+    positive("g0", v["g0"])
+    nonnegative("gamma", v["gamma"])
+    nonnegative("nu", v["nu"])
+    positive("u_arc_max", v["u_arc_max"])
+    positive("z_scale", v["z_scale"])
+    positive("x_scale", v["x_scale"])
+    nonnegative("g_leak", v["g_leak"])
+    for name in ("omega_sat_leak", "omega_leak"):
+        nonnegative(name, v[name])
+        if not v[name] * v["dt"] <= 1.0:
+            fail(name, v[name], f"<= 1/dt = {1.0 / v['dt']:g}")
+    if not v["g_leak"] * v["dt"] <= 1.0:
+        fail("g_leak", v["g_leak"], f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of "
+             "itself and g0·I)")
+    if not v["alpha_min"][0] > 0:
+        fail("alpha_min", v["alpha_min"],
+             "a vector whose first entry is > 0 (alpha1 never reaches 0)")
+    if np.any(v["alpha_min"] > v["alpha_max"]):
+        fail("alpha_max", v["alpha_max"], f"entrywise >= alpha_min = {v['alpha_min'].tolist()}")
+    if np.any(v["alpha_init"] < v["alpha_min"]) or np.any(v["alpha_init"] > v["alpha_max"]):
+        fail("alpha_init", v["alpha_init"],
+             f"entrywise within [alpha_min, alpha_max] = "
+             f"[{v['alpha_min'].tolist()}, {v['alpha_max'].tolist()}]")
 
 
 def make_params(spec: GSpec, **overrides: Any) -> GParams:
@@ -93,41 +134,6 @@ def make_params(spec: GSpec, **overrides: Any) -> GParams:
         else:
             v[name] = _scalar(name, p[name])
 
-    positive("dt", v["dt"])
-    in_range("rho_a", v["rho_a"], 0.0, 1.0, lo_open=True)
-    in_range("rho_b", v["rho_b"], 0.0, 1.0, lo_open=True, hi_open=True)
-    in_range("g", v["g"], 0.0, 1.0)
-    positive("k_fs", v["k_fs"])
-    positive("volume_power", v["volume_power"])
-    nonnegative("prune_min_count", v["prune_min_count"])
-    in_range("prune_utility", v["prune_utility"], 0.0, 1.0, lo_open=True)
-    in_range("k_win", v["k_win"], 1.0, lo_open=True)
-    in_range("eps", v["eps"], 0.0, 1.0, lo_open=True, hi_open=True)
-    positive("sigma_min", v["sigma_min"])
-    nonnegative("k_e", v["k_e"])
-    in_range("merge_threshold", v["merge_threshold"], 0.0, 1.0, lo_open=True)
-    positive("g0", v["g0"])
-    nonnegative("gamma", v["gamma"])
-    nonnegative("nu", v["nu"])
-    positive("u_arc_max", v["u_arc_max"])
-    positive("z_scale", v["z_scale"])
-    positive("x_scale", v["x_scale"])
-    nonnegative("g_leak", v["g_leak"])
-    nonnegative("omega_sat_leak", v["omega_sat_leak"])
-    if not v["omega_sat_leak"] * v["dt"] <= 1.0:
-        fail("omega_sat_leak", v["omega_sat_leak"], f"<= 1/dt = {1.0 / v['dt']:g}")
-    if not v["g_leak"] * v["dt"] <= 1.0:
-        fail("g_leak", v["g_leak"], f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of "
-             "itself and g0·I)")
-    if not v["alpha_min"][0] > 0:
-        fail("alpha_min", v["alpha_min"],
-             "a vector whose first entry is > 0 (alpha1 never reaches 0)")
-    if np.any(v["alpha_min"] > v["alpha_max"]):
-        fail("alpha_max", v["alpha_max"], f"entrywise >= alpha_min = {v['alpha_min'].tolist()}")
-    if np.any(v["alpha_init"] < v["alpha_min"]) or np.any(v["alpha_init"] > v["alpha_max"]):
-        fail("alpha_init", v["alpha_init"],
-             f"entrywise within [alpha_min, alpha_max] = "
-             f"[{v['alpha_min'].tolist()}, {v['alpha_max'].tolist()}]")
-
+    _check(v)
     dtype = jnp.asarray(0.0).dtype
     return GParams(**{name: jnp.asarray(v[name], dtype) for name in DEFAULTS})

@@ -7,7 +7,8 @@ jits, vmaps over state and params, and differentiates.
 import jax
 import jax.numpy as jnp
 
-from gcjax._adapt import alpha_step, consequents, error_trend, g_times, leak_G, regressor
+from gcjax._adapt import (alpha_step, consequents, error_trend, forget_omega, g_times,
+                          leak_G, regressor)
 from gcjax._params import GParams
 from gcjax._rules import features, infer, log_volumes, repair, repair_G
 from gcjax._spec import GSpec
@@ -81,6 +82,7 @@ def _learn(spec: GSpec, state: GState, signals, sat, params: GParams):
         G_l, omega_l = consequents(spec, G_in, Gpsi, state.omega, psi, u_arc, dt)
         if spec.g_law == "leak":
             G_l = leak_G(spec, G_l, params)
+        omega_l = forget_omega(state.active, lam, omega_l, params)
         G = jnp.where(sat, G_in, G_l)
         # saturated: ω frozen (anti-windup), or decaying so a learned u_g that holds
         # the actuator at its limit cannot lock the loop there

@@ -24,7 +24,7 @@ DEFAULTS = dict(
     merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
     gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
     alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=1.0, dt=1e-3,
-    x_scale=1.0, g_leak=0.0, omega_sat_leak=0.0,
+    x_scale=1.0, g_leak=0.0, omega_sat_leak=0.0, omega_leak=0.0,
 )
 _VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -450,6 +450,8 @@ class RefController:
         if not sat:
             if self.rules and "consequents" in self.learn:              # 5
                 self._adapt_consequents(lam, xe, u_arc)
+                for li, rule in zip(lam, self.rules):   # 5c: a rule that does not fire forgets
+                    rule.omega = rule.omega * (1.0 - p["omega_leak"] * p["dt"] * (1.0 - li))
         elif self.rules and "consequents" in self.learn:   # saturated: ω decays (0: frozen)
             for rule in self.rules:
                 rule.omega = rule.omega * (1.0 - p["omega_sat_leak"] * p["dt"])

@@ -38,8 +38,8 @@ VARIANTS = {
     "oracle": ("sliding", "u_ARC with α tuned on each held-out reference itself (hindsight)"),
 }
 #: what "g_paper_laws" drops from the learner's params: the print has no leaks, no ERS
-#: utility and no ω decay under saturation (and its runs grew rules only: prune off)
-PAPER_DROP = ("x_scale", "g_leak", "nu", "omega_sat_leak", "prune_utility")
+#: utility and no ω decay (and its runs grew rules only: prune off)
+PAPER_DROP = ("x_scale", "g_leak", "nu", "omega_sat_leak", "omega_leak", "prune_utility")
 LEARN = {"g_frozen_consequents": ("alpha", "structure"),
          "g_frozen_alpha": ("consequents", "structure"),
          "g_frozen_structure": ("consequents", "alpha"), "g_all_frozen": ()}

@@ -305,11 +305,12 @@ def test_the_paper_laws_variant_has_no_leak_on_any_channel(plant):
     """`g_paper_laws` drops our additions from the shared params and from every channel's
     overrides (the hexacopter's loops set their own ν): the print's laws, no leak."""
     from sweeps import ablation_setup, build
-    cfg = load(ablation.SCHEMA, packaged(f"ablation_{plant}.toml"), [])
+    cfg = load(ablation.SCHEMA, packaged(f"ablation_{plant}.toml"), ["g.params.omega_leak=0.2"])
     built, _, dt = build.build_plant(cfg["experiment"], cfg["plant"])
     variants = ablation_setup._learner_variants(cfg, built, dt)
     full, paper = variants["g_full"][1], variants["g_paper_laws"][1]
     assert np.all(np.asarray(paper.nu) == 0) and np.all(np.asarray(paper.g_leak) == 0)
-    assert np.all(np.asarray(paper.omega_sat_leak) == 0)
+    assert np.all(np.asarray(paper.omega_sat_leak) == 0) and np.all(paper.omega_leak == 0)
+    np.testing.assert_allclose(np.asarray(full.omega_leak), 0.2, rtol=1e-6)
     assert np.any(np.asarray(full.nu) > 0)
     np.testing.assert_array_equal(paper.alpha_max, full.alpha_max)   # the same α box

@@ -26,6 +26,8 @@ CASES = {
     "g_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0)),
     "omega_sat_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0,
                                                     omega_sat_leak=5.0)),
+    "omega_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0,
+                                                omega_leak=5.0, omega_sat_leak=5.0)),
     "alpha_gradient_leak": (dict(alpha_law="gradient"),
                             dict(nu=(0.5, 0.5, 0.5), gamma=(3.0, 1.0, 0.5),
                                  alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),

@@ -83,22 +83,26 @@ def test_sliding_law_feedforward_and_hold():
         sliding_law.make_sliding_params(x_scale=(0.0, 1.0))
 
 
+#: name -> (spec options, params beyond P)
 OPTIONS = {
-    "feedforward_leak": dict(consequent_inputs=("rdot", "rddot"), g_law="leak"),
-    "e_rdot_local": dict(consequent_inputs=("e", "rdot"), g_mode="local", g_law="leak"),
-    "gradient_alpha": dict(alpha_law="gradient"),
-    "emod_alpha": dict(consequent_inputs=("rdot", "rddot"), g_law="leak", alpha_leak="emod"),
-    "everything_pruned": dict(consequent_inputs=("edot", "rddot"), g_law="leak",
-                              alpha_law="gradient", prune=True, merge=True),
+    "feedforward_leak": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak"), {}),
+    "e_rdot_local": (dict(consequent_inputs=("e", "rdot"), g_mode="local", g_law="leak"), {}),
+    "gradient_alpha": (dict(alpha_law="gradient"), {}),
+    "emod_alpha": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak", alpha_leak="emod"),
+                   {}),
+    "omega_leak": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak", prune=True),
+                   dict(omega_leak=5.0, omega_sat_leak=0.5)),
+    "everything_pruned": (dict(consequent_inputs=("edot", "rddot"), g_law="leak",
+                               alpha_law="gradient", prune=True, merge=True), {}),
 }
 
 
 @pytest.mark.parametrize("name", list(OPTIONS))
 def test_long_random_run_stays_finite(name):
-    opts = OPTIONS[name]
+    opts, extra = OPTIONS[name]
     spec = gcjax.GSpec(capacity=6, **opts)
     xs = len(spec.consequent_index)
-    params = gcjax.make_params(spec, g_leak=2.0, **{**P, "x_scale": np.ones(xs)})
+    params = gcjax.make_params(spec, g_leak=2.0, **{**P, "x_scale": np.ones(xs), **extra})
     x = _inputs(T=20_000, seed=3, scale=20.0)
     final, (_, u, _) = _run(gcjax.g_controller(spec), params, x)
     assert np.all(np.isfinite(np.asarray(u)))
