@@ -87,10 +87,19 @@ def tune(cfg: dict[str, Any], say: Callable[..., Any] = print,
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
 
 
-def _open(args: argparse.Namespace) -> tuple[dict[str, Any], tuple[Any, ...]]:
+def open_tuning(args: argparse.Namespace, prepare: Callable[[dict[str, Any]], Any],
+                check_flags: Callable[[], None] = lambda: None) -> tuple[dict[str, Any], Any]:
+    """(config, `prepare(config)`) of a tuning command: `--config` or the plant's paper
+    config with `--set`, then the command's own flags (`check_flags`), then the config
+    checked against `--plant` (shared by tune-pid and tune-gamma)."""
     cfg = load(SCHEMA, args.config or paper.default_config(args.plant), args.set)
+    check_flags()
     build.check_plant_matches(cfg, args.plant)
     return cfg, prepare(cfg)
+
+
+def _open(args: argparse.Namespace) -> tuple[dict[str, Any], tuple[Any, ...]]:
+    return open_tuning(args, prepare)
 
 
 def _execute(opened: tuple[dict[str, Any], tuple[Any, ...]], args: argparse.Namespace

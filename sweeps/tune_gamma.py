@@ -15,9 +15,9 @@ from typing import Any, Callable
 import numpy as np
 
 from sweeps import build, lawtune, paper, plant_kinds
-from sweeps.config import ConfigError, load
+from sweeps.config import ConfigError
 from sweeps.study import Study
-from sweeps.tune import tune_setup
+from sweeps.tune import open_tuning, tune_setup
 
 SCHEMA = paper.SCHEMA
 
@@ -61,10 +61,7 @@ def tune(cfg: dict[str, Any], gamma_range: tuple[float, float],
 
 
 def _open(args: argparse.Namespace) -> tuple[dict[str, Any], tuple[Any, ...]]:
-    cfg = load(SCHEMA, args.config or paper.default_config(args.plant), args.set)
-    check_range(*args.range)
-    build.check_plant_matches(cfg, args.plant)
-    return cfg, prepare(cfg)
+    return open_tuning(args, prepare, lambda: check_range(*args.range))
 
 
 def _execute(opened: tuple[dict[str, Any], tuple[Any, ...]], args: argparse.Namespace
