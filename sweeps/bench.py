@@ -3,7 +3,9 @@
 Workloads (the matrix is `matrix(quick)`; docs/performance.md says which and why):
   update          the G-controller `update` alone, vmapped over a batch, in one `lax.scan`
                   over a scripted error signal (shared by every trajectory, scaled per
-                  trajectory so no two are alike);
+                  trajectory so no two are alike); its `buckets` rows run the batch in
+                  capacity buckets up to the configured capacity (gcjax.capacity), the
+                  timed call including any bucket that overflowed;
   fwmav_averaged, fwmav_resolved, hexacopter_loops
                   the closed loop `loop.build_simulate` on the paper's references and gust
                   (configs/paper_PLANT.toml when present), tiled to the batch size;
@@ -64,6 +66,7 @@ def _row(w, steps, m, peak):
     batch = max(w.batch, 1)
     tps = batch * steps / m["run_s"]
     row = dict(group=w.group, batch=w.batch, capacity=w.capacity, g_mode=w.g_mode,
+               buckets=w.buckets,
                devices=(jax.device_count() if w.group in ("update", *LOOP_GROUPS)
                         and w.batch % jax.device_count() == 0 else 1),
                steps=steps, dtype=dtype, traj_steps_per_s=tps,
@@ -147,7 +150,8 @@ def _ratios(rows):
                 r[f"vs_numba_{t}t"] = r["traj_steps_per_s"] / p["traj_steps_per_s"]
                 r[f"vs_numba_{t}t_cpu"] = r["cpu_traj_steps_per_s"] / p["cpu_traj_steps_per_s"]
     one = {(r["group"], r["capacity"], r["g_mode"]): r["traj_steps_per_s"]
-           for r in rows if r["batch"] == 1 and r["group"] not in ("reference", "numba")}
+           for r in rows if r["batch"] == 1 and r["group"] not in ("reference", "numba")
+           and not r.get("buckets")}
     for r in rows:
         key = (r["group"], r["capacity"], r["g_mode"])
         if key in one and r["group"] not in ("reference", "numba"):
@@ -168,13 +172,20 @@ def _name(r):
         return f"Numba: {r['workload']}, {how}"
     if r["group"] == "grad":
         return f"grad (x{r['grad_over_forward']:.2f} forward)"
+    if r.get("buckets"):
+        return f"{r['group']}, buckets"
     return r["group"]
+
+
+def _capacity(r):
+    """The R column: the configured capacity, and the bucket a bucketed row ran at."""
+    return f"{r['capacity']} (ran at {r['ran_at']})" if r.get("buckets") else f"{r['capacity']}"
 
 
 def _line(r):
     """The progress line of a finished row."""
     name = _name(r)
-    return (f"{name:26s} B={r['batch']:<5d} R={r['capacity']:<3d} {r['g_mode']:6s} "
+    return (f"{name:26s} B={r['batch']:<5d} R={_capacity(r):<3s} {r['g_mode']:6s} "
             f"T={r['steps']:<5d} {_fmt(r['traj_steps_per_s'], ',.0f'):>12s} steps/s  "
             f"compile {_fmt(r.get('compile_s'), '.2f')} s  load {r['load_1m']}")
 
@@ -195,7 +206,7 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
         comp = (f"{r['compile_s']:.2f} ({r['compile_cpu_s']:.2f})" if "compile_s" in r else "-")
         mib = _fmt(r["peak_bytes"] / 2 ** 20, ".1f") if r.get("peak_bytes") else "-"
         out.append(
-            f"| {name} | {r['batch'] or 1} | {r['capacity']} | {r['g_mode']} | {r['steps']} | "
+            f"| {name} | {r['batch'] or 1} | {_capacity(r)} | {r['g_mode']} | {r['steps']} | "
             f"{_fmt(r['traj_steps_per_s'], ',.0f')} | {_fmt(r['cpu_traj_steps_per_s'], ',.0f')} | "
             f"{_fmt(r['us_per_traj_step'], '.2f')} | "
             f"{_fmt(r.get('vs_reference'), '.1f')} | {vs_nb[0]} | {vs_nb[1]} | "

@@ -75,6 +75,17 @@ def shard_batch(args: tuple[Any, ...], batched: Sequence[bool]) -> tuple[Any, ..
     return tuple(jax.device_put(a, split if b else rep) for a, b in zip(args, batched))
 
 
+def compile_timed(fn: Callable[..., Any], args: Sequence[Any]) -> tuple[Any, dict[str, Any]]:
+    """`jax.jit(fn)` compiled for `args`: (compiled, dict of compile_s, compile_cpu_s,
+    flops, bytes, peak_bytes)."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    compiled = jax.jit(fn).lower(*args).compile()
+    w1, c1 = time.perf_counter(), time.process_time()
+    flops, nbytes = _cost(compiled)
+    return compiled, dict(compile_s=w1 - w0, compile_cpu_s=c1 - c0, flops=flops, bytes=nbytes,
+                          peak_bytes=_memory(compiled))
+
+
 def measure(fn: Callable[..., Any], args: Sequence[Any],
             repeats: int) -> tuple[Any, dict[str, Any]]:
     """Compile `jax.jit(fn)` for `args`, run it once, then `repeats` timed runs.
@@ -82,14 +93,10 @@ def measure(fn: Callable[..., Any], args: Sequence[Any],
     Returns (result, dict of compile_s, compile_cpu_s, run_s (median), runs_s, flops,
     bytes, peak_bytes).
     """
-    w0, c0 = time.perf_counter(), time.process_time()
-    compiled = jax.jit(fn).lower(*args).compile()
-    w1, c1 = time.perf_counter(), time.process_time()
+    compiled, m = compile_timed(fn, args)
     out = jax.block_until_ready(compiled(*args))
     run_s, runs, cpu_s = median_time(lambda: jax.block_until_ready(compiled(*args)), repeats)
-    flops, nbytes = _cost(compiled)
-    return out, dict(compile_s=w1 - w0, compile_cpu_s=c1 - c0, run_s=run_s, runs_s=runs,
-                     run_cpu_s=cpu_s, flops=flops, bytes=nbytes, peak_bytes=_memory(compiled))
+    return out, dict(m, run_s=run_s, runs_s=runs, run_cpu_s=cpu_s)
 
 
 def median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float], float]:
@@ -105,4 +112,4 @@ def median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]
     return statistics.median(runs), runs, statistics.median(cpu)
 
 
-__all__ = ["machine_peak", "shard_batch", "measure", "median_time"]
+__all__ = ["machine_peak", "shard_batch", "compile_timed", "measure", "median_time"]

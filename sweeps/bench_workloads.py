@@ -3,7 +3,7 @@ signal and the paper setups that every peer flies too, and the timed JAX program
 (`bench_update`, `bench_loop`, `bench_grad`), each returning its measurement dict."""
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -11,10 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import gcjax
+from gcjax import capacity as capacity_buckets
 from gcjax import loop
 from gcjax._types import Obs
 import plants_jax
-from sweeps.bench_timing import measure, shard_batch
+from sweeps.bench_timing import compile_timed, measure, median_time, shard_batch
 
 DT_UPDATE = 0.02            # s, the paper's control step for the scripted-signal workloads
 
@@ -26,6 +27,7 @@ class Workload(NamedTuple):
     capacity: int = 16
     g_mode: str = "global"
     steps: int = 0          # control steps; 0 = chosen from the batch size
+    buckets: bool = False   # update: run in capacity buckets up to `capacity` (gcjax.capacity)
 
 
 # --------------------------------------------------------------------- the matrix
@@ -36,6 +38,7 @@ def matrix(quick: bool = False, batches: Sequence[int] | None = None) -> list[Wo
     if quick:
         bs = batches or (1, 256)
         rows = [W("update", b) for b in bs] + [W("update", bs[-1], g_mode="local")]
+        rows += [W("update", bs[-1], buckets=True)]
         rows += [W("fwmav_averaged", b) for b in bs] + [W("hexacopter_loops", bs[0])]
         rows += [W("fwmav_resolved", bs[0])]
         rows += [W("reference", 0, 16, "global"), W("reference", 0, 16, "local")]
@@ -47,6 +50,7 @@ def matrix(quick: bool = False, batches: Sequence[int] | None = None) -> list[Wo
     rows += [W("update", big, c, m) for c in (8, 16, 32) for m in ("global", "local")
              if (c, m) != (16, "global")]
     rows += [W("update", bs[0], 16, "local")]
+    rows += [W("update", big, c, m, buckets=True) for c in (16, 32) for m in ("global", "local")]
     rows += [W("fwmav_averaged", b) for b in bs]
     rows += [W("fwmav_averaged", big, 16, "local"), W("fwmav_averaged", big, 32, "global")]
     small = tuple(b for b in bs if b in (1, 256, 1024)) or bs[:1]
@@ -155,9 +159,10 @@ def _tree_batch(tree, batch):
 
 
 # ------------------------------------------------------------------ workloads
-def bench_update(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
-    """The controller update alone: vmap over the batch of a scan over the signal."""
-    spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
+def _update_program(w: Workload, capacity: int, steps: int) -> tuple[Callable, tuple]:
+    """(fn, args) of the update workload at `capacity`: fn -> (final rule count, Σu,
+    overflowed) per trajectory."""
+    spec = gcjax.GSpec(capacity=capacity, g_mode=w.g_mode)
     ctrl = gcjax.g_controller(spec)
     params = gcjax.make_params(spec, **{**g_params_overrides(), "dt": DT_UPDATE})
     dtype = jnp.asarray(0.0).dtype
@@ -174,13 +179,38 @@ def bench_update(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
             return (st, acc + u), None
 
         (st, acc), _ = jax.lax.scan(body, (ctrl.init(p), zero), xs)
-        return jnp.sum(st.active, dtype=jnp.int32), acc
+        return jnp.sum(st.active, dtype=jnp.int32), acc, capacity_buckets.overflowed(st)
 
     fn = jax.vmap(one, in_axes=(0, 0, None))
-    args = shard_batch((_tree_batch(params, w.batch), scale, xs), (True, True, False))
-    (rules, _), m = measure(fn, args, repeats)
-    m["rules_final_mean"] = float(np.mean(np.asarray(rules)))
-    return m
+    return fn, shard_batch((_tree_batch(params, w.batch), scale, xs), (True, True, False))
+
+
+def bench_update(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
+    """The controller update alone: vmap over the batch of a scan over the signal. With
+    `w.buckets`, the batch runs in capacity buckets up to `w.capacity`
+    (gcjax.capacity.run_bucketed; the timed call includes any bucket that overflowed)."""
+    if not w.buckets:
+        (rules, _, _), m = measure(*_update_program(w, w.capacity, steps), repeats)
+        return dict(m, rules_final_mean=float(np.mean(np.asarray(rules))))
+    programs = {}
+
+    def run_at(c):
+        if c not in programs:
+            fn, args = _update_program(w, c, steps)
+            programs[c] = (*compile_timed(fn, args), args)
+        compiled, _, args = programs[c]
+        out = jax.block_until_ready(compiled(*args))
+        return out, out[2]
+
+    buckets = capacity_buckets.ladder(w.capacity)
+    (rules, _, _), ran_at, left = capacity_buckets.run_bucketed(run_at, buckets)
+    run_s, runs, cpu_s = median_time(lambda: capacity_buckets.run_bucketed(run_at, buckets),
+                                     repeats)
+    m = dict(programs[ran_at][1], run_s=run_s, runs_s=runs, run_cpu_s=cpu_s)
+    for key in ("compile_s", "compile_cpu_s"):
+        m[key] = sum(programs[c][1][key] for c in programs)
+    return dict(m, rules_final_mean=float(np.mean(np.asarray(rules))), ran_at=ran_at,
+                buckets_left=left)
 
 
 def bench_loop(w: Workload, steps: int, repeats: int) -> dict[str, Any]:

@@ -11,9 +11,14 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # XLA's quick CPU codegen (LLVM at -O0, the elemental IR emitters): the suite is
 # compile-bound, and this codegen compiles about 2.5x faster. Results move in the last
 # bits; the one guarantee that depends on the codegen is checked under the default one
-# in a child process (test_scenarios.py). XLA_FLAGS= (empty) runs all at the default.
+# in a child process (test_scenarios.py). The project's own flags (gcjax.xla_flags, which
+# `python -m sweeps` applies) are in it, so the suite's processes and the command-line
+# children it starts compile alike. XLA_FLAGS= (empty) runs all at XLA's default.
 QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("XLA_FLAGS", QUICK_CODEGEN)
+if os.environ["XLA_FLAGS"]:
+    from gcjax import xla_flags  # noqa: E402
+    xla_flags.apply()
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     # one XLA cache for this run, shared by the xdist workers and the subprocesses they
     # start (they inherit the environment): a program compiled twice is compiled once

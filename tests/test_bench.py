@@ -63,6 +63,24 @@ def test_numba_peer_rows_and_ratios(result):
     assert "Numba: update, prange 2 thr" in result["table_md"]
 
 
+def test_bucketed_update_row_runs_at_the_smallest_bucket_that_holds_its_rules(result):
+    bk = [r for r in result["rows"] if r.get("buckets")]
+    assert len(bk) == 1 and bk[0]["capacity"] == 16 and bk[0]["ran_at"] == 8
+    assert bk[0]["buckets_left"] == [] and bk[0]["batch"] == 2
+    assert "| update, buckets | 2 | 16 (ran at 8) |" in result["table_md"]
+
+
+def test_bucketed_update_moves_up_past_a_bucket_that_overflowed(monkeypatch):
+    """A one-slot bucket overflows on the scripted signal: the row runs at the next one,
+    and its timed call includes the failed bucket."""
+    from sweeps import bench_workloads
+
+    monkeypatch.setattr(bench_workloads.capacity_buckets, "ladder", lambda c: (1, c))
+    m = bench_workloads.bench_update(Workload("update", 2, 16, "global", buckets=True), 200, 1)
+    assert m["ran_at"] == 16 and m["buckets_left"] == [1]
+    assert m["rules_final_mean"] > 1
+
+
 def test_machine_peak_is_cores_lanes_fma_clock():
     p = bench_timing.machine_peak()
     assert p["peak_flops_f32"] == pytest.approx(

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gcjax import loop, pid, references, sensing
+from gcjax import loop, pid, references, sensing, xla_flags
 import plants_jax
 from plants_jax import _hexa_model, events, fwmav, hexacopter, rigid_body, wind
 from sweeps.execution import TraceCounter
@@ -163,10 +163,11 @@ test_scenarios.check_neutral_rows({name!r})
 
 @pytest.mark.parametrize("name", ["fwmav", "hexacopter"])
 def test_neutral_values_reproduce_the_nominal_run_bit_for_bit(name):
-    """`check_neutral_rows` under XLA's default CPU codegen, the one users run: the two
-    programs are compiled apart, and under the suite's quick codegen (conftest.py) they
-    differ in the last bits. A child process, as XLA's flags are per process."""
-    env = dict(os.environ, XLA_FLAGS="")
+    """`check_neutral_rows` under the codegen users run (XLA's default with the project's
+    flags, `gcjax.xla_flags`): the two programs are compiled apart, and under the suite's
+    quick codegen (conftest.py) they differ in the last bits. A child process, as XLA's
+    flags are per process."""
+    env = dict(os.environ, XLA_FLAGS=xla_flags.with_recommended(""))
     child = CHILD.format(tests=os.path.dirname(os.path.abspath(__file__)), name=name)
     proc = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True,
                           text=True, timeout=600)
