@@ -9,7 +9,6 @@ that overflowed at C is run again at the next bucket (jax-md's allocate / overfl
 reallocate), so only the last bucket can report an overflow, and it is the configured
 capacity's own.
 """
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -32,11 +31,6 @@ def ladder(capacity: int, smallest: int = 8) -> tuple[int, ...]:
         steps.append(c)
         c *= 2
     return (*steps, capacity)
-
-
-def at_capacity(spec: GSpec, capacity: int) -> GSpec:
-    """`spec` with another capacity, everything else the same."""
-    return dataclasses.replace(spec, capacity=capacity)
 
 
 def pad_state(state: GState, spec: GSpec, params: GParams) -> GState:
@@ -76,4 +70,4 @@ def run_bucketed(run_at: Callable[[int], tuple[Any, Any]],
     return out, buckets[-1], left
 
 
-__all__ = ["ladder", "at_capacity", "pad_state", "overflowed", "run_bucketed"]
+__all__ = ["ladder", "pad_state", "overflowed", "run_bucketed"]
