@@ -4,12 +4,13 @@ Every variant flies the training references and the held-out references (fixed
 before any tuning, never tuned on) under each condition (no wind, the paper's gust,
 Dryden turbulence) as one vmapped batch, one compile per variant kind. Every tuned
 law gets the same procedure and budget (`sweeps/lawtune.py`) on the training
-references without wind: the PID, the fixed sliding-gain law, the fixed
-feedforward + feedback law, the learner's rates γ (with its own laws and with the
-paper's). The hindsight oracle is the fixed law tuned on each held-out reference
-itself: reported, never used for a choice. Each tuned law and each variant's batch is
-kept as it finishes, so `--resume OUT` after a kill goes on from there. Writes
-ablation.csv, ablation.md, diagnostics.npz, summary.json and plots (docs/learning.md).
+references under the tuning's conditions (`tune.conditions`): the PID, the fixed
+sliding-gain law, the fixed feedforward + feedback law, the learner's rates γ (with
+its own laws and with the paper's). The hindsight oracle is the fixed law tuned on
+each held-out reference itself: reported, never used for a choice. Each tuned law and
+each variant's batch is kept as it finishes, so `--resume OUT` after a kill goes on
+from there. Writes ablation.csv, ablation.md, diagnostics.npz, summary.json and plots
+(docs/learning.md).
 """
 import argparse
 import shutil
@@ -38,9 +39,11 @@ SCHEMA = {
                  "window": 10.0, "late_after": 20.0,
                  "variants": []},   # [] = every variant of VARIANTS
     "tune": {"points": 5, "rounds": 3, "shrink": 4.0, "horizon": 50.0, "quick_points": 3,
-             "quick_rounds": 2,
+             "quick_rounds": 2, "starts": 3, "quick_starts": 1,
+             "conditions": list(CONDITIONS),
              "pid_range": [1e-3, 30.0], "alpha_range": [1e-3, 30.0], "ff_range": [1e-3, 3.0],
-             "gamma_range": [1e-2, 100.0], "x_scale": [2.0, 4.0]},
+             "gamma_range": [1e-2, 100.0], "nu_range": [1e-4, 1.0], "x_scale": [2.0, 4.0],
+             "learner": "gamma"},   # the learner's field the tuning searches: gamma or nu
     # the built controller kinds' sections: the learner (variant "g_full") and the baselines
     **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
 }
@@ -106,7 +109,8 @@ def _tune_law(p, cost_fn, base, axes, scenarios, name, info, say, kept):
     if kept.get(name) is None:
         t0 = time.perf_counter()
         best, cost, n = lawtune.tune(cost_fn, base, axes, scenarios, points=p["points"],
-                                     rounds=p["rounds"], shrink=p["shrink"], say=say, name=name)
+                                     rounds=p["rounds"], shrink=p["shrink"], say=say, name=name,
+                                     starts=p["starts"])
         kept.put(name, {"axes": [f"{a.field}[{a.index}]" if a.index is not None else a.field
                                  for a in axes],
                         "best": np.asarray(best).tolist(),
@@ -118,8 +122,8 @@ def _tune_law(p, cost_fn, base, axes, scenarios, name, info, say, kept):
 
 def tune_all(p: dict[str, Any], say: Callable[..., Any],
              kept: Kept) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Tuned params of the chosen variants' laws, on the training runs without wind (the
-    oracle: per held-out reference), each law kept in `kept` as it is done. Returns
+    """Tuned params of the chosen variants' laws, on the training runs under the tuning's
+    conditions (the oracle: per held-out reference), each law kept in `kept` as it is done. Returns
     ({variant: params}, {variant: record})."""
     plant, pp, dt, steps = p["plant"], p["pp"], p["dt"], p["tune_steps"]
     want, rng, train = set(p["variants"]), p["ranges"], p["train_sc"]
@@ -142,9 +146,10 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
                 for j in range(3)] + [lawtune.Axis("k_ff", j, *rng["ff_range"]) for j in range(2)]
         out["fixed_ff_fb"] = _tune_law(p, sl_cost(axes), p["sliding"], axes, train,
                                        "fixed_ff_fb", info, say, kept)
-    axes_g = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
-    for name in ("g_full", "g_paper_laws"):
+    for name in ("g_full", "g_paper_laws"):   # the print's laws have no ν: γ alone
         if name in want or (name == "g_full" and want & set(LEARN)):
+            field = p["learner_field"] if name == "g_full" else "gamma"
+            axes_g = [lawtune.Axis(field, j, *rng[f"{field}_range"]) for j in range(3)]
             ctrl, base = p["variants_g"][name]
             out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
                                   base, axes_g, train, name, info, say, kept)
@@ -158,16 +163,19 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
 
 
 def _tune_oracle(p, fixed_cost, axes, kept):
-    """The fixed law tuned on each held-out reference itself (no wind): hindsight. Each
+    """The fixed law tuned on each held-out reference itself (under the tuning's
+    conditions): hindsight. Each
     reference's values are kept in `kept` as "oracle REF"."""
     oracle, n_total, wall = {}, 0, 0.0
     for ref in p["sets"]["heldout"]:
         name = f"oracle {ref}"
         if kept.get(name) is None:
             t0 = time.perf_counter()
-            one = scenarios(p["plant"], [("heldout", ref, "none")], p["gust"], p["turb"], 0)
+            one = scenarios(p["plant"], [("heldout", ref, c) for c in p["tune_conds"]],
+                            p["gust"], p["turb"], p["seed"])
             best, _, n = lawtune.tune(fixed_cost, p["sliding"], axes, one, points=p["points"],
-                                      rounds=p["rounds"], shrink=p["shrink"])
+                                      rounds=p["rounds"], shrink=p["shrink"],
+                                      starts=p["starts"])
             kept.put(name, {"best": np.asarray(best).tolist(), "evaluations": n,
                             "wall_s": time.perf_counter() - t0})
         entry = kept.get(name)

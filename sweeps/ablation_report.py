@@ -252,7 +252,7 @@ def write(out: Path, rows_: list[dict[str, Any]], results: dict[str, dict[str, A
           f"{p['late_after']:g} s). Change and wins are against `fixed_law` on the same runs; "
           "the geometric mean of the per-run ratios weighs every run alike (the plain mean "
           "is dominated by the runs with the largest RMSE). Every law was tuned on the "
-          "training set without wind only."
+          f"training set under {', '.join(p['tune_conds'])} ({p['starts']} starts)."
           + ("" if len(chans) == 1 else " Each channel is scored on the runs that name its "
              "reference; a run's channels were tuned jointly.") + "\n"]
     tables = {"channels": {}, "floors": floors}

@@ -98,11 +98,17 @@ def _check_names(ab):
 
 def _check_tune(t):
     """The offline tuning's budget and search ranges."""
-    for key in ("points", "rounds", "quick_points", "quick_rounds"):
+    for key in ("points", "rounds", "quick_points", "quick_rounds", "starts", "quick_starts"):
         build._int_at_least(f"tune.{key}", t[key], 1)
+    conds = list(t["conditions"])
+    if not conds or len(set(conds)) != len(conds) or not set(conds) <= set(CONDITIONS):
+        raise ConfigError(f"config key tune.conditions = {conds!r}: distinct names from "
+                          f"{', '.join(CONDITIONS)}, at least one")
     if not t["shrink"] >= 1:
         raise ConfigError(f"config key tune.shrink = {t['shrink']!r}: must be >= 1")
-    ranges = {k: _range(t, k) for k in ("pid_range", "alpha_range", "ff_range", "gamma_range")}
+    check_choice("tune.learner", t["learner"], ("gamma", "nu"))
+    ranges = {k: _range(t, k) for k in ("pid_range", "alpha_range", "ff_range", "gamma_range",
+                                         "nu_range")}
     if len(t["x_scale"]) != 2 or not all(x > 0 for x in t["x_scale"]):
         raise ConfigError(f"config key tune.x_scale = {t['x_scale']!r}: must be 2 numbers > 0")
     return ranges
@@ -172,16 +178,17 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
     runs = [(s, r, c) for s in ("train", "heldout") for c in conds for r in sets[s]]
     turb = wind_model.dryden(level=ab["turbulence"])
     sc = scenarios(plant, runs, cfg["gust"], turb, exp["seed"])
-    train_sc = scenarios(plant, [("train", r, "none") for r in sets["train"]], cfg["gust"],
-                          turb, exp["seed"])
+    train_sc = scenarios(plant, [("train", r, c) for c in t["conditions"] for r in sets["train"]],
+                         cfg["gust"], turb, exp["seed"])
     return dict(plant=plant, pp=pp, dt=dt, gust=cfg["gust"], late_after=late_after,
                 variants=variants,
                 tune_steps=tune_steps, steps=steps, window=window, sets=sets, conds=conds,
                 runs=runs, run_channels=run_channels(plant, runs), sc=sc, train_sc=train_sc,
-                turb=turb, ranges=ranges,
+                turb=turb, ranges=ranges, tune_conds=list(t["conditions"]), seed=exp["seed"],
                 variants_g=variants_g, baselines=baselines, sliding=sl,
                 points=t["quick_points"] if quick else t["points"],
-                rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"])
+                rounds=t["quick_rounds"] if quick else t["rounds"], shrink=t["shrink"],
+                starts=t["quick_starts"] if quick else t["starts"], learner_field=t["learner"])
 
 
 def scenarios(plant: Plant, runs: Sequence[tuple[str, str, str]], gust_cfg: dict[str, Any],

@@ -21,6 +21,12 @@ def _cfg(*sets):
     ("fwmav", "ablation.window=7.0", "ablation.window"),
     ("fwmav", "tune.horizon=0.01", "tune.horizon"),
     ("fwmav", "tune.alpha_range=[1.0, 0.1]", "tune.alpha_range"),
+    ("fwmav", "tune.starts=0", "tune.starts"),
+    ("fwmav", "tune.learner=alpha", "tune.learner"),
+    ("fwmav", "tune.nu_range=[0.0, 1.0]", "tune.nu_range"),
+    ("fwmav", 'tune.conditions=["none", "hail"]', "tune.conditions"),
+    ("fwmav", "tune.conditions=[]", "tune.conditions"),
+    ("fwmav", 'tune.conditions=["gust", "gust"]', "tune.conditions"),
     ("fwmav", 'ablation.variants=["g_full", "g_nope"]', "ablation.variants"),
     ("fwmav", 'g.spec.learn=["alpha", "rules"]', "learn"),
     # a run names a reference per channel; no channel's id may be in both sets
@@ -90,6 +96,66 @@ def test_each_channel_starts_from_its_own_centre():
     np.testing.assert_allclose(best, centre, rtol=1e-6)
 
 
+def _two_basins(lx):
+    """A broad shallow well (0.5 at log10 x = 2/7) and a narrow deep one (0 at -1.2) that
+    the first grid of a 2-decade half-span at 8 points only grazes (0.57 at its nearest
+    grid point, 0.53 beside the broad well's)."""
+    broad = 0.5 + 0.1 * (lx - 2.0 / 7.0) ** 2
+    narrow = 1.0 - jnp.exp(-((lx + 1.2) / 0.25) ** 2)
+    return jnp.minimum(broad, narrow)
+
+
+@pytest.mark.parametrize("n_ch", [1, 2])
+def test_several_starts_find_the_basin_a_first_round_tie_hides(n_ch):
+    """With one start the tuner refines the first round's best point into the broad well;
+    with two it also refines the best point two grid steps away, which lies in the deep
+    well, and keeps that end. Each channel's cost is its own value's here; with two
+    channels, start k takes each channel's k-th point."""
+    def cost(base, values, scenarios):   # [G, n_ch, 1] -> [G, n_ch]
+        return _two_basins(jnp.log10(values[..., 0]))
+    axes = [lawtune.Axis("x", 0, 1.0, 2.0)]
+    one, c1, n1 = lawtune.tune(cost, _Params(jnp.zeros((n_ch, 1))), axes, None, points=2,
+                               rounds=3, shrink=4.0)
+    two, c2, n2 = lawtune.tune(cost, _Params(jnp.zeros((n_ch, 1))), axes, None, points=2,
+                               rounds=3, shrink=4.0, starts=2)
+    np.testing.assert_allclose(np.log10(one[:, 0]), 2.0 / 7.0, atol=0.05)
+    np.testing.assert_allclose(np.log10(two[:, 0]), -1.2, atol=0.02)
+    assert np.all(c1 > 0.49) and np.all(c2 < 0.01)
+    g = lawtune.axis_points(2, 1) + (n_ch > 1)      # several channels fly the incumbent too
+    merge = 2 * n_ch if n_ch > 1 else 0             # each channel tries both ends
+    assert n1 == 3 * n_ch * g and n2 == (1 + 2 * 2) * n_ch * g + merge
+
+
+def test_each_channel_keeps_the_end_best_for_itself():
+    """Channel 0's deep well is found by its second start, channel 1's only well by its
+    first: the start of lowest mean cost is the second, whose channel 1 ends half a
+    decade short of its optimum, and the last pass gives channel 1 the first end."""
+    def cost(base, values, scenarios):   # [G, 2, 1] -> [G, 2]
+        lx = jnp.log10(values[..., 0])
+        return jnp.stack([_two_basins(lx[:, 0]), 0.1 * (lx[:, 1] - 2.0 / 7.0) ** 2], axis=1)
+    axes = [lawtune.Axis("x", 0, 1.0, 2.0)]
+    best, c, _ = lawtune.tune(cost, _Params(jnp.zeros((2, 1))), axes, None, points=2,
+                              rounds=3, shrink=4.0, starts=2)
+    np.testing.assert_allclose(np.log10(best[:, 0]), [-1.2, 2.0 / 7.0], atol=0.02)
+    assert np.all(c < 0.01)
+
+
+def test_starts_change_nothing_in_a_single_round_or_a_single_basin():
+    """One round has nothing to refine; on a cost with one basin every start ends at
+    the same optimum."""
+    def cost(base, values, scenarios):
+        return jnp.sum(jnp.log(values / 0.3) ** 2, axis=-1)
+    axes = [lawtune.Axis("x", j, 1.0, 2.0) for j in range(2)]
+    args = (cost, _Params(jnp.zeros((1, 2))), axes, None)
+    a = lawtune.tune(*args, points=3, rounds=1, shrink=2.0)
+    b = lawtune.tune(*args, points=3, rounds=1, shrink=2.0, starts=4)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[2] == b[2]
+    c = lawtune.tune(*args, points=3, rounds=5, shrink=2.0, starts=3)
+    np.testing.assert_allclose(c[0][0], [0.3, 0.3], rtol=0.1)
+    assert c[2] > a[2]
+
+
 def _fake_results(rmse, n_win=2):
     """Results of len(rmse) runs on 2 channels (rmse [runs, 2]) with flat diagnostics."""
     r = np.asarray(rmse, float)
@@ -124,13 +190,14 @@ def test_a_channel_is_scored_on_the_runs_that_name_it(tmp_path):
     class Plant:
         name, channels = "two", ("a", "b")
     p = dict(plant=Plant, runs=runs, run_channels=run_ch, steps=100, dt=0.01, window=50,
-             late_after=0.5)
+             late_after=0.5, tune_conds=["none", "gust"], starts=2)
     tables = ablation_report.write(tmp_path, rows_, results, p, list(results), {"a=r1": 0.5})
     assert set(tables["channels"]) == {"a", "b"}
     assert tables["channels"]["b"]["sets"]["heldout"]["g_full"]["mean"] == 20.0
     md = (tmp_path / "ablation.md").read_text()
     assert "## heldout set, b" in md and "| r4 | none | - | 30.0000 | 20.0000 |" in md
     assert "| r1 | none | 0.500 | 1.0000 | 2.0000 |" in md
+    assert "tuned on the training set under none, gust (2 starts)" in md
 
 
 def _rows(values, prunes=(0.0, 5.0, 0.0, 0.0)):
@@ -274,6 +341,19 @@ def test_kept_laws_are_this_studys_intact_entries_only(tmp_path, capsys):
     assert ablation.Kept(tmp_path, "sid", resume=True).laws == {}
     assert capsys.readouterr().err.strip() == (
         f"note: tuned.json in {tmp_path}: damaged (not a JSON object); tuning every law again")
+
+
+def test_the_learner_can_be_tuned_on_its_leak_instead_of_its_rates(tmp_path):
+    """tune.learner = "nu": g_full's tuning searches ν (at the configured γ), and the
+    paper-laws variant, which has no leak, still searches γ."""
+    out = tmp_path / "ab"
+    assert cli.main(["ablation", "--out", str(out), *TINY[:-2], "--set", "tune.learner=nu",
+                     "--set", 'ablation.variants=["fixed_law", "g_full", "g_paper_laws"]']) == 0
+    laws = json.loads((out / "tuned.json").read_text())["laws"]
+    assert laws["g_full"]["axes"] == ["nu[0]", "nu[1]", "nu[2]"]
+    assert laws["g_paper_laws"]["axes"] == ["gamma[0]", "gamma[1]", "gamma[2]"]
+    nu_lo, nu_hi = ablation.SCHEMA["tune"]["nu_range"]
+    assert all(nu_lo * 0.999 <= v <= nu_hi * 1.001 for v in laws["g_full"]["best"][0])
 
 
 def test_tiny_hexacopter_run_scores_each_named_loop(tmp_path):
