@@ -20,7 +20,8 @@ the fourth digit and lead to basins whose optima differ by far more. `starts` > 
 refines the best first-round points of distinct basins each on its own and keeps the
 best end, so that the answer does not hang on such a tie (docs/learning.md). With
 several channels the end of lowest mean cost is the start of a last pass in which
-each channel tries every end's values for itself and keeps its own best.
+each channel tries every end's values for itself and keeps its own best, kept if it
+lowers the mean cost.
 """
 import itertools
 import math
@@ -171,26 +172,28 @@ def tune(cost_fn: Callable[..., jax.Array], base: Any, axes: Sequence[Axis], sce
         ends.append((best, best_cost))
     best, best_cost = min(ends, key=lambda e: float(np.mean(e[1])))
     if n_ch > 1 and len(ends) > 1:
-        best, best_cost = _merge(fly, best, [e[0] for e in ends])
+        best, best_cost = _merge(fly, best, best_cost, [e[0] for e in ends])
         if say:
             say(f"  tune {name}: each channel's best end, {evaluated} points so far, best "
                 f"mean RMSE {np.round(np.asarray(best_cost, float), 4).tolist()}")
     return best, best_cost, evaluated
 
 
-def _merge(fly, best, ends):
+def _merge(fly, best, best_cost, ends):
     """Several channels: each channel in turn tries every start's end values for
     itself, the others at their current best, and keeps the row of lowest own cost
     (one more round of the block coordinate descent, over the ends instead of a grid),
-    so that no loop is stuck with a start chosen for the others' sake."""
-    best = best.copy()
+    so that no loop is stuck with a start chosen for the others' sake. The merged
+    values are kept only if their mean cost is lower: through the loops' coupling a
+    channel's own gain can cost its neighbours more."""
+    merged, cost = best.copy(), best_cost
     for c in range(best.shape[0]):
-        grid = np.repeat(best[None], len(ends), axis=0)                  # [K, n_ch, d]
+        grid = np.repeat(merged[None], len(ends), axis=0)                # [K, n_ch, d]
         grid[:, c] = np.stack([e[c] for e in ends])
         costs = fly(grid)
         i = int(np.argmin(costs[:, c]))
-        best[c], best_cost = grid[i, c], costs[i]
-    return best, best_cost
+        merged[c], cost = grid[i, c], costs[i]
+    return (merged, cost) if np.mean(cost) < np.mean(best_cost) else (best, best_cost)
 
 
 def log_center(lo: float, hi: float) -> tuple[float, float]:

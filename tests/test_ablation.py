@@ -156,6 +156,24 @@ def test_starts_change_nothing_in_a_single_round_or_a_single_basin():
     assert c[2] > a[2]
 
 
+def test_the_last_pass_is_kept_only_if_it_lowers_the_mean_cost():
+    """Channel 0 prefers end B's value for itself, which costs channel 1 more than
+    channel 0 gains: the pass's result has a higher mean cost and end A is kept."""
+    def fly(grid):                        # [K, 2, 1] -> [K, 2]
+        x0, x1 = grid[:, 0, 0], grid[:, 1, 0]
+        return np.stack([x0, x1 + 10.0 * (1.0 - x0)], axis=1)
+    a, b = np.array([[1.0], [0.0]]), np.array([[0.9], [3.0]])
+    cost_a = fly(a[None])[0]
+    best, cost = lawtune._merge(fly, a, cost_a, [a, b])
+    np.testing.assert_array_equal(best, a)
+    np.testing.assert_array_equal(cost, cost_a)
+
+    def fly_free(grid):                   # no coupling: the pass takes each channel's best
+        return grid[..., 0] * np.array([1.0, -1.0])
+    best, cost = lawtune._merge(fly_free, a, fly_free(a[None])[0], [a, b])
+    np.testing.assert_array_equal(best, [[0.9], [3.0]])
+
+
 def _fake_results(rmse, n_win=2):
     """Results of len(rmse) runs on 2 channels (rmse [runs, 2]) with flat diagnostics."""
     r = np.asarray(rmse, float)
