@@ -5,12 +5,12 @@ before any tuning, never tuned on) under each condition (no wind, the paper's gu
 Dryden turbulence) as one vmapped batch, one compile per variant kind. Every tuned
 law gets the same procedure and budget (`sweeps/lawtune.py`) on the training
 references under the tuning's conditions (`tune.conditions`): the PID, the fixed
-sliding-gain law, the fixed feedforward + feedback law, the learner's rates γ (with
-its own laws and with the paper's). The hindsight oracle is the fixed law tuned on
-each held-out reference itself: reported, never used for a choice. Each tuned law and
-each variant's batch is kept as it finishes, so `--resume OUT` after a kill goes on
-from there. Writes ablation.csv, ablation.md, diagnostics.npz, summary.json and plots
-(docs/learning.md).
+sliding-gain law, the fixed feedforward + feedback law, the learner's rates γ or its
+leak ν (`tune.learner`; with the paper's laws γ). The hindsight oracle is the fixed
+law tuned on each held-out reference itself: reported, never used for a choice. Each
+tuned law and each variant's batch is kept as it finishes, so `--resume OUT` after a
+kill goes on from there. Writes ablation.csv, ablation.md, diagnostics.npz,
+summary.json and plots (docs/learning.md).
 """
 import argparse
 import shutil
@@ -164,8 +164,7 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
 
 def _tune_oracle(p, fixed_cost, axes, kept):
     """The fixed law tuned on each held-out reference itself (under the tuning's
-    conditions): hindsight. Each
-    reference's values are kept in `kept` as "oracle REF"."""
+    conditions): hindsight. Each reference's values are kept in `kept` as "oracle REF"."""
     oracle, n_total, wall = {}, 0, 0.0
     for ref in p["sets"]["heldout"]:
         name = f"oracle {ref}"
