@@ -81,12 +81,18 @@ def run_channels(plant: Plant, runs: Sequence[tuple[str, str, str]]) -> list[lis
             for _, ref, _ in runs]
 
 
+def _conditions(key, value):
+    """`value` as a list of distinct names from CONDITIONS, at least one."""
+    conds = list(value)
+    if not conds or len(set(conds)) != len(conds) or not set(conds) <= set(CONDITIONS):
+        raise ConfigError(f"config key {key} = {conds!r}: distinct names from "
+                          f"{', '.join(CONDITIONS)}, at least one")
+    return conds
+
+
 def _check_names(ab):
     """The conditions and variants (distinct known names) and the turbulence level."""
-    conds = list(ab["conditions"])
-    if not conds or len(set(conds)) != len(conds) or any(c not in CONDITIONS for c in conds):
-        raise ConfigError(f"config key ablation.conditions = {conds!r}: distinct names from "
-                          f"{', '.join(CONDITIONS)}")
+    conds = _conditions("ablation.conditions", ab["conditions"])
     check_choice("ablation.turbulence", ab["turbulence"], ("light", "moderate", "severe"))
     variants = list(ab["variants"]) or list(VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS]
@@ -100,10 +106,7 @@ def _check_tune(t):
     """The offline tuning's budget and search ranges."""
     for key in ("points", "rounds", "quick_points", "quick_rounds", "starts", "quick_starts"):
         build._int_at_least(f"tune.{key}", t[key], 1)
-    conds = list(t["conditions"])
-    if not conds or len(set(conds)) != len(conds) or not set(conds) <= set(CONDITIONS):
-        raise ConfigError(f"config key tune.conditions = {conds!r}: distinct names from "
-                          f"{', '.join(CONDITIONS)}, at least one")
+    _conditions("tune.conditions", t["conditions"])
     if not t["shrink"] >= 1:
         raise ConfigError(f"config key tune.shrink = {t['shrink']!r}: must be >= 1")
     check_choice("tune.learner", t["learner"], ("gamma", "nu"))
