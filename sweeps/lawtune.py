@@ -155,27 +155,25 @@ def tune(cost_fn: Callable[..., jax.Array], base: Any, axes: Sequence[Axis], sce
         mults.append(np.array(list(itertools.product(*steps))))           # [G, d]
         span = span / shrink
 
-    def report(rnd, cost, k, of):
+    def report(what, cost):
         if say:
-            at = f" (start {k + 1} of {of})" if of > 1 else ""
-            say(f"  tune {name}: round {rnd + 1}{at}, {evaluated} points so far, best mean "
-                f"RMSE {np.round(np.asarray(cost, float), 4).tolist()}")
+            say(f"  tune {name}: {what}, {evaluated} points so far, best mean RMSE "
+                f"{np.round(np.asarray(cost, float), 4).tolist()}")
 
     _, first_cost, found = _round(fly, centre, np.full((n_ch,), np.inf), mults[0], n,
                                   keep=starts if rounds > 1 else 1)
-    report(0, first_cost, 0, 1)
+    report("round 1", first_cost)
     ends = []
     for k, (best, best_cost) in enumerate(found):
         for rnd in range(1, rounds):
             best, best_cost, _ = _round(fly, best, best_cost, mults[rnd], n)
-            report(rnd, best_cost, k, len(found))
+            at = f" (start {k + 1} of {len(found)})" if len(found) > 1 else ""
+            report(f"round {rnd + 1}{at}", best_cost)
         ends.append((best, best_cost))
     best, best_cost = min(ends, key=lambda e: float(np.mean(e[1])))
     if n_ch > 1 and len(ends) > 1:
         best, best_cost = _merge(fly, best, best_cost, [e[0] for e in ends])
-        if say:
-            say(f"  tune {name}: each channel's best end, {evaluated} points so far, best "
-                f"mean RMSE {np.round(np.asarray(best_cost, float), 4).tolist()}")
+        report("each channel's best end", best_cost)
     return best, best_cost, evaluated
 
 
