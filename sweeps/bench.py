@@ -14,8 +14,9 @@ Workloads (the matrix is `matrix(quick)`; docs/performance.md says which and why
                   Python loop whose environment is ONE jitted single-trajectory step (reference
                   signal, sensor noise, actuator, wind, RK4 plant step): that is exactly what
                   the baseline includes, dispatch and host transfers too;
-  grad            jax.grad of the batch-mean closed-loop RMSE w.r.t. `alpha_init` through
-                  `build_simulate(checkpoint=True)`, as a multiple of the same forward run;
+  grad            the gradient of the batch-mean closed-loop RMSE w.r.t. `alpha_init` in
+                  forward mode (gcjax.autodiff, the row's time) and in reverse mode through
+                  `build_simulate(checkpoint=True)`, each as a multiple of the forward run;
   numba           the Numba port of the reference (sweeps/numba_peer.py, the `bench` extra),
                   float64: one trajectory (as the reference row) and the `update` batch
                   (same signal, scales and steps as the JAX row) with `prange` at 1 and 2
@@ -171,7 +172,8 @@ def _name(r):
         how = f"prange {r['threads']} thr" if r.get("parallel") else "1 trajectory"
         return f"Numba: {r['workload']}, {how}"
     if r["group"] == "grad":
-        return f"grad (x{r['grad_over_forward']:.2f} forward)"
+        return (f"grad (x{r['grad_over_forward']:.2f} fwd mode, "
+                f"x{r['reverse_over_forward']:.2f} rev)")
     if r.get("buckets"):
         return f"{r['group']}, buckets"
     return r["group"]

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import gcjax
+from gcjax import autodiff
 from gcjax import capacity as capacity_buckets
 from gcjax import loop
 from gcjax._types import Obs
@@ -228,28 +229,43 @@ def bench_loop(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
 
 
 def bench_grad(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
-    """d(mean RMSE)/d(alpha_init) through a checkpointed simulate vs the forward run."""
+    """d(mean RMSE)/d(alpha_init), in reverse mode through a checkpointed simulate and in
+    forward mode (gcjax.autodiff, the loop without checkpoints), each as a multiple of the
+    forward run. The row's time is the forward mode's, which `auto` picks for these three
+    parameters."""
     setup = loop_setup("fwmav_averaged")
     ctrl, cp = g_for(setup, w.capacity, w.g_mode)
     every = max(1, int(round(math.sqrt(steps))))
     while steps % every:
         every -= 1
-    sim = loop.build_simulate(setup.plant, ctrl, physics=plants_jax.physics,
-                              horizon_steps=steps, dt=setup.dt,
-                              record_every=every, checkpoint=True)
     sc = tiled_scenarios(setup, w.batch)
 
-    def cost(alpha, cp, sc):
-        tr = jax.vmap(sim, in_axes=(None, None, 0))(setup.pp, cp._replace(alpha_init=alpha), sc)
-        return jnp.mean(loop.rmse(tr))
+    def cost_of(checkpoint):
+        sim = loop.build_simulate(setup.plant, ctrl, physics=plants_jax.physics,
+                                  horizon_steps=steps, dt=setup.dt, record_every=every,
+                                  checkpoint=checkpoint)
+
+        def cost(alpha, cp, sc):
+            tr = jax.vmap(sim, in_axes=(None, None, 0))(setup.pp, cp._replace(alpha_init=alpha),
+                                                        sc)
+            return jnp.mean(loop.rmse(tr))
+        return cost
 
     args = (cp.alpha_init, cp, sc)
-    _, fwd = measure(cost, args, repeats)
-    grad, m = measure(jax.grad(cost), args, repeats)
+    _, fwd = measure(cost_of(False), args, repeats)
+    grad, rev = measure(jax.grad(cost_of(True)), args, repeats)
+    (_, g_fwd), m = measure(autodiff.value_and_grad(cost_of(False), "forward"), args, repeats)
+    finite = bool(np.all(np.isfinite(np.asarray(grad))) and np.all(np.isfinite(np.asarray(g_fwd))))
     m.update(forward_run_s=fwd["run_s"], forward_compile_s=fwd["compile_s"],
-             forward_peak_bytes=fwd["peak_bytes"], grad_over_forward=m["run_s"] / fwd["run_s"],
+             forward_peak_bytes=fwd["peak_bytes"], reverse_run_s=rev["run_s"],
+             reverse_compile_s=rev["compile_s"], reverse_peak_bytes=rev["peak_bytes"],
+             grad_over_forward=m["run_s"] / fwd["run_s"],
              grad_over_forward_cpu=m["run_cpu_s"] / fwd["run_cpu_s"],
-             record_every=every, grad_finite=bool(np.all(np.isfinite(np.asarray(grad)))))
+             reverse_over_forward=rev["run_s"] / fwd["run_s"],
+             reverse_over_forward_cpu=rev["run_cpu_s"] / fwd["run_cpu_s"],
+             record_every=every, grad_finite=finite,
+             modes_agree=bool(np.allclose(np.asarray(grad), np.asarray(g_fwd), rtol=1e-3,
+                                          atol=1e-6)))
     return m
 
 

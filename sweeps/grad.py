@@ -1,10 +1,11 @@
 """`python -m sweeps grad`: gradients of a tracking cost through the whole closed loop.
 
 The cost (∫e² dt, RMSE, or ∫e² dt + w ∫u² dt; `grad.cost`) is averaged over the
-study's runs (references x wind keys) and differentiated in reverse mode with
-respect to the float parameters named by dotted paths (`g.alpha_init`, `g.gamma`,
-`g.nu`, any other). Memory: the loop is built with `checkpoint=True` and blocks of
-`≈ sqrt(T)` steps, so reverse mode stores one carry per block and recomputes each
+study's runs (references x wind keys) and differentiated with respect to the float
+parameters named by dotted paths (`g.alpha_init`, `g.gamma`, `g.nu`, any other), in
+forward mode for a few parameters and reverse mode for more (`grad.mode`,
+gcjax.autodiff). Memory under reverse mode: the loop is built with `checkpoint=True`
+and blocks of `≈ sqrt(T)` steps, so it stores one carry per block and recomputes each
 block's steps (a nested `lax.scan` under `jax.checkpoint`), memory growing like
 sqrt(T) instead of T. A central finite-difference check (float64) is printed beside
 the gradient; optionally the parameters are tuned with an optax optimiser for K steps
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from gcjax import loop
+from gcjax import autodiff, loop
 from plants_jax.wind import WindParams
 from sweeps import controller_kinds, execution, grad_check, grad_tune, studies
 from sweeps.config import ConfigError, check_choice
@@ -37,6 +38,7 @@ GRAD_SCHEMA = {
     "effort_weight": 0.0,
     "references": ["sine1"],
     "seeds": 1,                    # wind keys
+    "mode": "auto",                # forward | reverse | auto (forward up to 4 parameters)
     "checkpoint": True,            # rematerialise blocks under reverse mode
     "block": 0,                    # steps per block (= record stride); 0: ≈ sqrt(horizon)
     "fd": True,                    # central finite-difference check
@@ -78,7 +80,7 @@ def plan(cfg: dict[str, Any]
     """(setup, entries [scalar ParamPaths], theta0 [P], scales [P]) of the grad section."""
     gcfg = cfg["grad"]
     for key, allowed in (("cost", COSTS), ("optimizer", OPTIMIZERS),
-                         ("line_search", LINE_SEARCHES)):
+                         ("line_search", LINE_SEARCHES), ("mode", autodiff.MODES)):
         check_choice(f"grad.{key}", gcfg[key], allowed)
     for key in ("fd_floor", "fd_tol", "learning_rate"):
         if not gcfg[key] > 0:
@@ -169,7 +171,8 @@ class Evaluator:
     compiled once: value-and-gradient of the summed cost, and the forward (summed cost
     and per-run structure). Sums over chunks are divided by the number of runs."""
 
-    def __init__(self, batch_eval, runs, shared, chunk_size, dtype, n_params, forward=True):
+    def __init__(self, batch_eval, runs, shared, chunk_size, dtype, n_params, forward=True,
+                 mode="reverse"):
         n = execution.n_rows_of(runs)
         n_dev = jax.device_count()
         c = min(int(chunk_size), n) * n_dev          # rows per device x devices
@@ -184,7 +187,8 @@ class Evaluator:
         ex = (jax.ShapeDtypeStruct((n_params,), dtype, sharding=self.rep),
               execution.abstract(first, row), execution.abstract(shared, self.rep))
         self.vg, self.vg_count, self.t_compile_grad = execution.compile_once(
-            jax.value_and_grad(lambda *a: batch_eval(*a)[0]), ex, (self.rep, row, self.rep),
+            autodiff.value_and_grad(lambda *a: batch_eval(*a)[0], mode), ex,
+            (self.rep, row, self.rep),
             self.rep, name="grad")
         self.fwd, self.fwd_count, self.t_compile_fwd = None, execution.TraceCounter(), 0.0
         if forward:
@@ -295,12 +299,13 @@ def _evaluator(study, pl):
     cfg, gcfg, setup = study.cfg, study.cfg["grad"], pl["setup"]
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((len(setup.channels),), dtype))
-    sim = studies.simulator(setup, checkpoint=gcfg["checkpoint"])
+    mode = autodiff.pick(gcfg["mode"], len(pl["ents"]))
+    sim = studies.simulator(setup, checkpoint=gcfg["checkpoint"] and mode == "reverse")
     batch_eval = make_batch_eval(setup, pl["ents"], sim, gcfg["cost"], gcfg["effort_weight"],
                                  pl["wind_params"])
     need_fwd = gcfg["fd"] or gcfg["timing"] or gcfg["tune_steps"] > 0
     return Evaluator(batch_eval, pl["runs"], shared, cfg["execution"]["chunk_size"], dtype,
-                     len(pl["ents"]), forward=need_fwd), dtype
+                     len(pl["ents"]), forward=need_fwd, mode=mode), dtype
 
 
 def run_study(study: studies.Opened, quiet: bool = False,
@@ -333,7 +338,8 @@ def run_study(study: studies.Opened, quiet: bool = False,
         "cost": gcfg["cost"], "value": value, "value_forward": value_f,
         "value_fd_base": base_cost, "gradient": rows, "horizon_steps": setup.horizon_steps,
         "block": setup.record_every, "checkpoint": gcfg["checkpoint"],
-        "references": pl["refs"], "seeds": gcfg["seeds"],
+        "mode": autodiff.pick(gcfg["mode"], len(ents)), "references": pl["refs"],
+        "seeds": gcfg["seeds"],
         "memory_bytes": {"grad_temp": int(mem.temp_size_in_bytes),
                          "grad_argument": int(mem.argument_size_in_bytes),
                          "forward_temp": int(mem_fwd.temp_size_in_bytes) if mem_fwd else None},
@@ -377,7 +383,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
     print(f"grad: cost {results['cost']} = {results['value']:.8g} over "
-          f"{results['horizon_steps']} steps (blocks of {results['block']}) -> {study.out_dir}")
+          f"{results['horizon_steps']} steps (blocks of {results['block']}, "
+          f"{results['mode']} mode) -> {study.out_dir}")
     print(format_table(results["gradient"]))
     ratio = results["grad_over_forward"]
     print(f"gradient / forward time: {'-' if ratio is None else f'{ratio:.2f}'}; "

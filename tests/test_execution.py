@@ -175,10 +175,11 @@ def test_resume_with_other_config_is_refused(reference_study, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
-def _grad_study(tmp_path, name, horizon):
+def _grad_study(tmp_path, name, horizon, mode="reverse"):
     out = str(tmp_path / name)
     rc = cli.main(["grad", "--config", os.path.join(DATA, "grad_pid_small.toml"), "--out", out,
-                   "--quiet", "--set", f"experiment.horizon={horizon}"])
+                   "--quiet", "--set", f"experiment.horizon={horizon}",
+                   "--set", f'grad.mode="{mode}"'])
     assert rc == 0
     return summary(out)["results"]
 
@@ -213,6 +214,20 @@ def test_gradient_memory_grows_far_slower_than_horizon(tmp_path):
     assert temp_plain > 4 * long["memory_bytes"]["grad_temp"]
     # rematerialisation changes the memory, not the gradient
     np.testing.assert_allclose([r["grad"] for r in long["gradient"]], g_plain, rtol=1e-10)
+
+
+def test_forward_mode_memory_does_not_grow_with_the_horizon(tmp_path):
+    """grad.mode = "forward" carries the tangents along the run: no stored carries, so 4x
+    the horizon leaves the gradient's temporary memory where it was, and the gradient is
+    the reverse mode's."""
+    short = _grad_study(tmp_path, "short_fwd", 4.0, "forward")
+    long = _grad_study(tmp_path, "long_fwd", 16.0, "forward")
+    assert short["mode"] == long["mode"] == "forward"
+    ratio = long["memory_bytes"]["grad_temp"] / short["memory_bytes"]["grad_temp"]
+    assert ratio < 1.2, ratio
+    g_plain, temp_plain = _plain_grad(1600)
+    assert temp_plain > 4 * long["memory_bytes"]["grad_temp"]
+    np.testing.assert_allclose([r["grad"] for r in long["gradient"]], g_plain, rtol=1e-9)
 
 
 def test_batch_mesh_spans_every_device():

@@ -1,11 +1,12 @@
-"""jax.grad through the closed loop == central finite differences (float64)."""
+"""jax.grad through the closed loop == central finite differences (float64); forward
+mode (gcjax.autodiff) == reverse mode."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import gcjax
-from gcjax import loop, references
+from gcjax import autodiff, loop, references
 import plants_jax
 from plants_jax import small, wind
 
@@ -60,6 +61,34 @@ def test_grad_matches_central_differences(problem):
             assert abs(g - fd) <= 1e-4 * max(abs(fd), 1e-3), (which, j, g, fd)
             checked += abs(fd) > 1e-8
     assert checked >= 4   # the check is not vacuous
+
+
+def test_forward_mode_equals_reverse_mode(problem):
+    """gcjax.autodiff in forward mode (one vmapped jvp per entry) gives jax.grad's value
+    and gradient, for a pytree argument and with an auxiliary output; `auto` takes
+    forward mode up to FORWARD_MAX entries and reverse mode above."""
+    _, cost, gp = problem
+    a0, g0 = gp.alpha_init, gp.gamma
+    pair = (a0, g0)
+
+    def cost2(ag):
+        c = cost(*ag)
+        return c, {"twice": 2.0 * c}
+
+    (v_r, aux_r), g_r = jax.jit(jax.value_and_grad(cost2, has_aux=True))(pair)
+    (v_f, aux_f), g_f = jax.jit(autodiff.value_and_grad(cost2, "forward", has_aux=True))(pair)
+    assert float(v_f) == pytest.approx(float(v_r), rel=1e-12)
+    assert float(aux_f["twice"]) == pytest.approx(float(aux_r["twice"]), rel=1e-12)
+    for f, r in zip(g_f, g_r, strict=True):
+        assert f.shape == r.shape
+        np.testing.assert_allclose(np.asarray(f), np.asarray(r), rtol=1e-9, atol=1e-12)
+    assert np.abs(np.asarray(g_r[0])).max() > 1e-3              # not vacuous
+    v_a, g_a = jax.jit(autodiff.value_and_grad(lambda a: cost(a, g0), "auto"))(a0)
+    np.testing.assert_allclose(np.asarray(g_a), np.asarray(g_r[0]), rtol=1e-9, atol=1e-12)
+    assert autodiff.pick("auto", 3) == "forward" and autodiff.pick("auto", 9) == "reverse"
+    assert autodiff.pick("reverse", 1) == "reverse"
+    with pytest.raises(ValueError, match="mode"):
+        autodiff.value_and_grad(cost, "adjoint")
 
 
 def _far_rules(dtype):

@@ -92,7 +92,17 @@ def test_gradient_matches_central_differences(tmp_path):
         assert r["rel_err"] <= 1e-4, r
     assert max(abs(r["grad"]) for r in grads) > 1e-2    # a gradient, not zeros
     assert summary(out)["run"]["traces"] == {"grad": 1, "forward": 1}
+    assert res["mode"] == "reverse"                      # auto, nine parameters
     _check_against_own_differences(res, grads)
+    fwd = str(tmp_path / "grad_forward")
+    assert cli.main(["grad", "--config", os.path.join(DATA, "grad_small.toml"), "--out", fwd,
+                     "--quiet", "--set", 'grad.mode="forward"', "--set", "grad.fd=false",
+                     "--set", "grad.tune_steps=0", "--set", "grad.timing=false"]) == 0
+    res_f = summary(fwd)["results"]
+    assert res_f["mode"] == "forward" and res_f["value"] == pytest.approx(res["value"], rel=1e-12)
+    for r, f in zip(grads, res_f["gradient"], strict=True):
+        assert f["path"] == r["path"] and f["grad"] == pytest.approx(r["grad"], rel=1e-9,
+                                                                     abs=1e-12)
     tuned = res["tuned"]
     assert len(tuned["losses"]) == 3 + 1 and tuned["losses"][-1] < tuned["losses"][0]
     with open(os.path.join(out, "tuned.toml"), "rb") as f:
@@ -189,6 +199,7 @@ def _bad(tmp_path, capsys, command, conf, *sets):
     ("grad", "grad_small.toml", ['grad.params=["g.spec.capacity"]'], "dotted path"),
     ("grad", "grad_small.toml", ['grad.line_search="wolfe"'], "grad.line_search"),
     ("grad", "grad_small.toml", ["grad.max_backtracks=-1"], "grad.max_backtracks"),
+    ("grad", "grad_small.toml", ['grad.mode="adjoint"'], "grad.mode"),
 ])
 def test_bad_config_exits_2_with_one_line(tmp_path, capsys, command, conf, sets, needle):
     rc, err = _bad(tmp_path, capsys, command, conf, *sets)
