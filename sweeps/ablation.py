@@ -23,9 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
-import plants_jax
 from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
-                    plant_kinds, resume)
+                    plant_kinds, resume, setups)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
 from sweeps.config import FREE, ConfigError
 
@@ -238,8 +237,7 @@ def evaluate(p: dict[str, Any], ctrl: Controller, params: Any, sc: loop.Scenario
     divergence, the error trace and per-window diagnostics, and the engine's info (its
     trace count: one, or none for a kept batch)."""
     plant, pp, dt, steps, window = p["plant"], p["pp"], p["dt"], p["steps"], p["window"]
-    sim = loop.build_simulate(plant, with_sums(ctrl), physics=plants_jax.physics,
-                              horizon_steps=steps, dt=dt)
+    sim = setups.flight(plant, with_sums(ctrl), horizon_steps=steps, dt=dt)
     n_win = steps // window
 
     def one(cp, s):

@@ -15,7 +15,7 @@ from gcjax import autodiff
 from gcjax import capacity as capacity_buckets
 from gcjax import loop
 from gcjax._types import Obs
-import plants_jax
+from sweeps import setups
 from sweeps.bench_timing import compile_timed, measure, median_time, shard_batch
 
 DT_UPDATE = 0.02            # s, the paper's control step for the scripted-signal workloads
@@ -218,8 +218,7 @@ def bench_loop(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     """The closed loop, jit(vmap(simulate)) over the tiled scenarios, params shared."""
     setup = loop_setup(w.group)
     ctrl, cp = g_for(setup, w.capacity, w.g_mode)
-    sim = loop.build_simulate(setup.plant, ctrl, physics=plants_jax.physics,
-                              horizon_steps=steps, dt=setup.dt)
+    sim = setups.flight(setup.plant, ctrl, horizon_steps=steps, dt=setup.dt)
     sc = tiled_scenarios(setup, w.batch)
     fn = jax.vmap(sim, in_axes=(None, None, 0))
     trace, m = measure(fn, shard_batch((setup.pp, cp, sc), (False, False, True)), repeats)
@@ -241,9 +240,8 @@ def bench_grad(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     sc = tiled_scenarios(setup, w.batch)
 
     def cost_of(checkpoint):
-        sim = loop.build_simulate(setup.plant, ctrl, physics=plants_jax.physics,
-                                  horizon_steps=steps, dt=setup.dt, record_every=every,
-                                  checkpoint=checkpoint)
+        sim = setups.flight(setup.plant, ctrl, horizon_steps=steps, dt=setup.dt,
+                            record_every=every, checkpoint=checkpoint)
 
         def cost(alpha, cp, sc):
             tr = jax.vmap(sim, in_axes=(None, None, 0))(setup.pp, cp._replace(alpha_init=alpha),

@@ -34,6 +34,7 @@ import numpy as np
 
 from gcjax import Controller, loop
 import plants_jax
+from sweeps import setups
 
 
 class Axis(NamedTuple):
@@ -66,9 +67,8 @@ def make_cost(plant: plants_jax.Plant, controller: Controller, pp: Any, steps: i
               n_sub: int = 1) -> Callable[[Sequence[Axis]], Callable[..., jax.Array]]:
     """jit(cost(base_params, values[G, n_ch, d], scenarios) -> [G, n_ch]) for `axes` set
     later through `set_values` (the axes are static: one compile per law)."""
-    sim = loop.build_simulate(plant, controller, physics=plants_jax.physics,
-                              horizon_steps=steps, dt=dt, n_sub=n_sub,
-                              record_every=steps)
+    sim = setups.flight(plant, controller, horizon_steps=steps, dt=dt, n_sub=n_sub,
+                        record_every=steps)
 
     def build(axes):
         def one(base, values, sc):

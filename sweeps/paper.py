@@ -20,7 +20,7 @@ import numpy as np
 from gcjax import loop, metrics, references, tracking_floor
 import plants_jax
 from sweeps import (build, controller_kinds, execution, files, plant_kinds, report,
-                    resume)
+                    resume, setups)
 from sweeps.config import FREE, ConfigError, packaged
 
 #: the kinds' result columns, in the order they run (a fitted kind after its base)
@@ -183,9 +183,8 @@ def _run_kinds(cfg, p, out, sid):
             ctrl, params, fits[name] = _fit(cfg, kind, plant, results[base][0], p["runs"], dt)
         else:
             ctrl, params = p["built"][name]
-        sim = loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
-                                  horizon_steps=p["steps"], dt=dt, n_sub=exp["n_sub"],
-                                  record_every=exp["record_every"])
+        sim = setups.flight(plant, ctrl, horizon_steps=p["steps"], dt=dt, n_sub=exp["n_sub"],
+                            record_every=exp["record_every"])
         try:
             results[kind.column] = run_kind(sim, p["pp"], params, p["sc"],
                                             out / BATCHES / kind.column, sid)

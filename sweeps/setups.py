@@ -38,14 +38,22 @@ def build_setup(cfg: dict[str, Any], kind: str = "g", horizon: float | None = No
                  cp, ck.params_check(cfg), tuple(plant.channels))
 
 
+def flight(plant: plants_jax.Plant, controller: Controller, *, horizon_steps: int, dt: float,
+           **options: Any) -> loop.Simulator:
+    """`loop.build_simulate` in the project's world (wind and RK4 of plants_jax.physics):
+    the one place a study binds it; `options` are build_simulate's keywords."""
+    return loop.build_simulate(plant, controller, physics=plants_jax.physics,
+                               horizon_steps=horizon_steps, dt=dt, **options)
+
+
 def simulator(setup: Setup, controller: Controller | None = None, checkpoint: bool = False,
               record_every: int | None = None, steps: int | None = None,
               max_latency: int = 0) -> loop.Simulator:
-    return loop.build_simulate(setup.plant, controller or setup.controller,
-                               physics=plants_jax.physics,
-                               horizon_steps=steps or setup.horizon_steps, dt=setup.dt,
-                               n_sub=setup.n_sub, record_every=record_every or setup.record_every,
-                               checkpoint=checkpoint, max_latency=max_latency)
+    """The closed loop of `setup`'s runs (its controller, or `controller`)."""
+    return flight(setup.plant, controller or setup.controller,
+                  horizon_steps=steps or setup.horizon_steps, dt=setup.dt, n_sub=setup.n_sub,
+                  record_every=record_every or setup.record_every, checkpoint=checkpoint,
+                  max_latency=max_latency)
 
 
-__all__ = ["Setup", "build_setup", "simulator"]
+__all__ = ["Setup", "build_setup", "flight", "simulator"]
