@@ -58,67 +58,11 @@ class RefParams(NamedTuple):
     freq3: jax.Array = 1.0
 
 
-# The paper's "customised" signal is not given; this one is fixed and kept: a 2.5 s
-# ramp to 2 m (rise time about 2 s, as in the paper's table), a hold, a descent to
-# 1 m, a hold, a climb to 1.5 m, a slow descent to 0 m and a final hold.
-CUSTOM_KNOTS_T = (0.0, 2.5, 20.0, 30.0, 50.0, 60.0, 85.0, 100.0)
-CUSTOM_KNOTS_R = (0.0, 2.0, 2.0, 1.0, 1.0, 1.5, 0.0, 0.0)
-
 _DEFAULTS = dict(kind=KIND_STEP, offset=0.0, amp=0.0, freq=1.0, duty=0.5, t0=0.0,
                  t1=0.0, a1=0.0, t2=0.0, a2=0.0,
                  knots_t=tuple(float(x) for x in np.linspace(0.0, 100.0, N_KNOTS)),
                  knots_r=(0.0,) * N_KNOTS, chirp_rate=0.0, amp2=0.0, freq2=1.0,
                  amp3=0.0, freq3=1.0)
-
-
-def _sq(freq, amp, offset=0.0):
-    return dict(kind=KIND_SQUARE, freq=freq, amp=amp, offset=offset)
-
-
-# The paper's BIFW MAV set (ids as in shared/paper/bifw_table.csv), altitude in m.
-_BIFW = {
-    "const10": dict(kind=KIND_STEP, offset=10.0),
-    "step_5_10": dict(kind=KIND_STEP, t1=0.0, a1=5.0, t2=20.0, a2=5.0),
-    "step_0_10": dict(kind=KIND_STEP, t1=20.0, a1=10.0, t2=20.0, a2=0.0),
-    "step_m5_5": dict(kind=KIND_STEP, t1=0.0, a1=-5.0, t2=20.0, a2=10.0),
-    "sq01_a1": _sq(0.1, 1.0),
-    "sq01_a4": _sq(0.1, 4.0),
-    "sq01_a10": _sq(0.1, 10.0),
-    "sq1_a1": _sq(1.0, 1.0),
-    "sq1_a4": _sq(1.0, 4.0),
-    "custom": dict(kind=KIND_PWL, knots_t=CUSTOM_KNOTS_T, knots_r=CUSTOM_KNOTS_R),
-    "saw1": dict(kind=KIND_SAW, freq=1.0, amp=1.0),
-    "sine1": dict(kind=KIND_SINE, freq=1.0, amp=1.0),
-}
-
-# Learning studies (sweeps ablation): references to tune on, and a held-out set fixed
-# before any tuning and never tuned on. Disjoint from each other (tested); the
-# held-out kinds include chirps and sums of sines that no training reference has. The
-# smooth ones start at 0 like the vehicle, so their RMSE measures tracking rather than
-# a saturated initial climb.
-_TRAIN = {
-    "step_0_10": _BIFW["step_0_10"],
-    "sq01_a4": _BIFW["sq01_a4"],
-    "custom": _BIFW["custom"],
-    "tr_sine02_a2": dict(kind=KIND_SINE, freq=0.2, amp=2.0),
-    "tr_chirp_a1": dict(kind=KIND_SINE, freq=0.05, chirp_rate=0.0025, amp=1.0),
-}
-_HELDOUT = {
-    "ho_chirp_a2": dict(kind=KIND_SINE, freq=0.02, chirp_rate=0.004, amp=2.0),
-    "ho_chirp_a1": dict(kind=KIND_SINE, freq=0.1, chirp_rate=0.0015, amp=1.0),
-    "ho_msine_a": dict(kind=KIND_SINE, freq=0.07, amp=1.5, amp2=0.7, freq2=0.19, amp3=0.3,
-                       freq3=0.31),
-    "ho_msine_b": dict(kind=KIND_SINE, freq=0.05, amp=3.0, amp2=0.5, freq2=0.23),
-    "ho_step_3_8": dict(kind=KIND_STEP, t1=0.0, a1=3.0, t2=30.0, a2=5.0),
-    "ho_step_m3_1": dict(kind=KIND_STEP, t1=0.0, a1=-3.0, t2=50.0, a2=4.0),
-    "ho_sq005_a3": _sq(0.05, 3.0),
-    "ho_sq02_a2": _sq(0.2, 2.0),
-}
-TRAIN_REFERENCES = tuple(_TRAIN)
-HELDOUT_REFERENCES = tuple(_HELDOUT)
-
-BIFW_REFERENCES = tuple(_BIFW)
-PRESETS = {**_BIFW, **_TRAIN, **_HELDOUT}
 
 
 def _pad_knots(kt, kr):
@@ -140,17 +84,19 @@ def _pad_knots(kt, kr):
 
 def make_reference(name: str, presets: Mapping[str, Mapping[str, Any]] | None = None,
                    **overrides: Any) -> RefParams:
-    """A validated `RefParams`: a preset id (`PRESETS`, or one of `presets`: a plant's own,
-    e.g. `plants_jax.hexacopter.REFERENCES`, id -> fields with `kind` by name) or a bare
-    kind name ("step", "square", "saw", "sine", "pwl"), with field overrides."""
-    table = {**PRESETS, **(presets or {})}
+    """A validated `RefParams`: a bare kind name ("step", "square", "saw", "sine", "pwl") or
+    an id of `presets` (id -> fields with `kind` by name: a plant's own, beside it, e.g.
+    `plants_jax.altitude_references.REFERENCES`, `plants_jax.hexacopter.REFERENCES`), with
+    field overrides."""
+    table = dict(presets or {})
     if name in table:
         fields = {**_DEFAULTS, **table[name]}
     elif name in KINDS:
         fields = {**_DEFAULTS, "kind": KINDS[name]}
     else:
-        fail("name", name, f"a reference id ({', '.join(table)}) or a kind "
-             f"({', '.join(KINDS)})")
+        kinds = ", ".join(KINDS)
+        fail("name", name, f"a reference id ({', '.join(table)}) or a kind ({kinds})" if table
+             else f"a kind ({kinds}), or a preset id with its table (presets=)")
     known_fields("RefParams", RefParams._fields, overrides)
     fields.update(overrides)
     kind = fields["kind"]

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import Controller, loop, references, sliding_law, tracking_floor
+from plants_jax import altitude_references
 from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
                     plant_kinds, resume, setups)
 from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
@@ -32,8 +33,8 @@ SCHEMA = {
     "experiment": {**build.EXPERIMENT_SCHEMA, "quick_horizon": 20.0},
     "plant": FREE,
     "gust": build.GUST_SCHEMA,
-    "ablation": {"train": list(references.TRAIN_REFERENCES),
-                 "heldout": list(references.HELDOUT_REFERENCES),
+    "ablation": {"train": list(altitude_references.TRAIN_REFERENCES),
+                 "heldout": list(altitude_references.HELDOUT_REFERENCES),
                  "conditions": list(CONDITIONS), "turbulence": "moderate",
                  "window": 10.0, "late_after": 20.0,
                  "variants": []},   # [] = every variant of VARIANTS

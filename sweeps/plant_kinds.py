@@ -10,7 +10,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 from gcjax import references
 from gcjax.references import RefParams
-from plants_jax import Plant, events, fwmav, hexacopter, small
+from plants_jax import Plant, altitude_references, events, fwmav, hexacopter, small
 from sweeps.config import check_choice, packaged
 
 
@@ -30,21 +30,33 @@ class PlantKind(NamedTuple):
 REGISTRY = MappingProxyType({k.name: k for k in (
     PlantKind("fwmav", fwmav.fwmav, paper_table="bifw_table.csv",
               options=MappingProxyType({"fidelity": ("resolved", "averaged"),
-                                        "attitude": ("hold", "free")})),
+                                        "attitude": ("hold", "free")}),
+              references=MappingProxyType(altitude_references.REFERENCES)),
     PlantKind("hexacopter", hexacopter.hexacopter,
               reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"}),
               references=MappingProxyType(hexacopter.REFERENCES)),
-    PlantKind("vertical_mass", small.vertical_mass),
+    PlantKind("vertical_mass", small.vertical_mass,
+              references=MappingProxyType(altitude_references.REFERENCES)),
 )})
 
 
-#: every plant's reference presets (ids are unique across plants; tested)
-REFERENCES = MappingProxyType({rid: fields for kind in REGISTRY.values()
-                               for rid, fields in kind.references.items()})
+def _merged(kinds):
+    """Every plant's presets in one table: an id two plants share must mean the same
+    reference (the altitude set of the flapping MAV and the vertical mass)."""
+    table = {}
+    for kind in kinds:
+        for rid, fields in kind.references.items():
+            if table.setdefault(rid, fields) != fields:
+                raise ValueError(f"reference id {rid!r}: two plants give it different fields")
+    return MappingProxyType(table)
+
+
+#: every plant's reference presets (an id means one reference across plants; tested)
+REFERENCES = _merged(REGISTRY.values())
 
 
 def reference(name: str, **overrides: Any) -> RefParams:
-    """`references.make_reference` over the generic presets and every plant's own."""
+    """`references.make_reference` over every plant's presets (or a bare kind name)."""
     return references.make_reference(name, presets=REFERENCES, **overrides)
 
 

@@ -7,6 +7,7 @@ import numpy as np
 from gcjax import loop, metrics, pid, references
 import plants_jax
 from plants_jax import small, wind
+from plants_jax.altitude_references import REFERENCES as ALT_REFS
 from sweeps import studies
 
 BOUND = 20.0
@@ -18,7 +19,7 @@ def _runs():
     gains = [(-40.0, 0.0, 0.0), (40.0, 10.0, 10.0)]       # positive feedback; the tuned PID
     cp = loop.stack([loop.stack([pid.make_pid_params(kp=kp, ki=ki, kd=kd, dt=plant.dt,
                                                      u_max=15.0)]) for kp, ki, kd in gains])
-    sc = loop.Scenario(loop.stack([references.make_reference("const10")]), wind.none(),
+    sc = loop.Scenario(loop.stack([references.make_reference("const10", ALT_REFS)]), wind.none(),
                        jax.random.PRNGKey(0), jnp.zeros((1,)))
 
     def batch(record_every, bound):

@@ -21,7 +21,7 @@ def problem():
     gp = loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(4.0, 4.0), u_arc_max=2.0,
                                        alpha_init=(0.3, 0.3, 0.1), alpha_max=(2.0, 2.0, 2.0),
                                        gamma=(0.05, 0.05, 0.01))])
-    sc = loop.Scenario(loop.stack([references.make_reference("sine1", amp=2.0, freq=0.2)]),
+    sc = loop.Scenario(loop.stack([references.make_reference("sine", amp=2.0, freq=0.2)]),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
     sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
                               horizon_steps=STEPS, dt=plant.dt)

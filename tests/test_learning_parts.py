@@ -8,6 +8,8 @@ import pytest
 import gcjax
 from gcjax import references, sliding_law
 from gcjax._spec import LEARN_PARTS
+from plants_jax import altitude_references
+from plants_jax.altitude_references import REFERENCES as ALT_REFS
 
 T = 3000
 P = dict(rho_a=0.9, rho_b=0.05, g=0.3, k_fs=20.0, g0=10.0, z_scale=(1.0, 0.5),
@@ -116,10 +118,11 @@ def test_long_random_run_stays_finite(name):
 
 
 def test_heldout_references_are_disjoint_from_training():
-    train, held = set(references.TRAIN_REFERENCES), set(references.HELDOUT_REFERENCES)
+    train = set(altitude_references.TRAIN_REFERENCES)
+    held = set(altitude_references.HELDOUT_REFERENCES)
     assert train and held and not train & held
     # and none is the same reference under another name
-    params = {n: references.make_reference(n) for n in train | held}
+    params = {n: references.make_reference(n, ALT_REFS) for n in train | held}
     for a in train:
         for b in held:
             assert any(np.any(np.asarray(x) != np.asarray(y))

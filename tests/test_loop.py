@@ -8,6 +8,7 @@ import gcjax
 from gcjax import loop, metrics, pid, references
 import plants_jax
 from plants_jax import small, wind
+from plants_jax.altitude_references import REFERENCES as ALT_REFS
 
 STEPS = 400
 
@@ -23,7 +24,7 @@ def setup():
     refs = ["const10", "sq01_a1", "sine1", "step_5_10"]
     winds = [wind.none(), wind.gust(amplitude=2.0, direction=(0, 0, 1), start=1.0),
              wind.dryden("light"), wind.none()]
-    sc = loop.stack([loop.Scenario(loop.stack([references.make_reference(r)]), w,
+    sc = loop.stack([loop.Scenario(loop.stack([references.make_reference(r, ALT_REFS)]), w,
                                    jax.random.PRNGKey(i), jnp.full((1,), 0.01 * i))
                      for i, (r, w) in enumerate(zip(refs, winds))])
     return plant, pp, gcjax.g_controller(spec), gp, sc
@@ -80,7 +81,7 @@ def test_record_stride_keeps_exact_accumulators(setup):
 
 def test_g_controller_tracks_constant_from_empty_rule_base(setup):
     plant, pp, ctrl, gp, _ = setup
-    sc = loop.Scenario(loop.stack([references.make_reference("const10", offset=2.0)]),
+    sc = loop.Scenario(loop.stack([references.make_reference("const10", ALT_REFS, offset=2.0)]),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((1,)))
     steps = 3000
     tr = jax.jit(loop.build_simulate(plant, ctrl, physics=plants_jax.physics,
@@ -126,7 +127,7 @@ def test_diverged_run_is_flagged_and_frozen():
     plant = small.vertical_mass()
     pp = plant.make_params(a_min=-1.0)
     cp = loop.stack([pid.make_pid_params(kp=-50.0, dt=plant.dt)])   # unstable on purpose
-    sc = loop.Scenario(loop.stack([references.make_reference("const10")]), wind.none(),
+    sc = loop.Scenario(loop.stack([references.make_reference("const10", ALT_REFS)]), wind.none(),
                        jax.random.PRNGKey(0), jnp.zeros((1,)))
     # 800 steps test what 3,000 did: z falls past the bound at step 623 (measured)
     tr = jax.jit(loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
@@ -272,7 +273,8 @@ def test_plant_events_need_an_event_model():
     ctrl = pid.pid_controller()
     cp = loop.stack([pid.make_pid_params(dt=plant.dt)] * len(plant.channels))
     ev = loop.ScenarioEvents(plant=events.neutral(plant, pp))
-    sc = loop.Scenario(loop.stack([references.make_reference("const10")] * len(plant.channels)),
+    ref = references.make_reference("const10", ALT_REFS)
+    sc = loop.Scenario(loop.stack([ref] * len(plant.channels)),
                        wind.none(), jax.random.PRNGKey(0), jnp.zeros((len(plant.channels),)),
                        events=ev)
     sim = loop.build_simulate(plant, ctrl, physics=loop.Physics(wind, plants_jax.step),

@@ -9,6 +9,7 @@ import pytest
 
 from gcjax import metrics as M
 from gcjax import references as R
+from plants_jax.altitude_references import REFERENCES as ALT_REFS
 
 STEP_INFO = jax.jit(M.step_info)
 SUMMARIZE = jax.jit(M.summarize)
@@ -21,7 +22,7 @@ NO_RULES = jnp.zeros(T_GRID.shape, jnp.int32)
 
 def lag_response(name, t, tau=TAU):
     """Exact first-order lag y' = (r - y)/tau from y(0) = 0 for a piecewise-constant r."""
-    r, _ = REF(t, R.make_reference(name))
+    r, _ = REF(t, R.make_reference(name, ALT_REFS))
     r = np.asarray(r)
     y = np.zeros_like(r)
     dt = np.diff(t)
@@ -92,7 +93,7 @@ def test_step_5_10_rise_is_about_21s(step_runs):
     the order of the paper's 21.2 s."""
     t, runs = step_runs
     r, y = runs["step_5_10"]
-    s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference("step_5_10"))
+    s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference("step_5_10", ALT_REFS))
     y20 = 5 * (1 - math.exp(-20 / TAU))
     t10 = -TAU * math.log(1 - 1.0 / 5)
     t90 = 20 + TAU * math.log((10 - y20) / 1.0)
@@ -110,13 +111,13 @@ def test_single_step_references(step_runs):
     for name, rise, settle in (("step_0_10", TAU * math.log(9), 20 + TAU * math.log(50)),
                                ("const10", TAU * math.log(9), TAU * math.log(50))):
         r, y = runs[name]
-        s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference(name))
+        s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference(name, ALT_REFS))
         assert float(s["rise_time"]) == pytest.approx(rise, abs=2e-3), name
         assert float(s["settling_time"]) == pytest.approx(settle, abs=2e-3), name
     # -5 -> 5 from y(0) = 0: Δ = 5 (the table's max amplitude); y dips to -5 first,
     # so the 10 % level (0.5 m) is first reached only after the second step.
     r, y = runs["step_m5_5"]
-    s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference("step_m5_5"))
+    s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference("step_m5_5", ALT_REFS))
     assert 20.0 < float(s["t10"]) < float(s["t90"]) < 22.0
     assert float(s["rise_time"]) < 2.0
 
@@ -124,7 +125,7 @@ def test_single_step_references(step_runs):
 def test_non_step_settles_on_tracking_band():
     """custom: Δ = peak 2 - y(0) = 1.5, settling when |r - y| <= 2 % of 1.5 for good."""
     t = T_GRID
-    p = R.make_reference("custom")
+    p = R.make_reference("custom", ALT_REFS)
     r, _ = REF(t, p)
     y = r + 0.5 * jnp.exp(-t)
     s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, p)
@@ -173,14 +174,14 @@ def test_rmse_late_is_after_late_after_or_the_whole_of_a_shorter_run():
 def test_summarize_vmaps_over_mixed_references():
     t = T_GRID
     names = ("step_5_10", "sq01_a4", "sine1", "custom", "saw1")
-    stacked = R.stack_references(names)
+    stacked = R.stack_references(names, ALT_REFS)
     r, _ = VREF(t, stacked)
     y = r * 0.9 + 0.05 * jnp.sin(t)[None, :]
     u = r - y
     nr = jnp.zeros(r.shape, jnp.int32)
     batch = jax.jit(jax.vmap(M.summarize, in_axes=(None, 0, 0, 0, 0, 0)))(t, y, r, u, nr, stacked)
     for i, name in enumerate(names):
-        one = SUMMARIZE(t, y[i], r[i], u[i], nr[i], R.make_reference(name))
+        one = SUMMARIZE(t, y[i], r[i], u[i], nr[i], R.make_reference(name, ALT_REFS))
         for key, v in one.items():
             np.testing.assert_allclose(batch[key][i], v, rtol=1e-12, err_msg=f"{name} {key}")
 
@@ -201,7 +202,7 @@ def test_summarize_trace_per_channel():
     """Channel 0: a ramp to const10's level (exact under linear interpolation); channel 1
     tracks sine1 exactly. Every value against the closed form or the reference below."""
     t = jnp.linspace(0.0, 10.0, 201)
-    stacked = R.stack_references(["const10", "sine1"])
+    stacked = R.stack_references(["const10", "sine1"], ALT_REFS)
     r = VREF(t, stacked)[0].T         # [T, 2]
     ramp = 10.0 * jnp.clip(t / 2.0, 0.0, 1.0)
     y = jnp.stack([ramp, r[:, 1]], axis=1)

@@ -8,14 +8,16 @@ import numpy as np
 import pytest
 
 from gcjax import references as R
+from plants_jax import altitude_references as ALT
 from plants_jax import hexacopter
 
 REF = jax.jit(R.reference)   # one compile per input shape, reused by every test
 HEXA = hexacopter.REFERENCES   # the hexacopter's own presets, beside the plant
+PRESETS = {**ALT.REFERENCES, **HEXA}   # with the altitude set of the fwmav and vertical mass
 
 
 def r_at(name, t, **kw):
-    r, rdot = REF(jnp.asarray(t, float), R.make_reference(name, HEXA, **kw))
+    r, rdot = REF(jnp.asarray(t, float), R.make_reference(name, PRESETS, **kw))
     return float(r), float(rdot)
 
 
@@ -64,7 +66,7 @@ def test_missing_shared_data_skips_locally_and_fails_in_ci(tmp_path):
 
 
 def test_ids():
-    assert R.BIFW_REFERENCES == ("const10", "step_5_10", "step_0_10", "step_m5_5", "sq01_a1",
+    assert ALT.BIFW_REFERENCES == ("const10", "step_5_10", "step_0_10", "step_m5_5", "sq01_a1",
                                  "sq01_a4", "sq01_a10", "sq1_a1", "sq1_a4", "custom", "saw1",
                                  "sine1")
 
@@ -72,7 +74,7 @@ def test_ids():
 def test_ids_match_paper_table(paper_csv):
     with open(paper_csv) as f:
         ids = list(dict.fromkeys(row["reference"] for row in csv.DictReader(f)))
-    assert set(ids) == set(R.BIFW_REFERENCES) and len(R.BIFW_REFERENCES) == 12
+    assert set(ids) == set(ALT.BIFW_REFERENCES) and len(ALT.BIFW_REFERENCES) == 12
     assert set(hexacopter.REFERENCE_SETS) == {"altitude", "roll", "pitch"}
     assert all(k in HEXA for ids in hexacopter.REFERENCE_SETS.values() for k in ids)
 
@@ -81,16 +83,16 @@ def test_excursion_matches_paper_max_amplitude(paper_csv):
     """The table's 'maximum amplitude' is the Δ level the metrics use for non-step kinds."""
     with open(paper_csv) as f:
         amp = {row["reference"]: float(row["max_amplitude_m"]) for row in csv.DictReader(f)}
-    for name in R.BIFW_REFERENCES:
-        p = R.make_reference(name)
+    for name in ALT.BIFW_REFERENCES:
+        p = R.make_reference(name, PRESETS)
         if int(p.kind) != R.KIND_STEP:
             assert float(R.excursion_level(p)) == amp[name], name
 
 
 @pytest.fixture(scope="module")
 def batch():
-    names = R.BIFW_REFERENCES + hexacopter.REFERENCE_SETS["roll"]
-    return names, R.stack_references(names, HEXA)
+    names = ALT.BIFW_REFERENCES + hexacopter.REFERENCE_SETS["roll"]
+    return names, R.stack_references(names, PRESETS)
 
 
 def test_vmap_mixed_kinds_equals_single(batch):
@@ -98,7 +100,7 @@ def test_vmap_mixed_kinds_equals_single(batch):
     t = jnp.linspace(0.0, 100.0, 997)
     rb, db = jax.jit(jax.vmap(R.reference, in_axes=(None, 0)))(t, stacked)
     for i, name in enumerate(names):
-        r1, d1 = REF(t, R.make_reference(name, HEXA))
+        r1, d1 = REF(t, R.make_reference(name, PRESETS))
         # jit may fuse a sum of sines' terms in another order: equal to a few ulps
         np.testing.assert_allclose(rb[i], r1, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(db[i], d1, rtol=1e-13, atol=1e-13)
@@ -122,7 +124,7 @@ def test_rdot_matches_finite_difference_on_smooth_kinds():
     t = jnp.linspace(0.013, 99.7, 301)
     h = 1e-6
     for name in ("saw1", "sine1", "custom", "hexa_alt_sine01_a1"):
-        p = R.make_reference(name, HEXA)
+        p = R.make_reference(name, PRESETS)
         rp, _ = REF(t + h, p)
         rm, _ = REF(t - h, p)
         _, d = REF(t, p)
@@ -141,10 +143,10 @@ def test_square_duty_and_phase():
 
 def test_dtype_follows_inputs():
     p = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32) if x.dtype == jnp.float64 else x,
-                               R.make_reference("custom"))
+                               R.make_reference("custom", PRESETS))
     r, rdot = REF(jnp.float32(3.0), p)
     assert r.dtype == jnp.float32 and rdot.dtype == jnp.float32
-    r64, _ = REF(3.0, R.make_reference("sine1"))
+    r64, _ = REF(3.0, R.make_reference("sine1", PRESETS))
     assert r64.dtype == jnp.float64
 
 
@@ -164,12 +166,12 @@ def test_short_knots_are_padded():
 
 @pytest.mark.parametrize("call, field", [
     (lambda: R.make_reference("nope"), "name"),
-    (lambda: R.make_reference("sine1", freq=0.0), "freq"),
-    (lambda: R.make_reference("sq1_a1", duty=1.0), "duty"),
-    (lambda: R.make_reference("sine1", amp=float("nan")), "amp"),
-    (lambda: R.make_reference("sine1", amp=[1.0, 2.0]), "amp"),
-    (lambda: R.make_reference("sine1", ampl=1.0), "RefParams.ampl"),
-    (lambda: R.make_reference("sine1", kind="cosine"), "kind"),
+    (lambda: R.make_reference("sine1", PRESETS, freq=0.0), "freq"),
+    (lambda: R.make_reference("sq1_a1", PRESETS, duty=1.0), "duty"),
+    (lambda: R.make_reference("sine1", PRESETS, amp=float("nan")), "amp"),
+    (lambda: R.make_reference("sine1", PRESETS, amp=[1.0, 2.0]), "amp"),
+    (lambda: R.make_reference("sine1", PRESETS, ampl=1.0), "RefParams.ampl"),
+    (lambda: R.make_reference("sine1", PRESETS, kind="cosine"), "kind"),
     (lambda: R.make_reference("pwl", knots_t=[0.0, 2.0, 1.0], knots_r=[0, 1, 2]), "knots_t"),
     (lambda: R.make_reference("pwl", knots_t=[0.0, 1.0], knots_r=[0, 1, 2]), "knots_r"),
     (lambda: R.make_reference("pwl", knots_t=list(range(9)), knots_r=[0] * 9), "knots_t"),
@@ -183,17 +185,24 @@ def test_bad_input_one_line(call, field):
 
 
 def test_a_plants_presets_live_beside_it():
-    """The hexacopter's ids are its own (`plants_jax.hexacopter.REFERENCES`): the generic
-    table does not hold them, a plain call names the id in one line, and the experiments
-    resolve them through the plant registry, every id unique across plants."""
+    """gcjax.references holds only the kinds: a preset id (the hexacopter's, the altitude
+    set's) without its table is one line naming it. The experiments resolve every id
+    through the plant registry; an id two plants share (the altitude set of the flapping
+    MAV and the vertical mass) means one reference, and two meanings are refused."""
     from gcjax.validate import InputError
     from sweeps import plant_kinds
-    assert not set(HEXA) & set(R.PRESETS)
-    with pytest.raises(InputError, match="name = 'hexa_alt_step2': must be a reference id"):
-        R.make_reference("hexa_alt_step2")
-    ids = [rid for kind in plant_kinds.REGISTRY.values() for rid in kind.references]
-    assert len(ids) == len(set(ids)) and set(ids) == set(plant_kinds.REFERENCES)
-    assert not set(ids) & set(R.PRESETS)
-    for rid in HEXA:
-        a, b = plant_kinds.reference(rid), R.make_reference(rid, HEXA)
+    for rid in ("hexa_alt_step2", "const10"):
+        with pytest.raises(InputError, match=f"name = '{rid}': must be a kind"):
+            R.make_reference(rid)
+    assert set(plant_kinds.REFERENCES) == set(PRESETS)
+    assert plant_kinds.get("fwmav").references == plant_kinds.get(
+        "vertical_mass").references == ALT.REFERENCES
+    for rid in PRESETS:
+        a, b = plant_kinds.reference(rid), R.make_reference(rid, PRESETS)
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    a, b = plant_kinds.reference("sine", amp=2.0), R.make_reference("sine", amp=2.0)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    clash = plant_kinds.REGISTRY["vertical_mass"]._replace(
+        references={"const10": dict(kind="step", offset=5.0)})
+    with pytest.raises(ValueError, match="'const10': two plants"):
+        plant_kinds._merged([plant_kinds.REGISTRY["fwmav"], clash])

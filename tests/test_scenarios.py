@@ -19,6 +19,7 @@ import pytest
 from gcjax import loop, pid, references, sensing, xla_flags
 import plants_jax
 from plants_jax import _hexa_model, events, fwmav, hexacopter, rigid_body, wind
+from plants_jax.altitude_references import REFERENCES as ALT_REFS
 from sweeps.execution import TraceCounter
 
 DT = jnp.float64
@@ -40,7 +41,7 @@ def _case(name):
         plant = fwmav.fwmav()
         cp = loop.stack([pid.make_pid_params(kp=0.85866, ki=6.35479, kd=0.668592,
                                              dt=plant.dt)])
-        ref = loop.stack([references.make_reference("const10")])
+        ref = loop.stack([references.make_reference("const10", ALT_REFS)])
     else:
         plant = hexacopter.hexacopter()
         cp = loop.stack([pid.make_pid_params(kp=a, ki=b, kd=c, dt=plant.dt)

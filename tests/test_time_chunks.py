@@ -16,6 +16,7 @@ import gcjax
 from gcjax import loop, references
 import plants_jax
 from plants_jax import fwmav, small, wind
+from plants_jax.altitude_references import REFERENCES as ALT_REFS
 from study_files import same_chunks, same_tables, summary
 from sweeps import cli, execution, ledger
 
@@ -32,7 +33,7 @@ def _scenarios(n_ch=1):
     refs = ["sq01_a1", "sine1", "step_5_10"]
     winds = [wind.none(), wind.gust(amplitude=2.0, direction=(0, 0, 1), start=0.5),
              wind.dryden("light")]
-    return loop.stack([loop.Scenario(loop.stack([references.make_reference(r)] * n_ch), w,
+    return loop.stack([loop.Scenario(loop.stack([references.make_reference(r, ALT_REFS)] * n_ch), w,
                                      jax.random.PRNGKey(i), jnp.full((n_ch,), 0.01 * i))
                        for i, (r, w) in enumerate(zip(refs, winds))])
 
