@@ -136,8 +136,9 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
                               axes, train, name, info, say, kept)
     sl_cost = lawtune.make_cost(plant, sliding_law.sliding_controller(), pp, steps, dt)
     axes_a = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
-    fixed_cost = sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle"} else None
-    if want & {"fixed_law", "fixed_ff_fb"}:
+    fixed_cost = (sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle", "g_seeded"}
+                  else None)
+    if want & {"fixed_law", "fixed_ff_fb", "g_seeded"}:
         out["fixed_law"] = _tune_law(p, fixed_cost, p["sliding"], axes_a, train, "fixed_law",
                                      info, say, kept)
     if "fixed_ff_fb" in want:   # feedback centred on the fixed law's optimum
@@ -153,6 +154,12 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
             ctrl, base = p["variants_g"][name]
             out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
                                   base, axes_g, train, name, info, say, kept)
+    if "g_seeded" in want:
+        ctrl, base = p["variants_g"]["g_seeded"]
+        axes_g = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
+        out["g_seeded"] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
+                                    seeded(base, out["fixed_law"].alpha), axes_g, train,
+                                    "g_seeded", info, say, kept)
     for name in want & set(LEARN):
         out[name] = out["g_full"]
     if "oracle" in want:
@@ -160,6 +167,14 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
         say(f"  tune oracle: {len(out['oracle'])} held-out references in "
             f"{info['oracle']['wall_s']} s")
     return out, info
+
+
+def seeded(params: Any, alpha: Any) -> Any:
+    """The learner's params started from, and floored at, a fixed law's gains `alpha`
+    [n_ch, 3] (`alpha_max` raised where that α lies above it)."""
+    alpha = jnp.asarray(alpha, params.alpha_init.dtype)
+    return params._replace(alpha_init=alpha, alpha_min=alpha,
+                           alpha_max=jnp.maximum(params.alpha_max, alpha))
 
 
 def _tune_oracle(p, fixed_cost, axes, kept):
@@ -370,4 +385,4 @@ STUDY = resume.folder_study("ablation", SCHEMA, prepare, run_study, add_argument
 
 
 __all__ = ["add_arguments", "STUDY", "run_study", "prepare", "tune_all", "evaluate", "with_sums",
-           "VARIANTS", "SCHEMA"]
+           "seeded", "VARIANTS", "SCHEMA"]

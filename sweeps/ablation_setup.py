@@ -26,6 +26,8 @@ VARIANTS = {
                           "initial state"),
     "g_paper_laws": ("learner", "the print's laws (consequents on z, G without leak, |u_ARC| "
                                 "ramp without leak, no pruning), γ tuned the same way"),
+    "g_seeded": ("learner", "g_full started from fixed_law's tuned α and never below it "
+                            "(α_init = α_min = that α), γ tuned the same way"),
     "g_frozen_consequents": ("learner", "g_full with ω and G frozen"),
     "g_frozen_alpha": ("learner", "g_full with α frozen at α_init"),
     "g_frozen_structure": ("learner", "g_full with no rule after the first"),
@@ -144,6 +146,7 @@ def _learner_variants(cfg, plant, dt):
     learner = controller_kinds.REGISTRY[LEARNER]
     gcfg = cfg[LEARNER]
     variants_g = {"g_full": learner.build(cfg, plant, dt)}
+    variants_g["g_seeded"] = variants_g["g_full"]   # its α floor is set once fixed_law is tuned
     paper_cfg = {**gcfg, "spec": {**gcfg["spec"], "consequent_inputs": [], "g_law": "paper",
                                   "alpha_law": "paper", "alpha_leak": "sigma", "prune": False},
                  "params": _without_ours(gcfg["params"]),

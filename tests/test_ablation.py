@@ -374,6 +374,28 @@ def test_the_learner_can_be_tuned_on_its_leak_instead_of_its_rates(tmp_path):
     assert all(nu_lo * 0.999 <= v <= nu_hi * 1.001 for v in laws["g_full"]["best"][0])
 
 
+def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(tmp_path):
+    """g_seeded: the learner whose α starts at fixed_law's tuned gains and never falls
+    below them; its tuning searches γ. `seeded` raises α_max where the fixed law's α
+    lies above it."""
+    out = tmp_path / "ab"
+    assert cli.main(["ablation", "--out", str(out), *TINY[:-2],
+                     "--set", 'ablation.variants=["fixed_law", "g_seeded"]']) == 0
+    laws = json.loads((out / "tuned.json").read_text())["laws"]
+    assert laws["g_seeded"]["axes"] == ["gamma[0]", "gamma[1]", "gamma[2]"]
+    fixed = np.asarray(laws["fixed_law"]["best"])                     # [n_ch, 3]
+    alpha = np.load(out / "diagnostics.npz")["g_seeded/alpha"]       # runs, windows, ch, 3
+    assert np.all(alpha >= fixed * (1 - 1e-6))
+    assert np.any(alpha > fixed * (1 + 1e-3))                          # it does adapt
+    p = ablation.prepare(_cfg(), quick=True)
+    base = p["variants_g"]["g_seeded"][1]
+    high = jnp.asarray([[1.0, 50.0, 0.5]])
+    sd = ablation.seeded(base, high)
+    np.testing.assert_array_equal(sd.alpha_init, high)
+    np.testing.assert_array_equal(sd.alpha_min, high)
+    np.testing.assert_array_equal(sd.alpha_max, np.maximum(np.asarray(base.alpha_max), high))
+
+
 def test_tiny_hexacopter_run_scores_each_named_loop(tmp_path):
     """The hexacopter's runs name several loops, all five tuned jointly: every named loop
     gets its rows, its tables and its diagnostics (one variant: the fixed law)."""
