@@ -3,11 +3,12 @@
 Reverse mode (`jax.value_and_grad`) costs a few forward runs whatever the number of
 parameters, and through a checkpointed loop (`build_simulate(checkpoint=True)`) one more
 to recompute each block. Forward mode (one `jax.jvp` per parameter, the tangents
-vmapped so the primal run is shared) costs the primal run plus one tangent pass per
-parameter, and its memory does not grow with the horizon at all. For the handful of
-sliding gains a study differentiates (three `alpha_init` entries of the flapping MAV:
-3.8x one forward run against 5.7x reverse, docs/performance.md) forward mode is the
-cheaper one; `auto` takes it up to `FORWARD_MAX` parameters.
+vmapped so the primal run is shared) costs the primal run plus a tangent pass of
+1.2-1.5 forward runs per parameter, and its memory does not grow with the horizon at
+all. For the handful of sliding gains a study differentiates (three `alpha_init`
+entries of the flapping MAV: 4.8-5.1x one forward run against 7.5-7.9x reverse,
+docs/performance.md) forward mode is the cheaper one; `auto` takes it up to
+`FORWARD_MAX` parameters.
 """
 from collections.abc import Callable
 from typing import Any
