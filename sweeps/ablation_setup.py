@@ -83,7 +83,7 @@ def run_channels(plant: Plant, runs: Sequence[tuple[str, str, str]]) -> list[lis
             for _, ref, _ in runs]
 
 
-def _conditions(key, value):
+def check_conditions(key: str, value: Sequence[str]) -> list[str]:
     """`value` as a list of distinct names from CONDITIONS, at least one."""
     conds = list(value)
     if not conds or len(set(conds)) != len(conds) or not set(conds) <= set(CONDITIONS):
@@ -94,7 +94,7 @@ def _conditions(key, value):
 
 def _check_names(ab):
     """The conditions and variants (distinct known names) and the turbulence level."""
-    conds = _conditions("ablation.conditions", ab["conditions"])
+    conds = check_conditions("ablation.conditions", ab["conditions"])
     check_choice("ablation.turbulence", ab["turbulence"], ("light", "moderate", "severe"))
     variants = list(ab["variants"]) or list(VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS]
@@ -108,7 +108,7 @@ def _check_tune(t):
     """The offline tuning's budget and search ranges."""
     for key in ("points", "rounds", "quick_points", "quick_rounds", "starts", "quick_starts"):
         build._int_at_least(f"tune.{key}", t[key], 1)
-    _conditions("tune.conditions", t["conditions"])
+    check_conditions("tune.conditions", t["conditions"])
     if not t["shrink"] >= 1:
         raise ConfigError(f"config key tune.shrink = {t['shrink']!r}: must be >= 1")
     check_choice("tune.learner", t["learner"], ("gamma", "nu"))

@@ -45,7 +45,8 @@ SCHEMA = {
     **{n: k.schema for n, k in controller_kinds.REGISTRY.items()},
     # the PID tuning procedure of `python -m sweeps tune-pid` (sweeps/tune.py)
     "tune": {"references": ["step_0_10", "sq01_a4", "sine1"], "horizon": 50.0, "points": 6,
-             "rounds": 3, "span": [1e-3, 3.0], "shrink": 4.0},
+             "rounds": 3, "span": [1e-3, 3.0], "shrink": 4.0, "starts": 1,
+             "conditions": ["none"], "turbulence": "moderate"},
 }
 
 

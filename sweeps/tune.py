@@ -2,9 +2,10 @@
 
 Procedure (recorded in the paper configs' `pid.found_by`): `sweeps/lawtune.py`, the one
 procedure every tuned law uses. A log grid over (kp, ki, kd) is flown on the training
-references (no gust) as one vmapped batch; the cost is each loop's mean RMSE over the
-references (a diverged or non-finite run costs +inf); the grid is refined `rounds - 1`
-times around the best point, each time shrinking the log-span by `shrink`. Several loops
+references under `tune.conditions` (default: no wind) as one vmapped batch; the cost is
+each loop's mean RMSE over those runs (a diverged or non-finite run costs +inf); the grid
+is refined `rounds - 1` times around the best point, each time shrinking the log-span by
+`shrink`, from `tune.starts` starting points in distinct basins (default 1). Several loops
 (the hexacopter's) are tuned jointly: each loop's grid is flown with the other loops at
 their current best gains.
 """
@@ -12,9 +13,9 @@ import argparse
 from typing import Any, Callable
 
 from gcjax import loop
-from plants_jax import Plant
-from sweeps import build, controller_kinds, lawtune, paper, plant_kinds
-from sweeps.config import ConfigError, load
+from plants_jax import Plant, wind
+from sweeps import ablation_setup, build, controller_kinds, lawtune, paper, plant_kinds
+from sweeps.config import ConfigError, check_choice, load
 from sweeps.study import Study
 
 SCHEMA = paper.SCHEMA
@@ -42,21 +43,30 @@ def check_tune(tcfg: dict[str, Any]) -> None:
     if not tcfg["shrink"] >= 1:
         raise ConfigError(f"config key tune.shrink = {tcfg['shrink']!r}: must be >= 1 (the "
                           f"log-span is divided by it each round)")
+    if isinstance(tcfg["starts"], bool) or not isinstance(tcfg["starts"], int) \
+            or tcfg["starts"] < 1:
+        raise ConfigError(f"config key tune.starts = {tcfg['starts']!r}: must be an integer "
+                          f">= 1")
+    ablation_setup.check_conditions("tune.conditions", tcfg["conditions"])
+    check_choice("tune.turbulence", tcfg["turbulence"], ("light", "moderate", "severe"))
 
 
 def tune_setup(cfg: dict[str, Any]) -> tuple[Plant, Any, float, int, loop.Scenario]:
-    """(plant, params, dt, steps, scenarios) of the checked [tune] table: its references
-    without gust over its horizon (shared by tune-pid and tune-gamma)."""
+    """(plant, params, dt, steps, scenarios) of the checked [tune] table: each of its
+    references under each of its conditions (no wind, the gust, Dryden turbulence) over
+    its horizon (shared by tune-pid and tune-gamma)."""
     exp, tcfg = cfg["experiment"], cfg["tune"]
     check_tune(tcfg)
     plant, pp, dt = build.build_plant(exp, cfg["plant"])
     steps = build.horizon_steps({**exp, "record_every": 1}, dt, tcfg["horizon"],
                                 key="tune.horizon")
-    runs = [(build.parse_run(r, plant.channels), False) for r in tcfg["references"]]
-    for i, (refs, _) in enumerate(runs):
-        for ref in refs.values():
+    for i, run in enumerate(tcfg["references"]):
+        for ref in build.parse_run(run, plant.channels).values():
             build.check_reference_id(ref, f"tune.references[{i}]")
-    return plant, pp, dt, steps, build.scenarios(plant, runs, cfg["gust"], exp["seed"])
+    runs = [("train", r, c) for r in tcfg["references"] for c in tcfg["conditions"]]
+    turb = wind.dryden(level=tcfg["turbulence"])
+    return plant, pp, dt, steps, ablation_setup.scenarios(plant, runs, cfg["gust"], turb,
+                                                          exp["seed"])
 
 
 def pid_axes(tcfg: dict[str, Any]) -> list[lawtune.Axis]:
@@ -81,7 +91,7 @@ def tune(cfg: dict[str, Any], say: Callable[..., Any] = print,
     cost = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
     best, best_cost, n = lawtune.tune(cost, base, axes, sc, points=int(tcfg["points"]),
                                       rounds=int(tcfg["rounds"]), shrink=tcfg["shrink"],
-                                      say=say, name="pid")
+                                      say=say, name="pid", starts=int(tcfg["starts"]))
     chans = plant.channels
     return ({ch: tuple(float(x) for x in best[c]) for c, ch in enumerate(chans)},
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
@@ -115,8 +125,9 @@ def _report(opened: tuple[dict[str, Any], tuple[Any, ...]], found: tuple[Any, ..
     joint = ", loops tuned jointly" if len(best) > 1 else ""
     print(f"# found by: python -m sweeps tune-pid --plant {args.plant} (vmapped log grid "
           f"{t['points']}^3 over {t['span']}, {t['rounds']} rounds, shrink {t['shrink']}"
-          f"{joint}; cost = mean RMSE over {', '.join(t['references'])}, {t['horizon']} s, "
-          f"no gust; {n} evaluations)")
+          f"{joint}, {t['starts']} start(s); cost = mean RMSE over "
+          f"{', '.join(t['references'])}, {t['horizon']} s, under "
+          f"{', '.join(t['conditions'])}; {n} evaluations)")
     for ch, (kp, ki, kd) in best.items():
         print(f"[pid.channels.{ch}]  # mean RMSE {costs[ch]:.4g}")
         print(f"kp = {kp:.6g}\nki = {ki:.6g}\nkd = {kd:.6g}")

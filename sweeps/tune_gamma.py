@@ -54,7 +54,7 @@ def tune(cfg: dict[str, Any], gamma_range: tuple[float, float],
     cost = lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes)
     best, best_cost, n = lawtune.tune(cost, base, axes, sc, points=int(tcfg["points"]),
                                       rounds=int(tcfg["rounds"]), shrink=tcfg["shrink"],
-                                      say=say, name="gamma")
+                                      say=say, name="gamma", starts=int(tcfg["starts"]))
     chans = plant.channels
     return ({ch: np.asarray(best[c]) for c, ch in enumerate(chans)},
             {ch: float(best_cost[c]) for c, ch in enumerate(chans)}, n)
@@ -79,9 +79,10 @@ def _report(opened: tuple[dict[str, Any], tuple[Any, ...]], found: tuple[Any, ..
     t = opened[0]["tune"]
     print(f"# found by: python -m sweeps tune-gamma --plant {args.plant} (sweeps/lawtune.py: "
           f"log grid {t['points']}^3 over gamma in {list(args.range)}, {t['rounds']} rounds, "
-          f"shrink {t['shrink']}{', loops tuned jointly' if len(best) > 1 else ''}; "
-          f"cost = mean RMSE over {', '.join(t['references'])}, "
-          f"{t['horizon']} s, no gust; {n} evaluations, {wall:.0f} s)")
+          f"shrink {t['shrink']}{', loops tuned jointly' if len(best) > 1 else ''}, "
+          f"{t['starts']} start(s); cost = mean RMSE over {', '.join(t['references'])}, "
+          f"{t['horizon']} s, under {', '.join(t['conditions'])}; {n} evaluations, "
+          f"{wall:.0f} s)")
     for ch, g in best.items():
         print(f"[g.channels.{ch}]  # mean RMSE {costs[ch]:.4g}")
         print(f"gamma = [{', '.join(f'{x:.6g}' for x in g)}]")

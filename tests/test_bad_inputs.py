@@ -167,6 +167,9 @@ CLI_CASES = [
     ("tune-points", T("tune.points=0"), "tune.points"),
     ("tune-refs", T('tune.references=["nope"]'), "tune.references[0]"),
     ("tune-horizon", T("tune.horizon=-1.0"), "tune.horizon"),
+    ("tune-starts", T("tune.starts=0"), "tune.starts"),
+    ("tune-conditions", T('tune.conditions=["none", "rain"]'), "tune.conditions"),
+    ("tune-turbulence", T('tune.turbulence="gale"'), "tune.turbulence"),
     # paths: --config, --out, --resume
     ("config-missing", ["grid", "--config", "none.toml", "--out", "out"], "--config none.toml"),
     ("config-dir", ["grid", "--config", "adir", "--out", "out"], "--config adir"),

@@ -120,6 +120,23 @@ def test_pid_tuning_procedure_improves_on_its_start():
     assert cost["z"] < float(centre[0, 0])
 
 
+def test_pid_tuning_flies_each_reference_under_each_condition_from_several_starts():
+    """tune.conditions: every reference under each condition (the Dryden runs draw their
+    own keys); tune.starts: lawtune's several starts (more runs than one start)."""
+    from sweeps import tune
+    sets = ["tune.references=[\"sq01_a1\", \"sine1\"]", "tune.horizon=2.0",
+            "tune.points=5", "tune.rounds=2", "tune.span=[0.01, 3.0]"]
+    cfg = config.load(paper.SCHEMA, DATA / "paper_small.toml",
+                      sets + ['tune.conditions=["none", "gust", "dryden"]'])
+    sc = tune.tune_setup(cfg)[4]
+    assert sc.ref.kind.shape[0] == 6 and len({tuple(k) for k in np.asarray(sc.key)}) == 6
+    _, _, n1 = tune.tune(config.load(paper.SCHEMA, DATA / "paper_small.toml", sets),
+                         say=lambda *a: None)
+    _, cost3, n3 = tune.tune(config.load(paper.SCHEMA, DATA / "paper_small.toml",
+                                         sets + ["tune.starts=3"]), say=lambda *a: None)
+    assert n1 == 2 * 125 and n3 > n1 and np.isfinite(cost3["z"])
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in config.packaged("").glob("paper_*.toml")))
 def test_packaged_paper_configs_prepare(name):
     """Every shipped paper config passes every check; the main one learns from scratch."""
