@@ -95,7 +95,7 @@ def check_conditions(key: str, value: Sequence[str]) -> list[str]:
 def _check_names(ab):
     """The conditions and variants (distinct known names) and the turbulence level."""
     conds = check_conditions("ablation.conditions", ab["conditions"])
-    check_choice("ablation.turbulence", ab["turbulence"], ("light", "moderate", "severe"))
+    check_choice("ablation.turbulence", ab["turbulence"], tuple(wind_model.W20_KNOTS))
     variants = list(ab["variants"]) or list(VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown or len(set(variants)) != len(variants):

@@ -249,10 +249,10 @@ def bench_grad(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
             return jnp.mean(loop.rmse(tr))
         return cost
 
-    args = (cp.alpha_init, cp, sc)
-    _, fwd = measure(cost_of(False), args, repeats)
+    args, plain = (cp.alpha_init, cp, sc), cost_of(False)
+    _, fwd = measure(plain, args, repeats)
     grad, rev = measure(jax.grad(cost_of(True)), args, repeats)
-    (_, g_fwd), m = measure(autodiff.value_and_grad(cost_of(False), "forward"), args, repeats)
+    (_, g_fwd), m = measure(autodiff.value_and_grad(plain, "forward"), args, repeats)
     finite = bool(np.all(np.isfinite(np.asarray(grad))) and np.all(np.isfinite(np.asarray(g_fwd))))
     m.update(forward_run_s=fwd["run_s"], forward_compile_s=fwd["compile_s"],
              forward_peak_bytes=fwd["peak_bytes"], reverse_run_s=rev["run_s"],

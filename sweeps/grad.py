@@ -182,7 +182,7 @@ class Evaluator:
         mesh = execution.batch_mesh()
         row = NamedSharding(mesh, PartitionSpec("batch"))
         self.rep = NamedSharding(mesh, PartitionSpec())
-        self.dtype = dtype
+        self.dtype, self.mode = dtype, mode
         first = execution.rows(padded, 0, c)
         ex = (jax.ShapeDtypeStruct((n_params,), dtype, sharding=self.rep),
               execution.abstract(first, row), execution.abstract(shared, self.rep))
@@ -338,7 +338,7 @@ def run_study(study: studies.Opened, quiet: bool = False,
         "cost": gcfg["cost"], "value": value, "value_forward": value_f,
         "value_fd_base": base_cost, "gradient": rows, "horizon_steps": setup.horizon_steps,
         "block": setup.record_every, "checkpoint": gcfg["checkpoint"],
-        "mode": autodiff.pick(gcfg["mode"], len(ents)), "references": pl["refs"],
+        "mode": ev.mode, "references": pl["refs"],
         "seeds": gcfg["seeds"],
         "memory_bytes": {"grad_temp": int(mem.temp_size_in_bytes),
                          "grad_argument": int(mem.argument_size_in_bytes),

@@ -43,12 +43,9 @@ def check_tune(tcfg: dict[str, Any]) -> None:
     if not tcfg["shrink"] >= 1:
         raise ConfigError(f"config key tune.shrink = {tcfg['shrink']!r}: must be >= 1 (the "
                           f"log-span is divided by it each round)")
-    if isinstance(tcfg["starts"], bool) or not isinstance(tcfg["starts"], int) \
-            or tcfg["starts"] < 1:
-        raise ConfigError(f"config key tune.starts = {tcfg['starts']!r}: must be an integer "
-                          f">= 1")
+    build._int_at_least("tune.starts", tcfg["starts"], 1)
     ablation_setup.check_conditions("tune.conditions", tcfg["conditions"])
-    check_choice("tune.turbulence", tcfg["turbulence"], ("light", "moderate", "severe"))
+    check_choice("tune.turbulence", tcfg["turbulence"], tuple(wind.W20_KNOTS))
 
 
 def tune_setup(cfg: dict[str, Any]) -> tuple[Plant, Any, float, int, loop.Scenario]:
