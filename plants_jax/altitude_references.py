@@ -54,10 +54,31 @@ HELDOUT = {
     "ho_sq005_a3": _sq(0.05, 3.0),
     "ho_sq02_a2": _sq(0.2, 2.0),
 }
+#: A second pair, fixed before any tuning on it: the training set with a chirp that
+#: saturates the actuator inside the tuning's 50 s (from about 35 s; TRAIN has none), and
+#: a fresh held-out set (no id or signal of TRAIN, TRAIN_SAT or HELDOUT) with two
+#: saturating chirps (from about 76 s and 83 s), a smooth chirp, sums of sines, steps and
+#: a square. For the sign-carrying α law, whose held-out gain came from a saturating
+#: chirp the first training set lacks (docs/learning.md).
+TRAIN_SAT = {**TRAIN, "tr_chirp_a2s": dict(kind="sine", freq=0.05, chirp_rate=0.007, amp=2.0)}
+HELDOUT_V2 = {
+    "ho2_chirp_a15s": dict(kind="sine", freq=0.03, chirp_rate=0.004, amp=1.5),
+    "ho2_chirp_a25s": dict(kind="sine", freq=0.01, chirp_rate=0.003, amp=2.5),
+    "ho2_chirp_a08": dict(kind="sine", freq=0.06, chirp_rate=0.002, amp=0.8),
+    "ho2_msine_c": dict(kind="sine", freq=0.04, amp=2.0, amp2=0.8, freq2=0.17, amp3=0.3,
+                        freq3=0.37),
+    "ho2_msine_d": dict(kind="sine", freq=0.11, amp=0.9, amp2=0.6, freq2=0.26),
+    "ho2_step_2_7": dict(kind="step", t1=0.0, a1=2.0, t2=35.0, a2=5.0),
+    "ho2_step_m4_2": dict(kind="step", t1=0.0, a1=-4.0, t2=45.0, a2=6.0),
+    "ho2_sq008_a15": _sq(0.08, 1.5),
+}
 BIFW_REFERENCES = tuple(BIFW)
 TRAIN_REFERENCES = tuple(TRAIN)
 HELDOUT_REFERENCES = tuple(HELDOUT)
-REFERENCES = {**BIFW, **TRAIN, **HELDOUT}
+TRAIN_SAT_REFERENCES = tuple(TRAIN_SAT)
+HELDOUT_V2_REFERENCES = tuple(HELDOUT_V2)
+REFERENCES = {**BIFW, **TRAIN, **HELDOUT, **TRAIN_SAT, **HELDOUT_V2}
 
-__all__ = ["CUSTOM_KNOTS_T", "CUSTOM_KNOTS_R", "BIFW", "TRAIN", "HELDOUT", "BIFW_REFERENCES",
-           "TRAIN_REFERENCES", "HELDOUT_REFERENCES", "REFERENCES"]
+__all__ = ["CUSTOM_KNOTS_T", "CUSTOM_KNOTS_R", "BIFW", "TRAIN", "HELDOUT", "TRAIN_SAT",
+           "HELDOUT_V2", "BIFW_REFERENCES", "TRAIN_REFERENCES", "HELDOUT_REFERENCES",
+           "TRAIN_SAT_REFERENCES", "HELDOUT_V2_REFERENCES", "REFERENCES"]

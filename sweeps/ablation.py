@@ -26,7 +26,8 @@ from gcjax import Controller, loop, references, sliding_law, tracking_floor
 from plants_jax import altitude_references
 from sweeps import (ablation_report, build, controller_kinds, execution, files, lawtune,
                     plant_kinds, resume, setups)
-from sweeps.ablation_setup import BASELINES, CONDITIONS, LEARN, VARIANTS, prepare, scenarios
+from sweeps.ablation_setup import (BASELINES, CONDITIONS, LEARN, SEEDED, VARIANTS, prepare,
+                                   scenarios)
 from sweeps.config import FREE, ConfigError
 
 SCHEMA = {
@@ -136,9 +137,9 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
                               axes, train, name, info, say, kept)
     sl_cost = lawtune.make_cost(plant, sliding_law.sliding_controller(), pp, steps, dt)
     axes_a = [lawtune.Axis("alpha", j, *rng["alpha_range"]) for j in range(3)]
-    fixed_cost = (sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle", "g_seeded"}
+    fixed_cost = (sl_cost(axes_a) if want & {"fixed_law", "fixed_ff_fb", "oracle", *SEEDED}
                   else None)
-    if want & {"fixed_law", "fixed_ff_fb", "g_seeded"}:
+    if want & {"fixed_law", "fixed_ff_fb", *SEEDED}:
         out["fixed_law"] = _tune_law(p, fixed_cost, p["sliding"], axes_a, train, "fixed_law",
                                      info, say, kept)
     if "fixed_ff_fb" in want:   # feedback centred on the fixed law's optimum
@@ -154,12 +155,12 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
             ctrl, base = p["variants_g"][name]
             out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
                                   base, axes_g, train, name, info, say, kept)
-    if "g_seeded" in want:
-        ctrl, base = p["variants_g"]["g_seeded"]
+    for name in (n for n in SEEDED if n in want):
+        ctrl, base = p["variants_g"][name]
         axes_g = [lawtune.Axis("gamma", j, *rng["gamma_range"]) for j in range(3)]
-        out["g_seeded"] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
-                                    seeded(base, out["fixed_law"].alpha), axes_g, train,
-                                    "g_seeded", info, say, kept)
+        out[name] = _tune_law(p, lawtune.make_cost(plant, ctrl, pp, steps, dt)(axes_g),
+                              seeded(base, out["fixed_law"].alpha, SEEDED[name]), axes_g,
+                              train, name, info, say, kept)
     for name in want & set(LEARN):
         out[name] = out["g_full"]
     if "oracle" in want:
@@ -169,11 +170,11 @@ def tune_all(p: dict[str, Any], say: Callable[..., Any],
     return out, info
 
 
-def seeded(params: Any, alpha: Any) -> Any:
-    """The learner's params started from, and floored at, a fixed law's gains `alpha`
-    [n_ch, 3] (`alpha_max` raised where that α lies above it)."""
+def seeded(params: Any, alpha: Any, floor: float = 1.0) -> Any:
+    """The learner's params started from a fixed law's gains `alpha` [n_ch, 3] and
+    floored at `floor` times them (`alpha_max` raised where that α lies above it)."""
     alpha = jnp.asarray(alpha, params.alpha_init.dtype)
-    return params._replace(alpha_init=alpha, alpha_min=alpha,
+    return params._replace(alpha_init=alpha, alpha_min=floor * alpha,
                            alpha_max=jnp.maximum(params.alpha_max, alpha))
 
 

@@ -28,6 +28,8 @@ VARIANTS = {
                                 "ramp without leak, no pruning), γ tuned the same way"),
     "g_seeded": ("learner", "g_full started from fixed_law's tuned α and never below it "
                             "(α_init = α_min = that α), γ tuned the same way"),
+    "g_seeded_gradient": ("learner", "g_seeded under the sign-carrying α law (alpha_law = "
+                                     "\"gradient\"), floored at a tenth of fixed_law's α"),
     "g_frozen_consequents": ("learner", "g_full with ω and G frozen"),
     "g_frozen_alpha": ("learner", "g_full with α frozen at α_init"),
     "g_frozen_structure": ("learner", "g_full with no rule after the first"),
@@ -45,6 +47,8 @@ PAPER_DROP = ("x_scale", "g_leak", "nu", "omega_sat_leak", "omega_leak", "prune_
 LEARN = {"g_frozen_consequents": ("alpha", "structure"),
          "g_frozen_alpha": ("consequents", "structure"),
          "g_frozen_structure": ("consequents", "alpha"), "g_all_frozen": ()}
+#: the learners started from fixed_law's tuned α: variant -> their α floor, a share of it
+SEEDED = {"g_seeded": 1.0, "g_seeded_gradient": 0.1}
 
 
 
@@ -147,6 +151,8 @@ def _learner_variants(cfg, plant, dt):
     gcfg = cfg[LEARNER]
     variants_g = {"g_full": learner.build(cfg, plant, dt)}
     variants_g["g_seeded"] = variants_g["g_full"]   # its α floor is set once fixed_law is tuned
+    variants_g["g_seeded_gradient"] = learner.build(
+        {**cfg, LEARNER: {**gcfg, "spec": {**gcfg["spec"], "alpha_law": "gradient"}}}, plant, dt)
     paper_cfg = {**gcfg, "spec": {**gcfg["spec"], "consequent_inputs": [], "g_law": "paper",
                                   "alpha_law": "paper", "alpha_leak": "sigma", "prune": False},
                  "params": _without_ours(gcfg["params"]),

@@ -394,6 +394,22 @@ def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(tmp
     np.testing.assert_array_equal(sd.alpha_init, high)
     np.testing.assert_array_equal(sd.alpha_min, high)
     np.testing.assert_array_equal(sd.alpha_max, np.maximum(np.asarray(base.alpha_max), high))
+    np.testing.assert_allclose(ablation.seeded(base, high, 0.1).alpha_min, 0.1 * high, rtol=1e-6)
+
+
+def test_the_seeded_gradient_learner_can_lower_its_gains_to_its_floor(tmp_path):
+    """g_seeded_gradient: started at fixed_law's tuned gains under the sign-carrying α
+    law, floored at a tenth of them, so (unlike g_seeded) it can lower a gain."""
+    out = tmp_path / "ab"
+    assert cli.main(["ablation", "--out", str(out), *TINY[:-2], "--set",
+                     'ablation.variants=["fixed_law", "g_seeded", "g_seeded_gradient"]']) == 0
+    laws = json.loads((out / "tuned.json").read_text())["laws"]
+    assert laws["g_seeded_gradient"]["axes"] == ["gamma[0]", "gamma[1]", "gamma[2]"]
+    fixed = np.asarray(laws["fixed_law"]["best"])
+    alpha = np.load(out / "diagnostics.npz")["g_seeded_gradient/alpha"]
+    assert np.all(alpha >= 0.1 * fixed * (1 - 1e-6))
+    assert np.any(alpha < fixed * (1 - 1e-3))                  # the sign-carrying law lowers
+    assert np.all(np.load(out / "diagnostics.npz")["g_seeded/alpha"] >= fixed * (1 - 1e-6))
 
 
 def test_tiny_hexacopter_run_scores_each_named_loop(tmp_path):

@@ -117,9 +117,14 @@ def test_long_random_run_stays_finite(name):
         assert np.linalg.eigvalsh(b).min() > 0
 
 
-def test_heldout_references_are_disjoint_from_training():
-    train = set(altitude_references.TRAIN_REFERENCES)
-    held = set(altitude_references.HELDOUT_REFERENCES)
+@pytest.mark.parametrize("train, held", [
+    (altitude_references.TRAIN_REFERENCES, altitude_references.HELDOUT_REFERENCES),
+    (altitude_references.TRAIN_SAT_REFERENCES, altitude_references.HELDOUT_V2_REFERENCES),
+    # the second held-out set is fresh: nothing of the first pair's references
+    (altitude_references.TRAIN_REFERENCES + altitude_references.HELDOUT_REFERENCES,
+     altitude_references.HELDOUT_V2_REFERENCES)])
+def test_heldout_references_are_disjoint_from_training(train, held):
+    train, held = set(train), set(held)
     assert train and held and not train & held
     # and none is the same reference under another name
     params = {n: references.make_reference(n, ALT_REFS) for n in train | held}
@@ -127,6 +132,18 @@ def test_heldout_references_are_disjoint_from_training():
         for b in held:
             assert any(np.any(np.asarray(x) != np.asarray(y))
                        for x, y in zip(params[a], params[b])), (a, b)
+
+
+def test_the_second_training_set_adds_one_saturating_chirp():
+    """TRAIN_SAT is TRAIN plus a chirp whose demanded acceleration passes g inside the
+    tuning's 50 s (so the actuator saturates there), which no TRAIN reference does."""
+    extra = set(altitude_references.TRAIN_SAT) - set(altitude_references.TRAIN)
+    assert extra == {"tr_chirp_a2s"}
+    assert all(altitude_references.TRAIN_SAT[n] == v for n, v in altitude_references.TRAIN.items())
+    t = jnp.linspace(0.0, 50.0, 2501)
+    r = references.make_reference("tr_chirp_a2s", ALT_REFS)
+    _, _, rddot = references.reference_derivs(t, r)
+    assert float(jnp.max(-rddot)) > 9.81
 
 
 def test_learn_is_checked():
