@@ -6,8 +6,6 @@ scenario batch of (set, reference, condition) runs. Nothing here compiles.
 from collections.abc import Sequence
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gcjax import loop, sliding_law
@@ -206,10 +204,6 @@ def prepare(cfg: dict[str, Any], quick: bool = False) -> dict[str, Any]:
 def scenarios(plant: Plant, runs: Sequence[tuple[str, str, str]], gust_cfg: dict[str, Any],
               turb: wind_model.WindParams, seed: int) -> loop.Scenario:
     """Scenario batch of (set, reference, condition) runs; run i draws key seed + i."""
-    dtype = jnp.asarray(0.0).dtype
     winds = {"none": wind_model.none(), "gust": build.wind_for(gust_cfg, True), "dryden": turb}
-    items = [loop.Scenario(build.reference_set(plant, build.parse_run(ref, plant.channels)),
-                           winds[cond], jax.random.PRNGKey(seed + i),
-                           jnp.zeros((len(plant.channels),), dtype))
-             for i, (_, ref, cond) in enumerate(runs)]
-    return loop.stack(items)
+    return build.scenario_batch(plant, [(build.parse_run(ref, plant.channels), winds[cond])
+                                        for _, ref, cond in runs], seed)

@@ -233,15 +233,18 @@ def reference_set(plant: Plant, run_refs: Mapping[str, str]) -> references.RefPa
     return loop.stack(out)
 
 
+def scenario_batch(plant: Plant, runs: Sequence[tuple[Mapping[str, str], wind.WindParams]],
+                   seed: int = 0) -> loop.Scenario:
+    """A batched Scenario from (run_refs, wind) pairs; run i draws key seed + i."""
+    zeros = jnp.zeros((len(plant.channels),), jnp.asarray(0.0).dtype)
+    return loop.stack([loop.Scenario(reference_set(plant, refs), w, jax.random.PRNGKey(seed + i),
+                                     zeros) for i, (refs, w) in enumerate(runs)])
+
+
 def scenarios(plant: Plant, runs: Sequence[tuple[Mapping[str, str], bool]],
               gust_cfg: dict[str, Any], seed: int = 0) -> loop.Scenario:
-    """A batched Scenario from a list of (run_refs, with_gust)."""
-    dtype = jnp.asarray(0.0).dtype
-    n_ch = len(plant.channels)
-    items = [loop.Scenario(reference_set(plant, refs), wind_for(gust_cfg, g),
-                           jax.random.PRNGKey(seed + i), jnp.zeros((n_ch,), dtype))
-             for i, (refs, g) in enumerate(runs)]
-    return loop.stack(items)
+    """A batched Scenario from (run_refs, with_gust) pairs (the paper job's runs)."""
+    return scenario_batch(plant, [(refs, wind_for(gust_cfg, g)) for refs, g in runs], seed)
 
 
 def acceleration_range(plant: Plant, pp: Any, dt: float) -> tuple[float, float]:
@@ -279,5 +282,5 @@ def fit_ts_from_traces(tcfg: dict[str, Any], traces: loop.Trace, dt: float,
 __all__ = ["EXPERIMENT_SCHEMA", "G_SCHEMA", "PID_SCHEMA", "TS_SCHEMA", "GUST_SCHEMA",
            "check_experiment", "check_ts", "check_reference_id",
            "check_plant_matches", "build_plant", "horizon_steps", "g_spec", "build_g",
-           "build_pid", "wind_for",
-           "reference_set", "scenarios", "fit_ts_from_traces", "acceleration_range"]
+           "build_pid", "wind_for", "reference_set",
+           "scenario_batch", "scenarios", "fit_ts_from_traces", "acceleration_range"]
