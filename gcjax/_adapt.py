@@ -2,6 +2,7 @@
 
 Steps 5, 6 and 7 of docs/controller.md.
 """
+
 import jax.numpy as jnp
 
 
@@ -35,7 +36,7 @@ def consequents(spec, G, Gpsi, omega, psi, u_arc, dt):
         G_new = G - (dt / denom) * (Gp[:, None] * Gp[None, :])
         step = (dt * u_arc / denom) * Gpsi
     else:
-        denom = 1.0 + dt * jnp.sum(psi * Gpsi, axis=-1)   # [R]
+        denom = 1.0 + dt * jnp.sum(psi * Gpsi, axis=-1)  # [R]
         scale = dt / denom
         G_new = G - scale[:, None, None] * (Gpsi[:, :, None] * Gpsi[:, None, :])
         step = (dt * u_arc / denom)[:, None] * Gpsi

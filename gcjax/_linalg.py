@@ -4,6 +4,7 @@ Batched over leading axes with plain elementwise ops, so it vmaps, fuses and run
 fast on any backend. `cholesky` returns NaN (or a zero pivot) for a matrix that is
 not positive definite, which `chol_ok` detects; nothing raises.
 """
+
 import jax
 import jax.numpy as jnp
 
@@ -15,8 +16,9 @@ def sym(a):
 
 def _stack_matrix(rows, like):
     zero = jnp.zeros_like(like)
-    return jnp.stack([jnp.stack([zero if x is None else x for x in row], axis=-1)
-                      for row in rows], axis=-2)
+    return jnp.stack(
+        [jnp.stack([zero if x is None else x for x in row], axis=-1) for row in rows], axis=-2
+    )
 
 
 def cholesky(a):
@@ -88,4 +90,3 @@ def masked_logsumexp(a, mask):
     s = jnp.sum(jnp.where(mask, jnp.exp(a_safe - top[..., None]), 0.0), axis=-1)
     s_safe = jnp.where(any_, s, 1.0)
     return jnp.where(any_, top + jnp.log(s_safe), -jnp.inf)
-

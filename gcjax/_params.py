@@ -3,6 +3,7 @@
 All fields are arrays of the default float dtype, so changing a value never
 recompiles and a batch of params can be vmapped (prune_min_count included).
 """
+
 from typing import Any, NamedTuple
 
 import jax
@@ -16,41 +17,60 @@ from gcjax.validate import fail, finite, in_range, known_fields, nonnegative, po
 class GParams(NamedTuple):
     """Hyperparameters (see docs/controller.md, "Hyperparameters", for each one)."""
 
-    rho_a: jax.Array            # vigilance: firing threshold of the winner, (0, 1]
-    rho_b: jax.Array            # vigilance: V_max = rho_b · Σ V, (0, 1)
-    g: jax.Array                # DS growth threshold, [0, 1]
-    k_fs: jax.Array             # Σ⁻¹ = k_fs·I of a new rule (and of a repair)
-    volume_power: jax.Array     # p in W = V^p (DS and ERS); 0.5, or k for the print
+    rho_a: jax.Array  # vigilance: firing threshold of the winner, (0, 1]
+    rho_b: jax.Array  # vigilance: V_max = rho_b · Σ V, (0, 1)
+    g: jax.Array  # DS growth threshold, [0, 1]
+    k_fs: jax.Array  # Σ⁻¹ = k_fs·I of a new rule (and of a repair)
+    volume_power: jax.Array  # p in W = V^p (DS and ERS); 0.5, or k for the print
     prune_min_count: jax.Array  # a rule is not pruned before it has won this many samples
-    prune_utility: jax.Array    # ... nor while it wins more than this share of the steps, (0, 1]
-    k_win: jax.Array            # case-III shrink factor of Σ⁻¹ per stage, > 1
-    eps: jax.Array              # ε-completeness level of width_init="distance", (0, 1)
-    sigma_min: jax.Array        # floor of the "distance" width
-    k_e: jax.Array              # ERS pruning threshold
+    prune_utility: jax.Array  # ... nor while it wins more than this share of the steps, (0, 1]
+    k_win: jax.Array  # case-III shrink factor of Σ⁻¹ per stage, > 1
+    eps: jax.Array  # ε-completeness level of width_init="distance", (0, 1)
+    sigma_min: jax.Array  # floor of the "distance" width
+    k_e: jax.Array  # ERS pruning threshold
     merge_threshold: jax.Array  # similarity needed to merge, (0, 1]
-    g0: jax.Array               # G(0) = g0·I; dt·g0 is the consequents' learning rate
-    alpha_init: jax.Array       # (3,) sliding gains at t = 0
-    gamma: jax.Array            # (3,) learning rates of α
-    nu: jax.Array               # (3,) leak of α
-    alpha_min: jax.Array        # (3,) lower clip of α, alpha_min[0] > 0
-    alpha_max: jax.Array        # (3,) upper clip of α
-    u_arc_max: jax.Array        # saturation of u_ARC
-    z_scale: jax.Array          # (k,) z = clip(z_raw / z_scale, -1, 1)
-    dt: jax.Array               # controller step, s
-    x_scale: jax.Array          # (n-1,) consequent inputs x = clip(x_raw / x_scale, -1, 1)
-    g_leak: jax.Array           # g_law="leak": rate (1/s) of G's pull back to g0·I
-    omega_sat_leak: jax.Array   # rate (1/s) at which ω decays to 0 while the actuator saturates
-    omega_leak: jax.Array       # rate (1/s) at which a rule's ω decays to 0 while it does not fire
+    g0: jax.Array  # G(0) = g0·I; dt·g0 is the consequents' learning rate
+    alpha_init: jax.Array  # (3,) sliding gains at t = 0
+    gamma: jax.Array  # (3,) learning rates of α
+    nu: jax.Array  # (3,) leak of α
+    alpha_min: jax.Array  # (3,) lower clip of α, alpha_min[0] > 0
+    alpha_max: jax.Array  # (3,) upper clip of α
+    u_arc_max: jax.Array  # saturation of u_ARC
+    z_scale: jax.Array  # (k,) z = clip(z_raw / z_scale, -1, 1)
+    dt: jax.Array  # controller step, s
+    x_scale: jax.Array  # (n-1,) consequent inputs x = clip(x_raw / x_scale, -1, 1)
+    g_leak: jax.Array  # g_law="leak": rate (1/s) of G's pull back to g0·I
+    omega_sat_leak: jax.Array  # rate (1/s) at which ω decays to 0 while the actuator saturates
+    omega_leak: jax.Array  # rate (1/s) at which a rule's ω decays to 0 while it does not fire
 
 
 #: Defaults (starting points; tune per plant in configs/). z_scale defaults to ones(k).
 DEFAULTS = dict(
-    rho_a=0.9, rho_b=0.01, g=0.5, k_fs=10.0, volume_power=0.5,
-    prune_min_count=50.0, prune_utility=1.0, k_win=1.1, eps=0.5, sigma_min=1e-2, k_e=1e-3,
-    merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
-    gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
-    alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=None, dt=1e-3,
-    x_scale=None, g_leak=0.0, omega_sat_leak=0.0, omega_leak=0.0,
+    rho_a=0.9,
+    rho_b=0.01,
+    g=0.5,
+    k_fs=10.0,
+    volume_power=0.5,
+    prune_min_count=50.0,
+    prune_utility=1.0,
+    k_win=1.1,
+    eps=0.5,
+    sigma_min=1e-2,
+    k_e=1e-3,
+    merge_threshold=0.8,
+    g0=10.0,
+    alpha_init=(1e-2, 1e-3, 0.0),
+    gamma=(1.0, 0.1, 0.0),
+    nu=(0.0, 0.0, 0.0),
+    alpha_min=(1e-3, 0.0, 0.0),
+    alpha_max=(10.0, 1.0, 1.0),
+    u_arc_max=10.0,
+    z_scale=None,
+    dt=1e-3,
+    x_scale=None,
+    g_leak=0.0,
+    omega_sat_leak=0.0,
+    omega_leak=0.0,
 )
 VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -99,17 +119,26 @@ def _check(v):
         if not v[name] * v["dt"] <= 1.0:
             fail(name, v[name], f"<= 1/dt = {1.0 / v['dt']:g}")
     if not v["g_leak"] * v["dt"] <= 1.0:
-        fail("g_leak", v["g_leak"], f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of "
-             "itself and g0·I)")
+        fail(
+            "g_leak",
+            v["g_leak"],
+            f"<= 1/dt = {1.0 / v['dt']:g} (G stays a convex mix of itself and g0·I)",
+        )
     if not v["alpha_min"][0] > 0:
-        fail("alpha_min", v["alpha_min"],
-             "a vector whose first entry is > 0 (alpha1 never reaches 0)")
+        fail(
+            "alpha_min",
+            v["alpha_min"],
+            "a vector whose first entry is > 0 (alpha1 never reaches 0)",
+        )
     if np.any(v["alpha_min"] > v["alpha_max"]):
         fail("alpha_max", v["alpha_max"], f"entrywise >= alpha_min = {v['alpha_min'].tolist()}")
     if np.any(v["alpha_init"] < v["alpha_min"]) or np.any(v["alpha_init"] > v["alpha_max"]):
-        fail("alpha_init", v["alpha_init"],
-             f"entrywise within [alpha_min, alpha_max] = "
-             f"[{v['alpha_min'].tolist()}, {v['alpha_max'].tolist()}]")
+        fail(
+            "alpha_init",
+            v["alpha_init"],
+            f"entrywise within [alpha_min, alpha_max] = "
+            f"[{v['alpha_min'].tolist()}, {v['alpha_max'].tolist()}]",
+        )
 
 
 def make_params(spec: GSpec, **overrides: Any) -> GParams:

@@ -4,6 +4,7 @@ Inactive slots never enter a computation: they are replaced by safe values
 (Θ = 0, Σ⁻¹ = k_fs·I, ω = 0) before use and their firing is 0, so whatever they
 hold changes neither outputs nor gradients.
 """
+
 import math
 
 import jax

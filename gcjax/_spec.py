@@ -3,6 +3,7 @@
 Everything here is fixed at build time: changing it may recompile, changing a
 float hyperparameter (in `GParams`) must not.
 """
+
 from dataclasses import dataclass
 
 from gcjax.validate import choice, fail, integer
@@ -89,12 +90,19 @@ class GSpec:
             ci = tuple(ci)
             bad = [c for c in ci if c not in CONSEQUENT_INPUTS]
             if bad or len(set(ci)) != len(ci):
-                fail("consequent_inputs", ci,
-                     f"None or a tuple of distinct names from {CONSEQUENT_INPUTS}")
+                fail(
+                    "consequent_inputs",
+                    ci,
+                    f"None or a tuple of distinct names from {CONSEQUENT_INPUTS}",
+                )
             object.__setattr__(self, "consequent_inputs", ci)
         ln = self.learn
-        if isinstance(ln, str) or not isinstance(ln, (tuple, list)) or any(
-                p not in LEARN_PARTS for p in ln) or len(set(ln)) != len(tuple(ln)):
+        if (
+            isinstance(ln, str)
+            or not isinstance(ln, (tuple, list))
+            or any(p not in LEARN_PARTS for p in ln)
+            or len(set(ln)) != len(tuple(ln))
+        ):
             fail("learn", ln, f"a tuple of distinct names from {LEARN_PARTS}")
         object.__setattr__(self, "learn", tuple(p for p in LEARN_PARTS if p in ln))
         for name in ("prune", "merge"):

@@ -5,6 +5,7 @@ Rules live in R masked slots. A free slot always holds the canonical empty slot
 diagonal block g0·I): `init` writes it everywhere and every free resets to it, so a
 reused slot is indistinguishable from a fresh one.
 """
+
 from typing import NamedTuple
 
 import jax
@@ -17,27 +18,27 @@ from gcjax._spec import GSpec
 class GState(NamedTuple):
     """Padded controller state; the counters are outputs, never hidden."""
 
-    active: jax.Array      # bool[R]
-    center: jax.Array      # [R, k] Θ
-    prec: jax.Array        # [R, k, k] Σ⁻¹
-    count: jax.Array       # [R] N, samples won (float)
-    born: jax.Array        # [R] `step` at the rule's creation (float; 0 in a free slot)
-    omega: jax.Array       # [R, n] consequents ω
-    G: jax.Array           # [R·n, R·n] (global) or [R, n, n] (local)
-    alpha: jax.Array       # [3] sliding gains α
-    int_e: jax.Array       # ∫e, physical units
-    err_n: jax.Array       # Welford count of ε = |u_ARC| (float)
-    err_mean: jax.Array    # μ_n
-    err_m2: jax.Array      # M2_n (σ²_n = M2_n / n)
-    err_prev: jax.Array    # μ_n + σ²_n of the last step
-    n_grown: jax.Array     # int32, rules created (the first rule included)
-    n_pruned: jax.Array    # int32
-    n_merged: jax.Array    # int32, merges (one slot freed each)
+    active: jax.Array  # bool[R]
+    center: jax.Array  # [R, k] Θ
+    prec: jax.Array  # [R, k, k] Σ⁻¹
+    count: jax.Array  # [R] N, samples won (float)
+    born: jax.Array  # [R] `step` at the rule's creation (float; 0 in a free slot)
+    omega: jax.Array  # [R, n] consequents ω
+    G: jax.Array  # [R·n, R·n] (global) or [R, n, n] (local)
+    alpha: jax.Array  # [3] sliding gains α
+    int_e: jax.Array  # ∫e, physical units
+    err_n: jax.Array  # Welford count of ε = |u_ARC| (float)
+    err_mean: jax.Array  # μ_n
+    err_m2: jax.Array  # M2_n (σ²_n = M2_n / n)
+    err_prev: jax.Array  # μ_n + σ²_n of the last step
+    n_grown: jax.Array  # int32, rules created (the first rule included)
+    n_pruned: jax.Array  # int32
+    n_merged: jax.Array  # int32, merges (one slot freed each)
     n_overflow: jax.Array  # int32, growths refused for want of a free slot
-    n_repairs: jax.Array   # int32, non-finite repairs (step 0)
-    step: jax.Array        # int32, steps taken (held steps do not count)
-    u_last: jax.Array      # the last output: what a held step returns
-    n_bad_obs: jax.Array   # int32, observations held for a non-finite field
+    n_repairs: jax.Array  # int32, non-finite repairs (step 0)
+    step: jax.Array  # int32, steps taken (held steps do not count)
+    u_last: jax.Array  # the last output: what a held step returns
+    n_bad_obs: jax.Array  # int32, observations held for a non-finite field
 
 
 def canonical_G(spec: GSpec, g0, dtype):
@@ -63,9 +64,19 @@ def init_state(spec: GSpec, params: GParams) -> GState:
         omega=jnp.zeros((R, n), dtype),
         G=canonical_G(spec, params.g0, dtype),
         alpha=jnp.asarray(params.alpha_init, dtype),
-        int_e=zero, err_n=zero, err_mean=zero, err_m2=zero, err_prev=zero,
-        n_grown=i0, n_pruned=i0, n_merged=i0, n_overflow=i0, n_repairs=i0, step=i0,
-        u_last=zero, n_bad_obs=i0,
+        int_e=zero,
+        err_n=zero,
+        err_mean=zero,
+        err_m2=zero,
+        err_prev=zero,
+        n_grown=i0,
+        n_pruned=i0,
+        n_merged=i0,
+        n_overflow=i0,
+        n_repairs=i0,
+        step=i0,
+        u_last=zero,
+        n_bad_obs=i0,
     )
 
 
@@ -76,7 +87,7 @@ def reset_G_slots(spec: GSpec, G, slots, g0):
     if spec.g_mode == "global":
         # Row mask by a 0/1 mat-vec rather than a broadcast: XLA then materialises it
         # once instead of recomputing the whole mask for every entry of G.
-        expand = jnp.repeat(jnp.eye(R, dtype=G.dtype), n, axis=1)         # [R, R·n]
+        expand = jnp.repeat(jnp.eye(R, dtype=G.dtype), n, axis=1)  # [R, R·n]
         rows = (slots.astype(G.dtype) @ expand) > 0.5
         mask = rows[:, None] | rows[None, :]
         return jnp.where(mask, g0 * jnp.eye(R * n, dtype=G.dtype), G)

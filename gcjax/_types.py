@@ -1,4 +1,5 @@
 """Types shared by every controller: the observation and the init/update pair."""
+
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -23,18 +24,28 @@ class Obs(NamedTuple):
     rddot: Any = None
 
 
-def make_obs(e: ArrayLike, edot: ArrayLike, y: ArrayLike = 0.0, r: ArrayLike = 0.0,
-             saturated: ArrayLike = False, rdot: ArrayLike = 0.0,
-             rddot: ArrayLike = 0.0) -> Obs:
+def make_obs(
+    e: ArrayLike,
+    edot: ArrayLike,
+    y: ArrayLike = 0.0,
+    r: ArrayLike = 0.0,
+    saturated: ArrayLike = False,
+    rdot: ArrayLike = 0.0,
+    rddot: ArrayLike = 0.0,
+) -> Obs:
     """An `Obs` from plain numbers or arrays (y, r, rdot, rddot default to 0, not
     saturated), every field of the default float dtype (an int `e` is not kept)."""
     import jax.numpy as jnp
 
     dtype = jnp.result_type(float)
     e = jnp.asarray(e, dtype)
-    return Obs(e, *(jnp.asarray(x, dtype) for x in (edot, y, r)),
-               jnp.asarray(saturated, bool), jnp.asarray(rdot, dtype),
-               jnp.asarray(rddot, dtype))
+    return Obs(
+        e,
+        *(jnp.asarray(x, dtype) for x in (edot, y, r)),
+        jnp.asarray(saturated, bool),
+        jnp.asarray(rdot, dtype),
+        jnp.asarray(rddot, dtype),
+    )
 
 
 class Controller(NamedTuple):

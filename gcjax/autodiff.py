@@ -10,6 +10,7 @@ entries of the flapping MAV: 4.8-5.1x one forward run against 7.5-7.9x reverse,
 docs/performance.md) forward mode is the cheaper one; `auto` takes it up to
 `FORWARD_MAX` parameters.
 """
+
 from collections.abc import Callable
 from typing import Any
 
@@ -32,8 +33,9 @@ def pick(mode: str, n_params: int) -> str:
     return mode
 
 
-def value_and_grad(fun: Callable[..., Any], mode: str = "auto", has_aux: bool = False
-                   ) -> Callable[..., Any]:
+def value_and_grad(
+    fun: Callable[..., Any], mode: str = "auto", has_aux: bool = False
+) -> Callable[..., Any]:
     """Like `jax.value_and_grad(fun, has_aux=has_aux)` (first argument, a pytree of float
     arrays, scalar output), computed in `mode`: "reverse", "forward", or "auto" (forward
     up to FORWARD_MAX scalar entries of the first argument, decided at trace time)."""

@@ -9,6 +9,7 @@ that overflowed at C is run again at the next bucket (jax-md's allocate / overfl
 reallocate), so only the last bucket can report an overflow, and it is the configured
 capacity's own.
 """
+
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -38,10 +39,12 @@ def pad_state(state: GState, spec: GSpec, params: GParams) -> GState:
     slots first, canonical empty slots above (one state; vmap it over a batch)."""
     big = init_state(spec, params)
     C, n = state.active.shape[-1], spec.n
-    slots = {f: getattr(big, f).at[:C].set(getattr(state, f))
-             for f in ("active", "center", "prec", "count", "born", "omega")}
+    slots = {
+        f: getattr(big, f).at[:C].set(getattr(state, f))
+        for f in ("active", "center", "prec", "count", "born", "omega")
+    }
     if spec.g_mode == "global":
-        G = big.G.at[:C * n, :C * n].set(state.G)
+        G = big.G.at[: C * n, : C * n].set(state.G)
     else:
         G = big.G.at[:C].set(state.G)
     return state._replace(G=G, **slots)
@@ -52,8 +55,9 @@ def overflowed(state: GState) -> jax.Array:
     return jnp.asarray(state.n_overflow) > 0
 
 
-def run_bucketed(run_at: Callable[[int], tuple[Any, Any]],
-                 buckets: Sequence[int]) -> tuple[Any, int, list[int]]:
+def run_bucketed(
+    run_at: Callable[[int], tuple[Any, Any]], buckets: Sequence[int]
+) -> tuple[Any, int, list[int]]:
     """Call `run_at(c)` -> (result, overflow flags) for each bucket c in turn until no
     flag is set or the last bucket is reached.
 

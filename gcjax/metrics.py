@@ -10,6 +10,7 @@ Failed runs never read as good ones: a run whose plant diverged (the loop froze 
 has NaN for every error and time metric, and `diverged_at` says when it froze; a run
 whose RMSE exceeds `BLOWUP_FACTOR` times the reference's scale is `blown_up`.
 """
+
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -42,8 +43,9 @@ def frozen_since(t: jax.Array, y: jax.Array) -> jax.Array:
 
 def blown_up(rmse_value: ArrayLike, r: ArrayLike, axis: int = 0) -> jax.Array:
     """RMSE above `BLOWUP_FACTOR` x the reference's scale (NaN RMSE: False)."""
-    scale = jnp.maximum(jnp.max(r, axis=axis) - jnp.min(r, axis=axis),
-                        jnp.max(jnp.abs(r), axis=axis))
+    scale = jnp.maximum(
+        jnp.max(r, axis=axis) - jnp.min(r, axis=axis), jnp.max(jnp.abs(r), axis=axis)
+    )
     return (scale > 0) & (rmse_value > BLOWUP_FACTOR * scale)
 
 
@@ -89,9 +91,15 @@ def settling_time(t: jax.Array, err: jax.Array, band: ArrayLike) -> jax.Array:
     return jnp.where(out[-1] | ~(band > 0), jnp.nan, t_in - t[0])
 
 
-def step_info(t: ArrayLike, y: ArrayLike, y_init: ArrayLike, y_final: ArrayLike,
-              settle_ref: ArrayLike | None = None, settle_frac: ArrayLike = 0.02,
-              rise_limits: tuple[float, float] = (0.1, 0.9)) -> dict[str, jax.Array]:
+def step_info(
+    t: ArrayLike,
+    y: ArrayLike,
+    y_init: ArrayLike,
+    y_final: ArrayLike,
+    settle_ref: ArrayLike | None = None,
+    settle_frac: ArrayLike = 0.02,
+    rise_limits: tuple[float, float] = (0.1, 0.9),
+) -> dict[str, jax.Array]:
     """MATLAB-`stepinfo`-style rise and settling times of a response `y[T]` at times `t[T]`.
 
     rise_time: first crossing of `y_init + hi Δ` minus first crossing of `y_init + lo Δ`,
@@ -113,22 +121,24 @@ def step_info(t: ArrayLike, y: ArrayLike, y_init: ArrayLike, y_final: ArrayLike,
     target = y_final if settle_ref is None else settle_ref
     settle = settling_time(t, jnp.abs(y - target), settle_frac * jnp.abs(delta))
     nan = jnp.asarray(jnp.nan, rise.dtype)
-    return {"rise_time": rise,
-            "settling_time": jnp.where(defined, settle, nan),
-            "t10": jnp.where(defined, t_lo - t[0], nan),
-            "t90": jnp.where(defined, t_hi - t[0], nan)}
+    return {
+        "rise_time": rise,
+        "settling_time": jnp.where(defined, settle, nan),
+        "t10": jnp.where(defined, t_lo - t[0], nan),
+        "t90": jnp.where(defined, t_hi - t[0], nan),
+    }
 
 
-def rules_at(t: jax.Array, n_rules: jax.Array,
-             times: ArrayLike | Sequence[float]) -> jax.Array:
+def rules_at(t: jax.Array, n_rules: jax.Array, times: ArrayLike | Sequence[float]) -> jax.Array:
     """Rule count at each of `times` (the last sample at or before it; the first sample
     before t[0])."""
     idx = jnp.searchsorted(t, jnp.asarray(times, t.dtype), side="right") - 1
     return n_rules[jnp.clip(idx, 0, t.shape[0] - 1)]
 
 
-def step_targets(y: jax.Array, r: jax.Array,
-                 ref_params: references.RefParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+def step_targets(
+    y: jax.Array, r: jax.Array, ref_params: references.RefParams
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(y_init, y_final, settle_ref) for `summarize`'s rise/settling rule.
 
     Step kinds (const and steps): y_final = the final reference value, settling to it
@@ -142,10 +152,17 @@ def step_targets(y: jax.Array, r: jax.Array,
     return y_init, y_final, settle_ref
 
 
-def summarize(t: ArrayLike, y: ArrayLike, r: ArrayLike, u: ArrayLike, n_rules: ArrayLike,
-              ref_params: references.RefParams, info: Mapping[str, ArrayLike] | None = None,
-              settle_frac: ArrayLike = 0.02,
-              rise_limits: tuple[float, float] = (0.1, 0.9)) -> dict[str, jax.Array]:
+def summarize(
+    t: ArrayLike,
+    y: ArrayLike,
+    r: ArrayLike,
+    u: ArrayLike,
+    n_rules: ArrayLike,
+    ref_params: references.RefParams,
+    info: Mapping[str, ArrayLike] | None = None,
+    settle_frac: ArrayLike = 0.02,
+    rise_limits: tuple[float, float] = (0.1, 0.9),
+) -> dict[str, jax.Array]:
     """Scalars of one channel's run: traces t, y, r, u, n_rules of shape [T].
 
     Keys: rmse, rmse_late (after LATE_AFTER s; the whole run if shorter), rise_time,
@@ -159,15 +176,17 @@ def summarize(t: ArrayLike, y: ArrayLike, r: ArrayLike, u: ArrayLike, n_rules: A
     si = step_info(t, y, y_init, y_final, settle_ref, settle_frac, rise_limits)
     nan = jnp.asarray(jnp.nan, y.dtype)
     t = jnp.asarray(t)
-    late = t >= jnp.where(t[-1] >= LATE_AFTER, LATE_AFTER, t[0])   # a shorter run: all of it
+    late = t >= jnp.where(t[-1] >= LATE_AFTER, LATE_AFTER, t[0])  # a shorter run: all of it
     out = {"rmse": rmse(r, y), "rmse_late": rmse(r, y, late)}
     out.update({k: jnp.where(nonfinite, nan, v) for k, v in si.items()})
     n_rules = jnp.asarray(n_rules)
-    out.update(max_abs_u=jnp.max(jnp.abs(u)),
-               final_rules=n_rules[-1].astype(jnp.int32),
-               max_rules=jnp.max(n_rules).astype(jnp.int32),
-               mean_rules=jnp.mean(n_rules.astype(y.dtype)),
-               nonfinite=nonfinite)
+    out.update(
+        max_abs_u=jnp.max(jnp.abs(u)),
+        final_rules=n_rules[-1].astype(jnp.int32),
+        max_rules=jnp.max(n_rules).astype(jnp.int32),
+        mean_rules=jnp.mean(n_rules.astype(y.dtype)),
+        nonfinite=nonfinite,
+    )
     if info is not None:
         for key, name in (("grew", "n_grown"), ("pruned", "n_pruned"), ("merged", "n_merged")):
             if key in info:
@@ -175,8 +194,9 @@ def summarize(t: ArrayLike, y: ArrayLike, r: ArrayLike, u: ArrayLike, n_rules: A
     return out
 
 
-def summarize_trace(trace: Trace, ref_params: references.RefParams,
-                    **kw: Any) -> dict[str, jax.Array]:
+def summarize_trace(
+    trace: Trace, ref_params: references.RefParams, **kw: Any
+) -> dict[str, jax.Array]:
     """`summarize` per channel of a loop trace (fields t [T], y, r, u, n_rules [T, n_ch];
     ref_params with a leading [n_ch]); returns a dict of [n_ch] arrays.
 
@@ -185,8 +205,9 @@ def summarize_trace(trace: Trace, ref_params: references.RefParams,
     run's error and time metrics (`DIVERGED_NAN`) are NaN, `diverged_at` is the time its
     plant froze (NaN if it did not diverge); `blown_up` flags a failed channel.
     """
-    per_ch = jax.vmap(lambda y, r, u, nr, p: summarize(trace.t, y, r, u, nr, p, **kw),
-                      in_axes=(1, 1, 1, 1, 0))
+    per_ch = jax.vmap(
+        lambda y, r, u, nr, p: summarize(trace.t, y, r, u, nr, p, **kw), in_axes=(1, 1, 1, 1, 0)
+    )
     out = per_ch(trace.y, trace.r, trace.u, trace.n_rules, ref_params)
     if getattr(trace, "sum_e2", None) is not None and getattr(trace, "n_steps", None) is not None:
         out["rmse"] = jnp.sqrt(trace.sum_e2 / trace.n_steps)
@@ -201,6 +222,7 @@ def summarize_trace(trace: Trace, ref_params: references.RefParams,
         t_div = frozen_since(trace.t, trace.y)
         n_ch = out["rmse"].shape[-1]
         out["diverged_at"] = jnp.broadcast_to(
-            jnp.where(div, t_div, jnp.asarray(jnp.nan, t_div.dtype)), (n_ch,))
+            jnp.where(div, t_div, jnp.asarray(jnp.nan, t_div.dtype)), (n_ch,)
+        )
         out["blown_up"] = out["blown_up"] | div
     return out

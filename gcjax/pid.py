@@ -10,6 +10,7 @@ hold: the state is kept bit for bit except the counter `n_bad_obs`, and the outp
 is the last output (`u_last`, 0 before the first step). The next finite sample then
 continues exactly as if the bad samples had not arrived.
 """
+
 import math
 from typing import Any, NamedTuple
 
@@ -25,15 +26,15 @@ class PIDParams(NamedTuple):
     kp: jax.Array
     ki: jax.Array
     kd: jax.Array
-    dt: jax.Array      # control step, s (integrator and derivative filter)
-    tau_d: jax.Array   # derivative low-pass time constant, s; 0 = unfiltered ė
-    u_max: jax.Array   # output clip |u| <= u_max; inf = no clip
+    dt: jax.Array  # control step, s (integrator and derivative filter)
+    tau_d: jax.Array  # derivative low-pass time constant, s; 0 = unfiltered ė
+    u_max: jax.Array  # output clip |u| <= u_max; inf = no clip
 
 
 class PIDState(NamedTuple):
-    integral: jax.Array   # ∫e (conditional)
-    d_filt: jax.Array     # filtered ė
-    u_last: jax.Array     # the last output (the safe output of a held step)
+    integral: jax.Array  # ∫e (conditional)
+    d_filt: jax.Array  # filtered ė
+    u_last: jax.Array  # the last output (the safe output of a held step)
     n_bad_obs: jax.Array  # int32: observations held for a non-finite field
 
 
@@ -49,13 +50,23 @@ def check_limit(field: str, value: ArrayLike) -> float:
 
 
 @checked_fields("PIDParams")
-def make_pid_params(kp: ArrayLike = 1.0, ki: ArrayLike = 0.0, kd: ArrayLike = 0.0,
-                    dt: ArrayLike = 1e-3, tau_d: ArrayLike = 0.0,
-                    u_max: ArrayLike = math.inf) -> PIDParams:
+def make_pid_params(
+    kp: ArrayLike = 1.0,
+    ki: ArrayLike = 0.0,
+    kd: ArrayLike = 0.0,
+    dt: ArrayLike = 1e-3,
+    tau_d: ArrayLike = 0.0,
+    u_max: ArrayLike = math.inf,
+) -> PIDParams:
     """Validated PID params (scalars), in the default float dtype."""
-    vals = dict(kp=finite("kp", kp), ki=finite("ki", ki), kd=finite("kd", kd),
-                dt=positive("dt", dt), tau_d=nonnegative("tau_d", tau_d),
-                u_max=check_limit("u_max", u_max))
+    vals = dict(
+        kp=finite("kp", kp),
+        ki=finite("ki", ki),
+        kd=finite("kd", kd),
+        dt=positive("dt", dt),
+        tau_d=nonnegative("tau_d", tau_d),
+        u_max=check_limit("u_max", u_max),
+    )
     for k, v in vals.items():
         if jnp.ndim(v) != 0:
             fail(k, v, "a scalar (stack params for a batch)")
@@ -66,9 +77,16 @@ def make_pid_params(kp: ArrayLike = 1.0, ki: ArrayLike = 0.0, kd: ArrayLike = 0.
 def baseline_info(u: jax.Array, n_rules: ArrayLike) -> dict[str, jax.Array]:
     """The shared info dict for rule-free / fixed-rule baselines (u_arc = u, u_g = 0)."""
     false = jnp.asarray(False)
-    return {"u_arc": u, "u_g": jnp.zeros_like(u), "n_rules": jnp.asarray(n_rules, jnp.int32),
-            "case": jnp.asarray(-1, jnp.int32), "grew": false, "pruned": false, "merged": false,
-            "rising": false}
+    return {
+        "u_arc": u,
+        "u_g": jnp.zeros_like(u),
+        "n_rules": jnp.asarray(n_rules, jnp.int32),
+        "case": jnp.asarray(-1, jnp.int32),
+        "grew": false,
+        "pruned": false,
+        "merged": false,
+        "rising": false,
+    }
 
 
 def bad_obs(*fields: ArrayLike) -> jax.Array:
@@ -89,8 +107,9 @@ def pid_controller() -> Controller:
 
     def init(params: PIDParams) -> PIDState:
         zero = jnp.zeros_like(params.kp)
-        return PIDState(integral=zero, d_filt=zero, u_last=zero,
-                        n_bad_obs=jnp.zeros(jnp.shape(zero), jnp.int32))
+        return PIDState(
+            integral=zero, d_filt=zero, u_last=zero, n_bad_obs=jnp.zeros(jnp.shape(zero), jnp.int32)
+        )
 
     def update(state: PIDState, obs: Obs, params: PIDParams):
         bad = bad_obs(obs.e, obs.edot)

@@ -8,6 +8,7 @@ x_ff = clip([ṙ, r̈] / x_scale, -1, 1) (the learner's consequent inputs).
 ∫e is integrated before u is formed and frozen while the actuator was saturated,
 as in the G-controller; a non-finite e, ė, ṙ or r̈ is a held step (as the PID).
 """
+
 from typing import NamedTuple
 
 import jax
@@ -20,10 +21,10 @@ from gcjax.validate import checked_fields, fail, finite, positive
 
 
 class SlidingParams(NamedTuple):
-    alpha: jax.Array      # (3,) gains on e, ė, ∫e
+    alpha: jax.Array  # (3,) gains on e, ė, ∫e
     u_arc_max: jax.Array  # |u_ARC| clip
-    k_ff: jax.Array       # (2,) feedforward weights on the scaled ṙ, r̈
-    x_scale: jax.Array    # (2,) scales of ṙ, r̈
+    k_ff: jax.Array  # (2,) feedforward weights on the scaled ṙ, r̈
+    x_scale: jax.Array  # (2,) scales of ṙ, r̈
     dt: jax.Array
 
 
@@ -34,11 +35,13 @@ class SlidingState(NamedTuple):
 
 
 @checked_fields("SlidingParams")
-def make_sliding_params(alpha: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
-                        u_arc_max: ArrayLike = 10.0,
-                        k_ff: ArrayLike | tuple[float, ...] = (0.0, 0.0),
-                        x_scale: ArrayLike | tuple[float, ...] = (1.0, 1.0),
-                        dt: ArrayLike = 1e-3) -> SlidingParams:
+def make_sliding_params(
+    alpha: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
+    u_arc_max: ArrayLike = 10.0,
+    k_ff: ArrayLike | tuple[float, ...] = (0.0, 0.0),
+    x_scale: ArrayLike | tuple[float, ...] = (1.0, 1.0),
+    dt: ArrayLike = 1e-3,
+) -> SlidingParams:
     """Validated parameters (one channel), in the default float dtype."""
     fdt = jnp.asarray(0.0).dtype
     out = {}
@@ -51,9 +54,13 @@ def make_sliding_params(alpha: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
         out[name] = arr
     if not bool(jnp.all(out["x_scale"] > 0)):
         fail("x_scale", x_scale, "> 0")
-    return SlidingParams(alpha=out["alpha"], k_ff=out["k_ff"], x_scale=out["x_scale"],
-                         u_arc_max=jnp.asarray(positive("u_arc_max", u_arc_max), fdt),
-                         dt=jnp.asarray(positive("dt", dt), fdt))
+    return SlidingParams(
+        alpha=out["alpha"],
+        k_ff=out["k_ff"],
+        x_scale=out["x_scale"],
+        u_arc_max=jnp.asarray(positive("u_arc_max", u_arc_max), fdt),
+        dt=jnp.asarray(positive("dt", dt), fdt),
+    )
 
 
 def sliding_controller() -> Controller:
@@ -70,8 +77,7 @@ def sliding_controller() -> Controller:
         e, edot, rdot, rddot = (jnp.where(bad, 0.0, x) for x in (obs.e, obs.edot, rdot, rddot))
         int_e = jnp.where(obs.saturated, state.int_e, state.int_e + params.dt * e)
         a = params.alpha
-        u_arc = jnp.clip(a[0] * e + a[1] * edot + a[2] * int_e,
-                         -params.u_arc_max, params.u_arc_max)
+        u_arc = jnp.clip(a[0] * e + a[1] * edot + a[2] * int_e, -params.u_arc_max, params.u_arc_max)
         x_ff = jnp.clip(jnp.stack([rdot, rddot]) / params.x_scale, -1.0, 1.0)
         u = u_arc + jnp.dot(params.k_ff, x_ff)
         new = hold(bad, state, SlidingState(int_e, u, state.n_bad_obs))

@@ -3,6 +3,7 @@
 Run before anything is traced. Shared by `gcjax` and `plants_jax`; it imports only the
 standard library and NumPy, so `gcjax` needs nothing of `plants_jax`.
 """
+
 import functools
 import inspect
 import math
@@ -46,8 +47,14 @@ def finite(field: str, value: Any) -> np.ndarray:
     return arr
 
 
-def in_range(field: str, value: Any, lo: float = -math.inf, hi: float = math.inf,
-             lo_open: bool = False, hi_open: bool = False) -> np.ndarray:
+def in_range(
+    field: str,
+    value: Any,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> np.ndarray:
     """Every entry within [lo, hi] (or open at either end); returns the float ndarray."""
     arr = finite(field, value)
     bad_lo = (arr <= lo) if lo_open else (arr < lo)
@@ -79,8 +86,10 @@ def ordered(field_lo: str, lo: Any, field_hi: str, hi: Any) -> None:
     """lo < hi entrywise."""
     lo_a, hi_a = finite(field_lo, lo), finite(field_hi, hi)
     if np.any(lo_a >= hi_a):
-        raise InputError(f"{field_lo} = {_fmt(lo)}, {field_hi} = {_fmt(hi)}: "
-                         f"must satisfy {field_lo} < {field_hi}")
+        raise InputError(
+            f"{field_lo} = {_fmt(lo)}, {field_hi} = {_fmt(hi)}: "
+            f"must satisfy {field_lo} < {field_hi}"
+        )
 
 
 def choice(field: str, value: Any, allowed: Collection[Any]) -> Any:
@@ -103,13 +112,17 @@ def known_fields(where: str, fields: Collection[str], overrides: Mapping[str, An
     typo in a config or a call is the same error everywhere)."""
     for name, value in overrides.items():
         if name not in fields:
-            fail(f"{where}.{name}", value,
-                 f"a field of {where} (unknown name; the fields are {', '.join(fields)})")
+            fail(
+                f"{where}.{name}",
+                value,
+                f"a field of {where} (unknown name; the fields are {', '.join(fields)})",
+            )
 
 
 def checked_fields(where: str) -> Callable[[_F], _F]:
     """Decorator of a params factory with keyword arguments: an unknown keyword is
     `known_fields`' one-line input error, not Python's TypeError."""
+
     def wrap(fn):
         names = tuple(inspect.signature(fn).parameters)
 
@@ -117,5 +130,7 @@ def checked_fields(where: str) -> Callable[[_F], _F]:
         def factory(*args, **overrides):
             known_fields(where, names, overrides)
             return fn(*args, **overrides)
+
         return factory
+
     return wrap

@@ -10,6 +10,7 @@ small trailing axes of the rule base (a [B, R, n] sum over R); keeping YNNPACK f
 only doubles the controller update's throughput at capacity 8 (+30 % at 16), and leaves
 the closed loops of both plants within the noise. Results move at rounding level.
 """
+
 import os
 from collections.abc import MutableMapping
 

@@ -23,6 +23,7 @@ non-dimensional moments of area (r1, r2):
 and the angle of attack and the lift/drag directions are taken at the centre of
 pressure of an r^2 loading, r* = R r3^3 / r2^2 (the reduction Purdue's Flappy uses).
 """
+
 import jax
 import jax.numpy as jnp
 
@@ -31,6 +32,7 @@ COEFFICIENTS = ("wang", "dickinson")
 
 # 3-vectors are tuples (x, y, z) of equally ranked arrays (phase x wing), so that every
 # operation below is elementwise and XLA fuses the whole wing model into a few kernels.
+
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -53,11 +55,11 @@ def stroke_shape(theta, kappa):
 def _stroke_shape(c, s, kappa):
     small = kappa < 1e-4
     k_safe = jnp.where(small, 0.5, kappa)
-    g = jnp.where(small, 1.0 - kappa ** 2 / 6.0, k_safe / jnp.arcsin(k_safe))  # kappa/asin(kappa)
+    g = jnp.where(small, 1.0 - kappa**2 / 6.0, k_safe / jnp.arcsin(k_safe))  # kappa/asin(kappa)
     x = kappa * c
     x_small = jnp.abs(x) < 1e-4
     x_safe = jnp.where(x_small, 0.5, x)
-    h = jnp.where(x_small, 1.0 + x ** 2 / 6.0, jnp.arcsin(x_safe) / x_safe)  # asin(x)/x
+    h = jnp.where(x_small, 1.0 + x**2 / 6.0, jnp.arcsin(x_safe) / x_safe)  # asin(x)/x
     return c * h * g, -s * g / jnp.sqrt(1.0 - x * x)
 
 
@@ -113,21 +115,21 @@ def wing_force(theta, amplitude, phase, side, root, v_body, omega, wind_body, p,
     eta = p.mean_aoa - p.pitch_amplitude * (st * jnp.cos(phase) + ct * jnp.sin(phase))
     ce, se = jnp.cos(eta), jnp.sin(eta)
     sp, cp, ce, se = _computed_once(sp, cp, ce, se)
-    s = (sp * cb, side * cp, -sp * sb)                 # span
-    e_t = (cp * cb, -side * sp, -cp * sb)              # forward stroke tangent ds/dphi
+    s = (sp * cb, side * cp, -sp * sb)  # span
+    e_t = (cp * cb, -side * sp, -cp * sb)  # forward stroke tangent ds/dphi
     chord = (-ce * e_t[0] + se * sb, -ce * e_t[1], -ce * e_t[2] + se * cb)
 
     w_root = _cross(omega, root)
     a = tuple(vb + wr - wb for vb, wr, wb in zip(v_body, w_root, wind_body))
     b = _axpy(phidot, e_t, _cross(omega, s))
-    a = _axpy(-_dot(a, s), s, a)                       # drop the spanwise parts
+    a = _axpy(-_dot(a, s), s, a)  # drop the spanwise parts
     b = _axpy(-_dot(b, s), s, b)
     R = p.wing_length
     q = span_mean_square(a, b, R, p.r1_hat, p.r2_hat)
-    u_star = _axpy(R * p.r3_hat ** 3 / p.r2_hat ** 2, b, a)
+    u_star = _axpy(R * p.r3_hat**3 / p.r2_hat**2, b, a)
     inv_speed = jax.lax.rsqrt(_dot(u_star, u_star) + 1e-18)
-    e1 = tuple(u * inv_speed for u in u_star)          # wing velocity relative to the air
-    e2 = _cross(s, e1)                                 # lift axis, normal to velocity and span
+    e1 = tuple(u * inv_speed for u in u_star)  # wing velocity relative to the air
+    e2 = _cross(s, e1)  # lift axis, normal to velocity and span
     cl, cd = _coefficients(_dot(chord, e1), _dot(chord, e2), model)
     k = 0.5 * p.rho * (p.wing_length * p.chord) * q
     return tuple(k * (cl * l - cd * d) for l, d in zip(e2, e1))

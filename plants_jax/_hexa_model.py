@@ -18,6 +18,7 @@ Eliminating a gives (J_O − (|S|² I − S Sᵀ)/M) ω̇ = …, whose matrix is
 about the instantaneous system CG; so the CG offset, the inertia change, the gravity
 and thrust moment about the shifted CG and the masses' reactions all appear.
 """
+
 import math
 
 import jax.numpy as jnp
@@ -26,7 +27,7 @@ from plants_jax.rigid_body import quat_derivative, quat_to_dcm, quat_to_euler
 
 # Firefly layout (RotorS firefly.xacro): rotor i at 30° + 60° i, spins ccw, cw, ccw, ...
 ROTOR_ANGLES = tuple(math.pi / 6 + i * math.pi / 3 for i in range(6))
-ROTOR_SPIN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)   # +1: ccw seen from above (reaction −z)
+ROTOR_SPIN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)  # +1: ccw seen from above (reaction −z)
 
 
 def allocation(params):
@@ -51,7 +52,7 @@ def mixer(wrench, params, a=None):
 
 def rotor_commands(wrench, params, a=None):
     """Rotor speed commands (rad/s): the mixer clipped to [omega_min², omega_max²]."""
-    w = jnp.clip(mixer(wrench, params, a), params.omega_min ** 2, params.omega_max ** 2)
+    w = jnp.clip(mixer(wrench, params, a), params.omega_min**2, params.omega_max**2)
     return jnp.sqrt(jnp.maximum(w, jnp.asarray(1e-12, w.dtype)))  # finite gradient at 0
 
 
@@ -74,8 +75,10 @@ def _solve3(a, b):
     c0, c1, c2 = a[:, 0], a[:, 1], a[:, 2]
     c12 = _cross(c1, c2)
     det = jnp.sum(c0 * c12)
-    return jnp.stack([jnp.sum(b * c12), jnp.sum(c0 * _cross(b, c2)),
-                      jnp.sum(c0 * _cross(c1, b))]) / det
+    return (
+        jnp.stack([jnp.sum(b * c12), jnp.sum(c0 * _cross(b, c2)), jnp.sum(c0 * _cross(c1, b))])
+        / det
+    )
 
 
 def mass_vectors(mass_pos, mass_vel, mass_acc, params):
@@ -85,10 +88,12 @@ def mass_vectors(mass_pos, mass_vel, mass_acc, params):
     """
     z = jnp.zeros_like(mass_pos[0])
     h = params.rail_z + z
-    on_x = lambda a, c: jnp.stack([a, z, c])   # noqa: E731
-    on_y = lambda a, c: jnp.stack([z, a, c])   # noqa: E731
-    return ((on_x(mass_pos[0], h), on_x(mass_vel[0], z), on_x(mass_acc[0], z)),
-            (on_y(mass_pos[1], h), on_y(mass_vel[1], z), on_y(mass_acc[1], z)))
+    on_x = lambda a, c: jnp.stack([a, z, c])  # noqa: E731
+    on_y = lambda a, c: jnp.stack([z, a, c])  # noqa: E731
+    return (
+        (on_x(mass_pos[0], h), on_x(mass_vel[0], z), on_x(mass_acc[0], z)),
+        (on_y(mass_pos[1], h), on_y(mass_vel[1], z), on_y(mass_acc[1], z)),
+    )
 
 
 def total_mass(params):
@@ -127,7 +132,7 @@ def accelerations(dcm, omega, masses, f_body, tau_body, params, payload=None):
     (mass, body position (3,)) of a point mass fixed to the frame (a payload change);
     mass 0 adds exact zeros.
     """
-    g_b = -params.gravity * dcm[2, :]          # gravity in the body frame (dcm row 2 = ẑ_body)
+    g_b = -params.gravity * dcm[2, :]  # gravity in the body frame (dcm row 2 = ẑ_body)
     mtot = total_mass(params)
     if payload is not None:
         mtot = mtot + payload[0]
@@ -139,7 +144,7 @@ def accelerations(dcm, omega, masses, f_body, tau_body, params, payload=None):
         k = omega * jnp.sum(omega * r) - r * w2 + 2.0 * _cross(omega, rd) + rdd
         f_t = f_t - params.mass_moving[j] * k
         f_r = f_r + params.mass_moving[j] * _cross(r, g_b - k)
-    if payload is not None:                    # fixed to the frame: ṙ = r̈ = 0
+    if payload is not None:  # fixed to the frame: ṙ = r̈ = 0
         m_p, r_p = payload
         k = omega * jnp.sum(omega * r_p) - r_p * w2
         f_t = f_t - m_p * k
@@ -175,12 +180,14 @@ def inner_loop(state, roll_pitch_cmd, attitude_mode, params):
         pq = roll_pitch_cmd
         yaw = _yaw(state.quat)
     r = -params.kp_att[2] * yaw
-    rate_cmd = jnp.clip(jnp.concatenate([pq, jnp.reshape(r, (1,))]),
-                        -params.rate_max, params.rate_max)
+    rate_cmd = jnp.clip(
+        jnp.concatenate([pq, jnp.reshape(r, (1,))]), -params.rate_max, params.rate_max
+    )
     err = rate_cmd - state.omega
-    d = params.d_cutoff * (state.omega - state.rate_filt)   # filtered measured ω̇
-    torque = params.inertia_body * (params.kp_rate * err + params.ki_rate * state.rate_int
-                                    - params.kd_rate * d)
+    d = params.d_cutoff * (state.omega - state.rate_filt)  # filtered measured ω̇
+    torque = params.inertia_body * (
+        params.kp_rate * err + params.ki_rate * state.rate_int - params.kd_rate * d
+    )
     held = (jnp.abs(state.rate_int) >= params.rate_int_max) & (err * state.rate_int > 0)
     int_dot = jnp.where(held, jnp.zeros_like(err), err)
     return torque, int_dot, d
@@ -213,10 +220,16 @@ def derivative(state, cmd, wind, params, attitude_mode, rotor_gain=None, payload
     wn, zeta = params.servo_wn, params.servo_zeta
     mass_acc = wn * wn * (cmd.mass - state.mass_pos) - 2.0 * zeta * wn * state.mass_vel
     masses = mass_vectors(state.mass_pos, state.mass_vel, mass_acc, params)
-    acc, omega_dot = accelerations(dcm, state.omega, masses, f_body, wrench[1:], params,
-                                   payload)
+    acc, omega_dot = accelerations(dcm, state.omega, masses, f_body, wrench[1:], params, payload)
     return type(state)(
-        t=jnp.ones_like(state.t), pos=state.vel, vel=acc,
-        quat=quat_derivative(state.quat, state.omega), omega=omega_dot,
-        rotor=rotor_dot, mass_pos=state.mass_vel, mass_vel=mass_acc,
-        rate_int=int_dot, rate_filt=filt_dot)
+        t=jnp.ones_like(state.t),
+        pos=state.vel,
+        vel=acc,
+        quat=quat_derivative(state.quat, state.omega),
+        omega=omega_dot,
+        rotor=rotor_dot,
+        mass_pos=state.mass_vel,
+        mass_vel=mass_acc,
+        rate_int=int_dot,
+        rate_filt=filt_dot,
+    )

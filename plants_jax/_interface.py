@@ -1,4 +1,5 @@
 """The uniform plant interface every plant factory returns."""
+
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -8,10 +9,10 @@ class EventModel(NamedTuple):
     """What the scenario events (`plants_jax.events`) need to know of a plant with
     `dynamics_ev`: its actuators, its airframe inertia, the randomisation's extra names."""
 
-    n_actuators: int                      # actuators a fault can weaken
-    actuator_names: str                   # how they are numbered (for messages and docs)
+    n_actuators: int  # actuators a fault can weaken
+    actuator_names: str  # how they are numbered (for messages and docs)
     principal_inertia: Callable[[Any], Any]  # params -> (3,) principal inertia
-    aliases: tuple = ()                   # ((name, (field or (field, index), ...)), ...)
+    aliases: tuple = ()  # ((name, (field or (field, index), ...)), ...)
 
 
 class Plant(NamedTuple):

@@ -46,8 +46,7 @@ TRAIN = {
 HELDOUT = {
     "ho_chirp_a2": dict(kind="sine", freq=0.02, chirp_rate=0.004, amp=2.0),
     "ho_chirp_a1": dict(kind="sine", freq=0.1, chirp_rate=0.0015, amp=1.0),
-    "ho_msine_a": dict(kind="sine", freq=0.07, amp=1.5, amp2=0.7, freq2=0.19, amp3=0.3,
-                       freq3=0.31),
+    "ho_msine_a": dict(kind="sine", freq=0.07, amp=1.5, amp2=0.7, freq2=0.19, amp3=0.3, freq3=0.31),
     "ho_msine_b": dict(kind="sine", freq=0.05, amp=3.0, amp2=0.5, freq2=0.23),
     "ho_step_3_8": dict(kind="step", t1=0.0, a1=3.0, t2=30.0, a2=5.0),
     "ho_step_m3_1": dict(kind="step", t1=0.0, a1=-3.0, t2=50.0, a2=4.0),
@@ -65,8 +64,9 @@ HELDOUT_V2 = {
     "ho2_chirp_a15s": dict(kind="sine", freq=0.03, chirp_rate=0.004, amp=1.5),
     "ho2_chirp_a25s": dict(kind="sine", freq=0.01, chirp_rate=0.003, amp=2.5),
     "ho2_chirp_a08": dict(kind="sine", freq=0.06, chirp_rate=0.002, amp=0.8),
-    "ho2_msine_c": dict(kind="sine", freq=0.04, amp=2.0, amp2=0.8, freq2=0.17, amp3=0.3,
-                        freq3=0.37),
+    "ho2_msine_c": dict(
+        kind="sine", freq=0.04, amp=2.0, amp2=0.8, freq2=0.17, amp3=0.3, freq3=0.37
+    ),
     "ho2_msine_d": dict(kind="sine", freq=0.11, amp=0.9, amp2=0.6, freq2=0.26),
     "ho2_step_2_7": dict(kind="step", t1=0.0, a1=2.0, t2=35.0, a2=5.0),
     "ho2_step_m4_2": dict(kind="step", t1=0.0, a1=-4.0, t2=45.0, a2=6.0),
@@ -79,6 +79,18 @@ TRAIN_SAT_REFERENCES = tuple(TRAIN_SAT)
 HELDOUT_V2_REFERENCES = tuple(HELDOUT_V2)
 REFERENCES = {**BIFW, **TRAIN, **HELDOUT, **TRAIN_SAT, **HELDOUT_V2}
 
-__all__ = ["CUSTOM_KNOTS_T", "CUSTOM_KNOTS_R", "BIFW", "TRAIN", "HELDOUT", "TRAIN_SAT",
-           "HELDOUT_V2", "BIFW_REFERENCES", "TRAIN_REFERENCES", "HELDOUT_REFERENCES",
-           "TRAIN_SAT_REFERENCES", "HELDOUT_V2_REFERENCES", "REFERENCES"]
+__all__ = [
+    "CUSTOM_KNOTS_T",
+    "CUSTOM_KNOTS_R",
+    "BIFW",
+    "TRAIN",
+    "HELDOUT",
+    "TRAIN_SAT",
+    "HELDOUT_V2",
+    "BIFW_REFERENCES",
+    "TRAIN_REFERENCES",
+    "HELDOUT_REFERENCES",
+    "TRAIN_SAT_REFERENCES",
+    "HELDOUT_V2_REFERENCES",
+    "REFERENCES",
+]

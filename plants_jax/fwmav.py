@@ -10,6 +10,7 @@ quadrature with the body state frozen). attitude="hold" adds a fixed PD loop on
 roll/pitch/yaw acting on differential amplitudes and phases; "free" has none.
 The outer loop channel is the height "z" through the collective amplitude.
 """
+
 import math
 from typing import NamedTuple
 
@@ -23,22 +24,41 @@ from plants_jax._fwmav_aero import COEFFICIENTS, wing_force
 from plants_jax._fwmav_params import DEFAULTS, FwmavParams, make_params
 from plants_jax._interface import EventModel, Plant
 from plants_jax.integrate import rk4_step
-from plants_jax.rigid_body import (RigidState, normalize_quat, quat_derivative, quat_to_dcm,
-                                   rigid_state)
+from plants_jax.rigid_body import (
+    RigidState,
+    normalize_quat,
+    quat_derivative,
+    quat_to_dcm,
+    rigid_state,
+)
 
-__all__ = ["FwmavActuator", "FwmavParams", "actuator_from_wings", "forces_and_moments",
-           "fwmav", "EVENTS", "hover_trim", "make_params", "payload_params", "mean_vertical_force",
-           "DEFAULTS",
-           "WING_SIDE", "WING_FRONT", "WING_DIAG", "DT_RESOLVED", "DT_AVERAGED"]
+__all__ = [
+    "FwmavActuator",
+    "FwmavParams",
+    "actuator_from_wings",
+    "forces_and_moments",
+    "fwmav",
+    "EVENTS",
+    "hover_trim",
+    "make_params",
+    "payload_params",
+    "mean_vertical_force",
+    "DEFAULTS",
+    "WING_SIDE",
+    "WING_FRONT",
+    "WING_DIAG",
+    "DT_RESOLVED",
+    "DT_AVERAGED",
+]
 
 FIDELITIES = ("resolved", "averaged")
 ATTITUDES = ("hold", "free")
 # wing order 1 front-left, 2 rear-left, 3 front-right, 4 rear-right
-WING_SIDE = (1.0, 1.0, -1.0, -1.0)    # +1 left (body +y)
-WING_FRONT = (1.0, -1.0, 1.0, -1.0)   # +1 front (body +x)
-WING_DIAG = (1.0, -1.0, -1.0, 1.0)    # +1 for wings 1 and 4 (Table I's yaw pairs)
-DT_RESOLVED = 8.0e-4   # s, <= 1/(50 f) at f = 23 Hz
-DT_AVERAGED = 2.0e-2   # s, 25x larger; the averaged roll damping (~40 1/s) limits RK4 here
+WING_SIDE = (1.0, 1.0, -1.0, -1.0)  # +1 left (body +y)
+WING_FRONT = (1.0, -1.0, 1.0, -1.0)  # +1 front (body +x)
+WING_DIAG = (1.0, -1.0, -1.0, 1.0)  # +1 for wings 1 and 4 (Table I's yaw pairs)
+DT_RESOLVED = 8.0e-4  # s, <= 1/(50 f) at f = 23 Hz
+DT_AVERAGED = 2.0e-2  # s, 25x larger; the averaged roll damping (~40 1/s) limits RK4 here
 # Sign of the yaw moment per unit of differential phase (wings 1,4 up, wings 2,3 down),
 # measured from hover with the default kinematics (see docs/plant_fwmav.md).
 _YAW_SIGN = 1.0
@@ -46,15 +66,16 @@ _YAW_SIGN = 1.0
 
 class FwmavActuator(NamedTuple):
     amplitude: jax.Array  # (4,) stroke amplitudes phi_a, rad
-    phase: jax.Array      # (4,) pitching-plunging phases Psi, rad
+    phase: jax.Array  # (4,) pitching-plunging phases Psi, rad
 
 
 def _const(values, dtype):
     return jnp.asarray(values, dtype)
 
 
-def actuator_from_wings(amplitudes: ArrayLike, phases: ArrayLike,
-                        params: FwmavParams) -> FwmavActuator:
+def actuator_from_wings(
+    amplitudes: ArrayLike, phases: ArrayLike, params: FwmavParams
+) -> FwmavActuator:
     """Drive the four wings individually: amplitudes (4,), phases (4,), rad."""
     dtype = params.mass.dtype
     amp = jnp.broadcast_to(jnp.asarray(amplitudes, dtype), (4,))
@@ -86,16 +107,23 @@ def _attitude_hold(dcm, omega, act, p):
     d_roll = jnp.clip(-(p.kp_roll * roll + p.kd_roll * rate_p), -p.att_amp_max, p.att_amp_max)
     # pitch > 0 (rotation about body y-left) is nose down: more lift on the front wings
     d_pitch = jnp.clip(p.kp_pitch * pitch + p.kd_pitch * rate_q, -p.att_amp_max, p.att_amp_max)
-    d_yaw = jnp.clip(-_YAW_SIGN * (p.kp_yaw * yaw + p.kd_yaw * rate_r),
-                     -p.att_phase_max, p.att_phase_max)
+    d_yaw = jnp.clip(
+        -_YAW_SIGN * (p.kp_yaw * yaw + p.kd_yaw * rate_r), -p.att_phase_max, p.att_phase_max
+    )
     amp = act.amplitude + _const(WING_SIDE, dtype) * d_roll + _const(WING_FRONT, dtype) * d_pitch
     return FwmavActuator(amp, act.phase + _const(WING_DIAG, dtype) * d_yaw)
 
 
-def forces_and_moments(state: RigidState, act: FwmavActuator, wind: ArrayLike,
-                       params: FwmavParams, fidelity: str = "averaged",
-                       coefficients: str = "wang", n_phase: int = 16,
-                       dcm: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+def forces_and_moments(
+    state: RigidState,
+    act: FwmavActuator,
+    wind: ArrayLike,
+    params: FwmavParams,
+    fidelity: str = "averaged",
+    coefficients: str = "wang",
+    n_phase: int = 16,
+    dcm: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
     """Aerodynamic force and moment about the CG (body frame, (3,) each) of the four wings.
 
     resolved: at the state's time; averaged: the mean over a wingbeat with the body
@@ -115,12 +143,22 @@ def forces_and_moments(state: RigidState, act: FwmavActuator, wind: ArrayLike,
     if fidelity == "resolved":
         theta = jnp.reshape(2.0 * jnp.pi * p.frequency * state.t, (1, 1))
     else:
-        theta = jnp.reshape((2.0 * jnp.pi / n_phase) * jnp.arange(n_phase, dtype=dtype),
-                            (n_phase, 1))
-    f = wing_force(theta, amp, row(act.phase), row(_const(WING_SIDE, dtype)),
-                   tuple(row(x) for x in root), tuple(v_body), tuple(state.omega),
-                   tuple(wind_body), p, coefficients)
-    f = tuple(jnp.mean(x, axis=0) for x in f)   # (4,) per component: mean over the phases
+        theta = jnp.reshape(
+            (2.0 * jnp.pi / n_phase) * jnp.arange(n_phase, dtype=dtype), (n_phase, 1)
+        )
+    f = wing_force(
+        theta,
+        amp,
+        row(act.phase),
+        row(_const(WING_SIDE, dtype)),
+        tuple(row(x) for x in root),
+        tuple(v_body),
+        tuple(state.omega),
+        tuple(wind_body),
+        p,
+        coefficients,
+    )
+    f = tuple(jnp.mean(x, axis=0) for x in f)  # (4,) per component: mean over the phases
     m = (cp[1] * f[2] - cp[2] * f[1], cp[2] * f[0] - cp[0] * f[2], cp[0] * f[1] - cp[1] * f[0])
     return (jnp.stack([jnp.sum(x) for x in f]), jnp.stack([jnp.sum(x) for x in m]))
 
@@ -133,16 +171,25 @@ def payload_params(p: FwmavParams, mass: ArrayLike, pos: jax.Array) -> FwmavPara
     m_new = p.mass + mass
     c = (p.cg_x, p.cg_y, p.cg_z)
     c_new = tuple(ci + mass * (ri - ci) / m_new for ci, ri in zip(c, (pos[0], pos[1], pos[2])))
-    d_body = tuple(ci - cn for ci, cn in zip(c, c_new))          # old CG from the new one
-    d_load = tuple(pos[i] - c_new[i] for i in range(3))          # payload from the new CG
+    d_body = tuple(ci - cn for ci, cn in zip(c, c_new))  # old CG from the new one
+    d_load = tuple(pos[i] - c_new[i] for i in range(3))  # payload from the new CG
 
     def axis(i_old, a, b):
-        return (i_old + p.mass * (d_body[a] * d_body[a] + d_body[b] * d_body[b])
-                + mass * (d_load[a] * d_load[a] + d_load[b] * d_load[b]))
+        return (
+            i_old
+            + p.mass * (d_body[a] * d_body[a] + d_body[b] * d_body[b])
+            + mass * (d_load[a] * d_load[a] + d_load[b] * d_load[b])
+        )
 
-    return p._replace(mass=m_new, cg_x=c_new[0], cg_y=c_new[1], cg_z=c_new[2],
-                      inertia_xx=axis(p.inertia_xx, 1, 2), inertia_yy=axis(p.inertia_yy, 0, 2),
-                      inertia_zz=axis(p.inertia_zz, 0, 1))
+    return p._replace(
+        mass=m_new,
+        cg_x=c_new[0],
+        cg_y=c_new[1],
+        cg_z=c_new[2],
+        inertia_xx=axis(p.inertia_xx, 1, 2),
+        inertia_yy=axis(p.inertia_yy, 0, 2),
+        inertia_zz=axis(p.inertia_zz, 0, 1),
+    )
 
 
 def _make_dynamics(fidelity, attitude, coefficients, n_phase, clip=True):
@@ -150,10 +197,11 @@ def _make_dynamics(fidelity, attitude, coefficients, n_phase, clip=True):
         """ex (plants_jax.events.EventInputs, optional): payload on board, and each wing's
         amplitude authority (the stroke it achieves = gain x the commanded, clipped one)."""
         p = params
-        if ex is not None:   # the barrier keeps XLA from fusing (and so rounding) the
+        if ex is not None:  # the barrier keeps XLA from fusing (and so rounding) the
             # nominal arithmetic differently when the payload is 0 (bit-identity)
             p = jax.lax.optimization_barrier(
-                payload_params(params, ex.payload_mass, ex.payload_pos))
+                payload_params(params, ex.payload_mass, ex.payload_pos)
+            )
         dcm = quat_to_dcm(state.quat)
         if attitude == "hold":
             act = _attitude_hold(dcm, state.omega, act, p)
@@ -161,9 +209,11 @@ def _make_dynamics(fidelity, attitude, coefficients, n_phase, clip=True):
             act = act._replace(amplitude=jnp.clip(act.amplitude, p.amp_min, p.amp_max))
         if ex is not None:
             act = act._replace(amplitude=act.amplitude * ex.gain)
-        force, moment = forces_and_moments(state, act, wind, p, fidelity, coefficients, n_phase,
-                                           dcm)
+        force, moment = forces_and_moments(
+            state, act, wind, p, fidelity, coefficients, n_phase, dcm
+        )
         return _newton_euler_diag(state, dcm, force, moment, p)
+
     return dynamics
 
 
@@ -174,8 +224,9 @@ def _newton_euler_diag(state, dcm, force, moment, p):
     zero = 0.0 * p.gravity
     acc = dcm @ force / p.mass + jnp.stack([zero, zero, -p.gravity])
     omega_dot = (moment - jnp.cross(state.omega, inertia * state.omega)) / inertia
-    return RigidState(jnp.ones_like(state.t), state.vel, acc,
-                      quat_derivative(state.quat, state.omega), omega_dot)
+    return RigidState(
+        jnp.ones_like(state.t), state.vel, acc, quat_derivative(state.quat, state.omega), omega_dot
+    )
 
 
 def _check_static(fidelity, attitude, coefficients, n_phase):
@@ -185,8 +236,12 @@ def _check_static(fidelity, attitude, coefficients, n_phase):
     return v.integer("fwmav.n_phase", n_phase, lo=4)
 
 
-def fwmav(fidelity: str = "averaged", attitude: str = "hold", coefficients: str = "wang",
-          n_phase: int = 16) -> Plant:
+def fwmav(
+    fidelity: str = "averaged",
+    attitude: str = "hold",
+    coefficients: str = "wang",
+    n_phase: int = 16,
+) -> Plant:
     """The four-wing flapping MAV as a `Plant` with one loop channel, the height "z".
 
     fidelity: "resolved" (wingbeat simulated, dt = 0.8 ms) or "averaged" (wingbeat-mean
@@ -214,8 +269,19 @@ def fwmav(fidelity: str = "averaged", attitude: str = "hold", coefficients: str 
 
     dt = DT_RESOLVED if fidelity == "resolved" else DT_AVERAGED
     dynamics = _make_dynamics(fidelity, attitude, coefficients, n_phase)
-    return Plant("fwmav", ("z",), make_params, init_state, dynamics, actuator, outputs,
-                 normalize_quat, dt, dynamics, EVENTS)
+    return Plant(
+        "fwmav",
+        ("z",),
+        make_params,
+        init_state,
+        dynamics,
+        actuator,
+        outputs,
+        normalize_quat,
+        dt,
+        dynamics,
+        EVENTS,
+    )
 
 
 def _principal_inertia(params):
@@ -224,18 +290,27 @@ def _principal_inertia(params):
 
 
 #: the payload and wing-fault model of `dynamics_ev` (plants_jax.events)
-EVENTS = EventModel(4, "wing (1 front-left, 2 rear-left, 3 front-right, 4 rear-right; 0-based)",
-                    _principal_inertia,
-                    (("inertia", ("inertia_xx", "inertia_yy", "inertia_zz")),))
+EVENTS = EventModel(
+    4,
+    "wing (1 front-left, 2 rear-left, 3 front-right, 4 rear-right; 0-based)",
+    _principal_inertia,
+    (("inertia", ("inertia_xx", "inertia_yy", "inertia_zz")),),
+)
 
 
 def _hover_state(params):
     return rigid_state(pos=(0.0, 0.0, 0.0), dtype=params.mass.dtype)
 
 
-def mean_vertical_force(amplitude: ArrayLike, params: FwmavParams, fidelity: str = "averaged",
-                        coefficients: str = "wang", n_phase: int = 16, n_beats: int = 4,
-                        steps_per_beat: int = 64) -> jax.Array:
+def mean_vertical_force(
+    amplitude: ArrayLike,
+    params: FwmavParams,
+    fidelity: str = "averaged",
+    coefficients: str = "wang",
+    n_phase: int = 16,
+    n_beats: int = 4,
+    steps_per_beat: int = 64,
+) -> jax.Array:
     """Wingbeat-mean vertical force (N, world z) at hover with all four amplitudes equal.
 
     averaged: the frozen-body quadrature at rest. resolved: the body is released at rest
@@ -262,8 +337,14 @@ def mean_vertical_force(amplitude: ArrayLike, params: FwmavParams, fidelity: str
     return p.mass * ((s1.vel[2] - s0.vel[2]) / (n_beats * period) + p.gravity)
 
 
-def hover_trim(params: FwmavParams, fidelity: str = "averaged", coefficients: str = "wang",
-               n_phase: int = 16, n_beats: int = 4, n_iter: int = 6) -> jax.Array:
+def hover_trim(
+    params: FwmavParams,
+    fidelity: str = "averaged",
+    coefficients: str = "wang",
+    n_phase: int = 16,
+    n_beats: int = 4,
+    n_iter: int = 6,
+) -> jax.Array:
     """Collective amplitude (rad) whose wingbeat-mean vertical force equals m g.
 
     fidelity: "averaged" (frozen-body quadrature) or "resolved" (n_beats simulated

@@ -1,4 +1,5 @@
 """Fixed-step RK4 over pytree states."""
+
 from typing import Any, Callable
 
 import jax
@@ -31,8 +32,9 @@ def rk4_step(f: Callable[[Any], Any], state: Any, dt: ArrayLike, n_sub: int = 1)
 
     def one(s, _):
         zero = tmap(jnp.zeros_like, s)
-        (_, acc), _ = jax.lax.scan(lambda c, x: stage(s, c, x), (zero, zero),
-                                   (jnp.asarray(_A), jnp.asarray(_W)))
+        (_, acc), _ = jax.lax.scan(
+            lambda c, x: stage(s, c, x), (zero, zero), (jnp.asarray(_A), jnp.asarray(_W))
+        )
         return tmap(lambda si, ai: si + (h / 6) * ai, s, acc), None
 
     if n_sub == 1:
@@ -40,8 +42,15 @@ def rk4_step(f: Callable[[Any], Any], state: Any, dt: ArrayLike, n_sub: int = 1)
     return jax.lax.scan(one, state, None, length=n_sub)[0]
 
 
-def step(plant: Plant, state: Any, actuator: Any, wind: ArrayLike, params: Any, dt: ArrayLike,
-         n_sub: int = 1) -> Any:
+def step(
+    plant: Plant,
+    state: Any,
+    actuator: Any,
+    wind: ArrayLike,
+    params: Any,
+    dt: ArrayLike,
+    n_sub: int = 1,
+) -> Any:
     """One plant step: actuator and wind held over `dt`, then `plant.normalize`."""
     wind = jnp.asarray(wind)
     s = rk4_step(lambda x: plant.dynamics(x, actuator, wind, params), state, dt, n_sub)

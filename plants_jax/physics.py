@@ -5,6 +5,7 @@ the step as the integrator, and the payload / actuator-fault / randomisation eve
 A module that has the three names `gcjax.loop.Physics` asks for; pass another
 `gcjax.loop.Physics` to fly the same plants in another world.
 """
+
 from plants_jax import events, wind
 from plants_jax.integrate import step as integrator
 

@@ -9,6 +9,7 @@ asin(torque_max / (m g l))); a plant no controller default was tuned on.
 Both expose one loop channel "z" (the height, resp. the pendulum angle in rad) and
 a state NamedTuple holding `t`, `z`, `zdot` (+ the motor torque for the pendulum).
 """
+
 from typing import NamedTuple
 
 import jax
@@ -40,7 +41,7 @@ def _check_dt(plant, dt):
 
 def _one_input(plant, u, dtype):
     u = jnp.asarray(u, dtype)
-    if u.size != 1:   # static: checked while tracing
+    if u.size != 1:  # static: checked while tracing
         raise ValueError(f"{plant}.actuator u has shape {u.shape}: must be (1,) (channel 'z')")
     return jnp.reshape(u, ())
 
@@ -52,17 +53,18 @@ def _sat(raw, lo, hi):
 
 # --------------------------------------------------------------------------- vertical mass
 
+
 class VerticalMassParams(NamedTuple):
-    mass: jax.Array        # kg
-    gravity: jax.Array     # m/s^2
-    drag: jax.Array        # N/(m/s)^2, quadratic drag on the relative vertical airflow
-    k_thrust: jax.Array    # N per throttle^2: thrust = k_thrust * a * |a|
-    a0: jax.Array          # throttle at u = 0 (mid-range, NOT the hover trim)
-    k_u: jax.Array         # throttle per unit of controller output
-    a_min: jax.Array       # throttle limits
+    mass: jax.Array  # kg
+    gravity: jax.Array  # m/s^2
+    drag: jax.Array  # N/(m/s)^2, quadratic drag on the relative vertical airflow
+    k_thrust: jax.Array  # N per throttle^2: thrust = k_thrust * a * |a|
+    a0: jax.Array  # throttle at u = 0 (mid-range, NOT the hover trim)
+    k_u: jax.Array  # throttle per unit of controller output
+    a_min: jax.Array  # throttle limits
     a_max: jax.Array
-    z0: jax.Array          # initial height, m
-    zdot0: jax.Array       # initial vertical speed, m/s
+    z0: jax.Array  # initial height, m
+    zdot0: jax.Array  # initial vertical speed, m/s
 
 
 class VerticalMassState(NamedTuple):
@@ -72,8 +74,18 @@ class VerticalMassState(NamedTuple):
 
 
 # k_thrust = 2 m g puts the hover trim at a = 1/sqrt(2) ~ 0.707, away from a0 = 0.5.
-_VM_DEFAULTS = dict(mass=0.5, gravity=9.81, drag=0.05, k_thrust=2 * 0.5 * 9.81, a0=0.5,
-                    k_u=1.0, a_min=0.0, a_max=1.0, z0=0.0, zdot0=0.0)
+_VM_DEFAULTS = dict(
+    mass=0.5,
+    gravity=9.81,
+    drag=0.05,
+    k_thrust=2 * 0.5 * 9.81,
+    a0=0.5,
+    k_u=1.0,
+    a_min=0.0,
+    a_max=1.0,
+    z0=0.0,
+    zdot0=0.0,
+)
 
 
 def vertical_mass_hover_trim(params: VerticalMassParams) -> tuple[jax.Array, jax.Array]:
@@ -110,43 +122,67 @@ def vertical_mass(dt: float = 0.01) -> Plant:
 
     def dynamics(state, act, wind, params):
         v_rel = state.zdot - wind[2]
-        force = (params.k_thrust * act * jnp.abs(act) - params.mass * params.gravity
-                 - params.drag * v_rel * jnp.abs(v_rel))
+        force = (
+            params.k_thrust * act * jnp.abs(act)
+            - params.mass * params.gravity
+            - params.drag * v_rel * jnp.abs(v_rel)
+        )
         return VerticalMassState(jnp.ones_like(state.t), state.zdot, force / params.mass)
 
     def outputs(state, params):
         return jnp.reshape(state.z, (1,)), jnp.reshape(state.zdot, (1,))
 
-    return Plant("vertical_mass", ("z",), make_params, init_state, dynamics, actuator,
-                 outputs, lambda s: s, dt)
+    return Plant(
+        "vertical_mass",
+        ("z",),
+        make_params,
+        init_state,
+        dynamics,
+        actuator,
+        outputs,
+        lambda s: s,
+        dt,
+    )
 
 
 # --------------------------------------------------------------------------- pendulum
 
+
 class PendulumParams(NamedTuple):
-    mass: jax.Array        # kg, bob mass
-    length: jax.Array      # m, rod length (massless rod)
-    gravity: jax.Array     # m/s^2
-    damping: jax.Array     # N m s/rad, viscous damping at the pivot
-    tau_motor: jax.Array   # s, first-order lag of the motor torque
-    torque_0: jax.Array    # N m, torque command at u = 0
-    k_u: jax.Array         # N m per unit of controller output
+    mass: jax.Array  # kg, bob mass
+    length: jax.Array  # m, rod length (massless rod)
+    gravity: jax.Array  # m/s^2
+    damping: jax.Array  # N m s/rad, viscous damping at the pivot
+    tau_motor: jax.Array  # s, first-order lag of the motor torque
+    torque_0: jax.Array  # N m, torque command at u = 0
+    k_u: jax.Array  # N m per unit of controller output
     torque_min: jax.Array  # N m, limits of the torque command
     torque_max: jax.Array
-    z0: jax.Array          # initial angle from hanging straight down, rad
-    zdot0: jax.Array       # initial angular rate, rad/s
+    z0: jax.Array  # initial angle from hanging straight down, rad
+    zdot0: jax.Array  # initial angular rate, rad/s
 
 
 class PendulumState(NamedTuple):
     t: jax.Array
-    z: jax.Array       # angle from the downward vertical, rad
-    zdot: jax.Array    # rad/s
+    z: jax.Array  # angle from the downward vertical, rad
+    zdot: jax.Array  # rad/s
     torque: jax.Array  # motor torque (lagged), N m
 
 
 # m g l = 0.589 N m > torque_max: the motor holds at most asin(0.5 / 0.589) ~ 58 deg.
-_PD_DEFAULTS = dict(mass=0.2, length=0.3, gravity=9.81, damping=0.05, tau_motor=0.05,
-                    torque_0=0.0, k_u=1.0, torque_min=-0.5, torque_max=0.5, z0=0.0, zdot0=0.0)
+_PD_DEFAULTS = dict(
+    mass=0.2,
+    length=0.3,
+    gravity=9.81,
+    damping=0.05,
+    tau_motor=0.05,
+    torque_0=0.0,
+    k_u=1.0,
+    torque_min=-0.5,
+    torque_max=0.5,
+    z0=0.0,
+    zdot0=0.0,
+)
 
 
 def pendulum_trim(z_ref: ArrayLike, params: PendulumParams) -> tuple[jax.Array, jax.Array]:
@@ -169,10 +205,10 @@ def pendulum(dt: float = 0.005) -> Plant:
         v.nonnegative("pendulum.damping", vals["damping"])
         v.positive("pendulum.tau_motor", vals["tau_motor"])
         v.positive("pendulum.k_u", vals["k_u"])
-        v.ordered("pendulum.torque_min", vals["torque_min"], "pendulum.torque_max",
-                  vals["torque_max"])
-        v.in_range("pendulum.torque_0", vals["torque_0"], vals["torque_min"],
-                   vals["torque_max"])
+        v.ordered(
+            "pendulum.torque_min", vals["torque_min"], "pendulum.torque_max", vals["torque_max"]
+        )
+        v.in_range("pendulum.torque_0", vals["torque_0"], vals["torque_min"], vals["torque_max"])
         return _to_params(PendulumParams, vals)
 
     def init_state(params):
@@ -186,14 +222,19 @@ def pendulum(dt: float = 0.005) -> Plant:
 
     def dynamics(state, act, wind, params):
         del wind
-        ml2 = params.mass * params.length ** 2
-        zddot = (state.torque - params.mass * params.gravity * params.length * jnp.sin(state.z)
-                 - params.damping * state.zdot) / ml2
-        return PendulumState(jnp.ones_like(state.t), state.zdot, zddot,
-                             (act - state.torque) / params.tau_motor)
+        ml2 = params.mass * params.length**2
+        zddot = (
+            state.torque
+            - params.mass * params.gravity * params.length * jnp.sin(state.z)
+            - params.damping * state.zdot
+        ) / ml2
+        return PendulumState(
+            jnp.ones_like(state.t), state.zdot, zddot, (act - state.torque) / params.tau_motor
+        )
 
     def outputs(state, params):
         return jnp.reshape(state.z, (1,)), jnp.reshape(state.zdot, (1,))
 
-    return Plant("pendulum", ("z",), make_params, init_state, dynamics, actuator,
-                 outputs, lambda s: s, dt)
+    return Plant(
+        "pendulum", ("z",), make_params, init_state, dynamics, actuator, outputs, lambda s: s, dt
+    )

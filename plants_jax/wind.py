@@ -13,6 +13,7 @@ nothing branches on a traced value.
 turbulence filters to `t + dt` with an exact discretisation, so the turbulence
 statistics do not depend on `dt`. Derivation and parameters: docs/wind.md.
 """
+
 import math
 from collections.abc import Iterable
 from typing import Any, NamedTuple
@@ -24,8 +25,8 @@ from jax.typing import ArrayLike
 
 from gcjax import validate as v
 
-FT = 0.3048                 # m per ft
-KNOT = 1852.0 / 3600.0      # m/s per knot
+FT = 0.3048  # m per ft
+KNOT = 1852.0 / 3600.0  # m/s per knot
 MAX_ALTITUDE = 1000.0 * FT  # top of the MIL-F-8785C low-altitude model, m
 # MIL-F-8785C wind speed at 20 ft for the three turbulence levels, knots.
 W20_KNOTS = {"light": 15.0, "moderate": 30.0, "severe": 45.0}
@@ -35,23 +36,23 @@ _SQRT3 = math.sqrt(3.0)
 _C1, _C2 = _SQRT3, 1.0 - _SQRT3
 # Cholesky factor of its stationary state covariance [[1/2, 1/4], [1/4, 1/4]].
 _P_CHOL = ((1.0 / math.sqrt(2.0), 0.0), (math.sqrt(2.0) / 4.0, 1.0 / (2.0 * math.sqrt(2.0))))
-_N_SERIES = 18              # terms of the small-argument series in `_exp_moments`
+_N_SERIES = 18  # terms of the small-argument series in `_exp_moments`
 
 
 class WindParams(NamedTuple):
     """Wind parameters (float arrays; SI units; world frame x, y horizontal, z up)."""
 
-    mean: jax.Array            # (3,) steady wind, m/s
+    mean: jax.Array  # (3,) steady wind, m/s
     gust_amplitude: jax.Array  # peak speed of the 1-cosine gust, m/s (0: no gust)
     gust_direction: jax.Array  # (3,) unit vector the gust air moves along
-    gust_start: jax.Array      # onset time, s
-    gust_ramp_up: jax.Array    # rise time from 0 to the peak, s
-    gust_hold: jax.Array       # time at the peak, s
+    gust_start: jax.Array  # onset time, s
+    gust_ramp_up: jax.Array  # rise time from 0 to the peak, s
+    gust_hold: jax.Array  # time at the peak, s
     gust_ramp_down: jax.Array  # fall time from the peak to 0, s
-    w20: jax.Array             # mean wind speed at 20 ft that sets the Dryden σ, m/s (0: none)
-    altitude: jax.Array        # height above ground for the Dryden scales, m
-    airspeed: jax.Array        # speed at which the frozen turbulence sweeps past, m/s
-    heading: jax.Array         # direction of the turbulence u axis, rad from world x toward y
+    w20: jax.Array  # mean wind speed at 20 ft that sets the Dryden σ, m/s (0: none)
+    altitude: jax.Array  # height above ground for the Dryden scales, m
+    airspeed: jax.Array  # speed at which the frozen turbulence sweeps past, m/s
+    heading: jax.Array  # direction of the turbulence u axis, rad from world x toward y
 
 
 class WindState(NamedTuple):
@@ -131,24 +132,40 @@ def none(**overrides: Any) -> WindParams:
     return make_params(**overrides)
 
 
-def gust(amplitude: ArrayLike = 40.0,
-         direction: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
-         start: ArrayLike = 2.0, ramp_up: ArrayLike = 1.0, hold: ArrayLike = 2.0,
-         ramp_down: ArrayLike | None = None, **overrides: Any) -> WindParams:
+def gust(
+    amplitude: ArrayLike = 40.0,
+    direction: ArrayLike | tuple[float, ...] = (1.0, 0.0, 0.0),
+    start: ArrayLike = 2.0,
+    ramp_up: ArrayLike = 1.0,
+    hold: ArrayLike = 2.0,
+    ramp_down: ArrayLike | None = None,
+    **overrides: Any,
+) -> WindParams:
     """A 1-cosine gust; defaults are the paper's case: peak 40 m/s along world x after 2 s.
 
     The gust starts at `start`, reaches the peak after `ramp_up`, holds it for `hold`
     and falls back to 0 in `ramp_down` (default: `ramp_up`).
     """
     ramp_down = ramp_up if ramp_down is None else ramp_down
-    return make_params(gust_amplitude=amplitude, gust_direction=direction, gust_start=start,
-                       gust_ramp_up=ramp_up, gust_hold=hold, gust_ramp_down=ramp_down,
-                       **overrides)
+    return make_params(
+        gust_amplitude=amplitude,
+        gust_direction=direction,
+        gust_start=start,
+        gust_ramp_up=ramp_up,
+        gust_hold=hold,
+        gust_ramp_down=ramp_down,
+        **overrides,
+    )
 
 
-def dryden(level: str = "light", w20: ArrayLike | None = None, altitude: ArrayLike = 10.0,
-           airspeed: ArrayLike | None = None, heading: ArrayLike = 0.0,
-           **overrides: Any) -> WindParams:
+def dryden(
+    level: str = "light",
+    w20: ArrayLike | None = None,
+    altitude: ArrayLike = 10.0,
+    airspeed: ArrayLike | None = None,
+    heading: ArrayLike = 0.0,
+    **overrides: Any,
+) -> WindParams:
     """MIL-F-8785C low-altitude Dryden turbulence.
 
     level: "light" / "moderate" / "severe" (W20 = 15 / 30 / 45 knots), ignored when
@@ -163,8 +180,7 @@ def dryden(level: str = "light", w20: ArrayLike | None = None, altitude: ArrayLi
         if np.any(w20_arr == 0):
             v.fail("airspeed", airspeed, "given (> 0) when w20 = 0")
         airspeed = w20_arr
-    return make_params(w20=w20, altitude=altitude, airspeed=airspeed, heading=heading,
-                       **overrides)
+    return make_params(w20=w20, altitude=altitude, airspeed=airspeed, heading=heading, **overrides)
 
 
 def stack(params_seq: Iterable[WindParams]) -> WindParams:
@@ -199,8 +215,8 @@ def dryden_scales(p: WindParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.A
     h_ft = p.altitude / FT
     base = 0.177 + 0.000823 * h_ft
     sigma_w = 0.1 * p.w20
-    sigma_u = sigma_w / base ** 0.4
-    length_u = p.altitude / base ** 1.2
+    sigma_u = sigma_w / base**0.4
+    length_u = p.altitude / base**1.2
     return sigma_u, sigma_w, length_u, p.altitude
 
 
@@ -287,8 +303,10 @@ def step(ws: WindState, t: ArrayLike, dt: ArrayLike, p: WindParams) -> tuple[Win
     t = jnp.asarray(t, dtype)
     air = p.mean + (p.gust_amplitude * gust_factor(t, p)) * p.gust_direction + turbulence(ws, p)
     travel = p.airspeed * jnp.asarray(dt, dtype)
-    new = WindState(key,
-                    _ou_step(ws.xu, travel / length_u, eta[0]),
-                    _so_step(ws.xv, travel / length_u, eta[1:3]),
-                    _so_step(ws.xw, travel / length_w, eta[3:5]))
+    new = WindState(
+        key,
+        _ou_step(ws.xu, travel / length_u, eta[0]),
+        _so_step(ws.xv, travel / length_u, eta[1:3]),
+        _so_step(ws.xw, travel / length_w, eta[3:5]),
+    )
     return new, air

@@ -1,6 +1,7 @@
 """Command line: `python -m sweeps {paper,demo} ...`. Bad input exits with status 2 and one line.
 
 The project's XLA CPU settings (`gcjax.xla_flags`) are applied before JAX starts."""
+
 import sys
 
 from gcjax import xla_flags

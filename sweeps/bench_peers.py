@@ -2,6 +2,7 @@
 NumPy `RefController` (gcjax/numpy_reference.py) on the scripted signal and in a closed
 loop whose environment is one jitted single-trajectory step (`make_env`), and the Numba
 port (sweeps/numba_peer.py, the `bench` extra), one trajectory and a `prange` batch."""
+
 import copy
 import statistics
 import time
@@ -18,18 +19,27 @@ from gcjax import loop
 from plants_jax import integrate
 from plants_jax import wind as wind_model
 from sweeps.bench_timing import median_time
-from sweeps.bench_workloads import (DT_UPDATE, Setup, Workload, g_for, g_params_overrides,
-                                    loop_setup, scripted_signal, tiled_scenarios)
+from sweeps.bench_workloads import (
+    DT_UPDATE,
+    Setup,
+    Workload,
+    g_for,
+    g_params_overrides,
+    loop_setup,
+    scripted_signal,
+    tiled_scenarios,
+)
 
 NUMBA_THREADS = (1, 2)
-NUMBA_SERIAL_COPIES = 64    # the single-trajectory row runs this many copies back to back
-REF_RUN = "sq01_a4"         # fwmav scenario the NumPy closed loop flies (no gust)
+NUMBA_SERIAL_COPIES = 64  # the single-trajectory row runs this many copies back to back
+REF_RUN = "sq01_a4"  # fwmav scenario the NumPy closed loop flies (no gust)
 
 
 # ------------------------------------------------------------- the NumPy reference
 def _reference_module():
     """The list-based NumPy reference controller (gcjax.numpy_reference)."""
     from gcjax import numpy_reference
+
     return numpy_reference
 
 
@@ -42,8 +52,7 @@ def _ref_kwargs(spec_kw, params):
     return {**spec_kw, **{k: (v if v.ndim else float(v)) for k, v in vals.items()}}
 
 
-def bench_reference_update(w: Workload, steps: int, repeats: int,
-                           warmup: int) -> dict[str, Any]:
+def bench_reference_update(w: Workload, steps: int, repeats: int, warmup: int) -> dict[str, Any]:
     """RefController.step over the scripted signal: `warmup` untimed steps, then `steps`."""
     ref = _reference_module()
     spec = gcjax.GSpec(capacity=w.capacity, g_mode=w.g_mode)
@@ -62,14 +71,21 @@ def bench_reference_update(w: Workload, steps: int, repeats: int,
         rules.append(len(c.rules))
 
     run_s, runs, cpu_s = median_time(timed, repeats)
-    return dict(run_s=run_s, runs_s=runs, run_cpu_s=cpu_s, rules_final_mean=float(rules[-1]),
-                rules_after_warmup=len(ctrl.rules), warmup_steps=warmup)
+    return dict(
+        run_s=run_s,
+        runs_s=runs,
+        run_cpu_s=cpu_s,
+        rules_final_mean=float(rules[-1]),
+        rules_after_warmup=len(ctrl.rules),
+        warmup_steps=warmup,
+    )
 
 
 # ------------------------------------------------------------------ the Numba peer
 def numba_module() -> ModuleType | None:
     """sweeps.numba_peer where numba is installed, else None."""
     from sweeps import numba_peer
+
     return numba_peer if numba_peer.numba is not None else None
 
 
@@ -78,7 +94,7 @@ def _fresh_time(make, fn, repeats):
     each on a fresh state from `make()` built untimed."""
     runs, cpu, out = [], [], None
     for _ in range(max(1, repeats)):
-        c = make()                                  # fresh state, untimed
+        c = make()  # fresh state, untimed
         t0, p0 = time.perf_counter(), time.process_time()
         fn(c)
         runs.append(time.perf_counter() - t0)
@@ -114,11 +130,19 @@ def _numba_serial(nbp, kw, repeats, warmup, ref_steps):
 
     numba.set_num_threads(1)
     run_s, runs, cpu_s, c = _fresh_time(
-        copies, lambda c: c.run(e[warmup:], edot[warmup:], sat[warmup:]), repeats)
+        copies, lambda c: c.run(e[warmup:], edot[warmup:], sat[warmup:]), repeats
+    )
     k = NUMBA_SERIAL_COPIES
-    return dict(run_s=run_s / k, runs_s=[x / k for x in runs], run_cpu_s=cpu_s / k,
-                rules_final_mean=float(c.K[:, 0].mean()), rules_after_warmup=rules_warm,
-                warmup_steps=warmup, threads=1, copies=k)
+    return dict(
+        run_s=run_s / k,
+        runs_s=[x / k for x in runs],
+        run_cpu_s=cpu_s / k,
+        rules_final_mean=float(c.K[:, 0].mean()),
+        rules_after_warmup=rules_warm,
+        warmup_steps=warmup,
+        threads=1,
+        copies=k,
+    )
 
 
 def _numba_batch(nbp, kw, w, steps, repeats, say):
@@ -131,22 +155,38 @@ def _numba_batch(nbp, kw, w, steps, repeats, say):
     batch_rows = []
     for threads in NUMBA_THREADS:
         if threads > numba.config.NUMBA_NUM_THREADS:
-            say(f"numba: {threads} threads not available (NUMBA_NUM_THREADS="
-                f"{numba.config.NUMBA_NUM_THREADS}), row left out")
+            say(
+                f"numba: {threads} threads not available (NUMBA_NUM_THREADS="
+                f"{numba.config.NUMBA_NUM_THREADS}), row left out"
+            )
             continue
         numba.set_num_threads(threads)
         run_s, runs, cpu_s, c = _fresh_time(
             lambda: nbp.NumbaController(**kw, batch=w.batch),
-            lambda c: c.run(e, edot, sat, scale, parallel=True), repeats)
-        batch_rows.append(dict(run_s=run_s, runs_s=runs, run_cpu_s=cpu_s, threads=threads,
-                               rules_final_mean=float(c.K[:, 0].mean())))
+            lambda c: c.run(e, edot, sat, scale, parallel=True),
+            repeats,
+        )
+        batch_rows.append(
+            dict(
+                run_s=run_s,
+                runs_s=runs,
+                run_cpu_s=cpu_s,
+                threads=threads,
+                rules_final_mean=float(c.K[:, 0].mean()),
+            )
+        )
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     return batch_rows
 
 
-def bench_numba(w: Workload, steps: int, repeats: int, warmup: int, ref_steps: int,
-                say: Callable[..., Any] = print
-                ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+def bench_numba(
+    w: Workload,
+    steps: int,
+    repeats: int,
+    warmup: int,
+    ref_steps: int,
+    say: Callable[..., Any] = print,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The Numba peer: (single-trajectory row, [prange rows at NUMBA_THREADS]), both
     timed after the kernels are compiled; the compile time goes on the single row."""
     nbp = numba_module()
@@ -156,23 +196,28 @@ def bench_numba(w: Workload, steps: int, repeats: int, warmup: int, ref_steps: i
     import numba
 
     compile_s, compile_cpu_s = _numba_compile(nbp, kw)
-    serial = {**_numba_serial(nbp, kw, repeats, warmup, ref_steps), "compile_s": compile_s,
-              "compile_cpu_s": compile_cpu_s, "numba_version": numba.__version__}
+    serial = {
+        **_numba_serial(nbp, kw, repeats, warmup, ref_steps),
+        "compile_s": compile_s,
+        "compile_cpu_s": compile_cpu_s,
+        "numba_version": numba.__version__,
+    }
     return serial, _numba_batch(nbp, kw, w, steps, repeats, say)
 
 
 # ------------------------------------------------------- the NumPy closed loop
 class _Env(NamedTuple):
     """The environment's carry: plant and wind state, the noise key, the step index."""
+
     plant: object
     wind: object
     key: jax.Array
     k: jax.Array
 
 
-def make_env(setup: Setup, scenario: loop.Scenario
-             ) -> tuple[Callable[[], tuple[Any, jax.Array]],
-                        Callable[[Any, ArrayLike], tuple[Any, jax.Array]]]:
+def make_env(
+    setup: Setup, scenario: loop.Scenario
+) -> tuple[Callable[[], tuple[Any, jax.Array]], Callable[[Any, ArrayLike], tuple[Any, jax.Array]]]:
     """One jitted single-trajectory step of everything but the controller:
     `env(c, u) -> (c', obs')`, obs = [e, edot, y, r, saturated] per channel."""
     plant, pp, dt = setup.plant, setup.pp, setup.dt
@@ -190,8 +235,12 @@ def make_env(setup: Setup, scenario: loop.Scenario
 
     def init():
         key, k_wind = jax.random.split(scenario.key)
-        c = _Env(plant.init_state(pp), wind_model.init(k_wind, scenario.wind), key,
-                 jnp.asarray(0, jnp.int32))
+        c = _Env(
+            plant.init_state(pp),
+            wind_model.init(k_wind, scenario.wind),
+            key,
+            jnp.asarray(0, jnp.int32),
+        )
         c, obs, _ = observe(c, jnp.zeros((len(plant.channels),), bool))
         return c, obs
 
@@ -207,22 +256,24 @@ def make_env(setup: Setup, scenario: loop.Scenario
     return jax.jit(init), jax.jit(env)
 
 
-def bench_reference_loop(group: str, w: Workload, steps: int, repeats: int,
-                         warmup: int) -> dict[str, Any]:
+def bench_reference_loop(
+    group: str, w: Workload, steps: int, repeats: int, warmup: int
+) -> dict[str, Any]:
     """RefController per channel + the jitted environment step, one trajectory."""
     ref = _reference_module()
     setup = loop_setup(group)
     pick = next((i for i, (r, g) in enumerate(setup.runs) if REF_RUN in r.values() and not g), 0)
     sc = jax.tree_util.tree_map(lambda x: x[pick], tiled_scenarios(setup, len(setup.runs)))
     _, cp = g_for(setup, w.capacity, w.g_mode)
-    spec_kw = dict(capacity=w.capacity, features=tuple(setup.gcfg["spec"]["features"]),
-                   g_mode=w.g_mode)
+    spec_kw = dict(
+        capacity=w.capacity, features=tuple(setup.gcfg["spec"]["features"]), g_mode=w.g_mode
+    )
     n_ch = len(setup.plant.channels)
     ch_params = [jax.tree_util.tree_map(lambda x: x[c], cp) for c in range(n_ch)]
     init, env = make_env(setup, sc)
     dtype = np.dtype(jnp.asarray(0.0).dtype)
     c0, obs0 = init()
-    env(c0, np.zeros((n_ch,), dtype))                       # compile
+    env(c0, np.zeros((n_ch,), dtype))  # compile
     ctrls = [ref.RefController(**_ref_kwargs(spec_kw, p)) for p in ch_params]
 
     def run_steps(ctrls, c, obs, n):
@@ -252,10 +303,22 @@ def bench_reference_loop(group: str, w: Workload, steps: int, repeats: int,
             c, obs = env(c, u)
 
     env_s, _, _ = median_time(env_only, repeats)
-    return dict(run_s=run_s, runs_s=runs, run_cpu_s=cpu_s, rules_final_mean=rules[-1],
-                warmup_steps=warmup,
-                env_only_steps_per_s=steps / env_s, scenario=setup.runs[pick][0])
+    return dict(
+        run_s=run_s,
+        runs_s=runs,
+        run_cpu_s=cpu_s,
+        rules_final_mean=rules[-1],
+        warmup_steps=warmup,
+        env_only_steps_per_s=steps / env_s,
+        scenario=setup.runs[pick][0],
+    )
 
 
-__all__ = ["NUMBA_THREADS", "bench_reference_update", "numba_module", "bench_numba", "make_env",
-           "bench_reference_loop"]
+__all__ = [
+    "NUMBA_THREADS",
+    "bench_reference_update",
+    "numba_module",
+    "bench_numba",
+    "make_env",
+    "bench_reference_loop",
+]

@@ -1,6 +1,7 @@
 """The bench's measurements: wall and CPU time of repeated runs, XLA's compile time,
 FLOP count and buffer memory of a program, the batch split over devices, and the
 machine's peak FLOP/s that the FLOP share is taken against."""
+
 import math
 import os
 import statistics
@@ -33,9 +34,14 @@ def machine_peak() -> dict[str, int | float]:
     fma = 2 if "fma" in flags else 1
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     clock = statistics.mean(mhz) * 1e6 if mhz else float("nan")
-    return {"cores": cores, "simd_lanes_f32": lanes, "flops_per_lane_cycle": fma,
-            "clock_hz": clock, "peak_flops_f32": cores * lanes * fma * clock,
-            "peak_flops_f64": cores * lanes * fma * clock / 2}
+    return {
+        "cores": cores,
+        "simd_lanes_f32": lanes,
+        "flops_per_lane_cycle": fma,
+        "clock_hz": clock,
+        "peak_flops_f32": cores * lanes * fma * clock,
+        "peak_flops_f64": cores * lanes * fma * clock / 2,
+    }
 
 
 def _cost(compiled):
@@ -53,8 +59,12 @@ def _memory(compiled):
     try:
         m = compiled.memory_analysis()
         peak = getattr(m, "peak_memory_in_bytes", 0) or 0
-        total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-                 - m.alias_size_in_bytes)
+        total = (
+            m.argument_size_in_bytes
+            + m.output_size_in_bytes
+            + m.temp_size_in_bytes
+            - m.alias_size_in_bytes
+        )
         return int(max(peak, total))
     except Exception:  # noqa: BLE001
         return None
@@ -82,12 +92,18 @@ def compile_timed(fn: Callable[..., Any], args: Sequence[Any]) -> tuple[Any, dic
     compiled = jax.jit(fn).lower(*args).compile()
     w1, c1 = time.perf_counter(), time.process_time()
     flops, nbytes = _cost(compiled)
-    return compiled, dict(compile_s=w1 - w0, compile_cpu_s=c1 - c0, flops=flops, bytes=nbytes,
-                          peak_bytes=_memory(compiled))
+    return compiled, dict(
+        compile_s=w1 - w0,
+        compile_cpu_s=c1 - c0,
+        flops=flops,
+        bytes=nbytes,
+        peak_bytes=_memory(compiled),
+    )
 
 
-def measure(fn: Callable[..., Any], args: Sequence[Any],
-            repeats: int) -> tuple[Any, dict[str, Any]]:
+def measure(
+    fn: Callable[..., Any], args: Sequence[Any], repeats: int
+) -> tuple[Any, dict[str, Any]]:
     """Compile `jax.jit(fn)` for `args`, run it once, then `repeats` timed runs.
 
     Returns (result, dict of compile_s, compile_cpu_s, run_s (median), runs_s, flops,

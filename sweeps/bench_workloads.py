@@ -1,6 +1,7 @@
 """The bench's workloads: the matrix of rows (`matrix`, `default_steps`), the scripted
 signal and the paper setups that every peer flies too, and the timed JAX programs
 (`bench_update`, `bench_loop`, `bench_grad`), each returning its measurement dict."""
+
 import copy
 import math
 from collections.abc import Callable, Sequence
@@ -18,17 +19,18 @@ from gcjax._types import Obs
 from sweeps import setups
 from sweeps.bench_timing import compile_timed, measure, median_time, shard_batch
 
-DT_UPDATE = 0.02            # s, the paper's control step for the scripted-signal workloads
+DT_UPDATE = 0.02  # s, the paper's control step for the scripted-signal workloads
 
 
 class Workload(NamedTuple):
     """One row of the matrix: a group at a batch size, capacity and G mode."""
+
     group: str
     batch: int = 1
     capacity: int = 16
     g_mode: str = "global"
-    steps: int = 0          # control steps; 0 = chosen from the batch size
-    buckets: bool = False   # update: run in capacity buckets up to `capacity` (gcjax.capacity)
+    steps: int = 0  # control steps; 0 = chosen from the batch size
+    buckets: bool = False  # update: run in capacity buckets up to `capacity` (gcjax.capacity)
 
 
 # --------------------------------------------------------------------- the matrix
@@ -48,8 +50,12 @@ def matrix(quick: bool = False, batches: Sequence[int] | None = None) -> list[Wo
     bs = batches or (1, 16, 256, 1024, 4096)
     big = 1024 if 1024 in bs else bs[-1]
     rows = [W("update", b) for b in bs]
-    rows += [W("update", big, c, m) for c in (8, 16, 32) for m in ("global", "local")
-             if (c, m) != (16, "global")]
+    rows += [
+        W("update", big, c, m)
+        for c in (8, 16, 32)
+        for m in ("global", "local")
+        if (c, m) != (16, "global")
+    ]
     rows += [W("update", bs[0], 16, "local")]
     rows += [W("update", big, c, m, buckets=True) for c in (16, 32) for m in ("global", "local")]
     rows += [W("fwmav_averaged", b) for b in bs]
@@ -66,17 +72,16 @@ def matrix(quick: bool = False, batches: Sequence[int] | None = None) -> list[Wo
 def default_steps(group: str, batch: int, quick: bool) -> int:
     """Control steps per run: long enough to time, bounded so a big batch stays short."""
     if group == "update":
-        lo, hi, budget = (100, 500, 2 ** 16) if quick else (250, 4000, 2 ** 19)
+        lo, hi, budget = (100, 500, 2**16) if quick else (250, 4000, 2**19)
     elif group == "fwmav_resolved":
-        lo, hi, budget = (50, 250, 2 ** 14) if quick else (125, 1250, 2 ** 18)
+        lo, hi, budget = (50, 250, 2**14) if quick else (125, 1250, 2**18)
     else:
-        lo, hi, budget = (50, 250, 2 ** 14) if quick else (100, 1000, 2 ** 17)
+        lo, hi, budget = (50, 250, 2**14) if quick else (100, 1000, 2**17)
     return int(min(hi, max(lo, budget // max(batch, 1))))
 
 
 # ------------------------------------------------------------------ the setups
-def scripted_signal(steps: int,
-                    dt: float = DT_UPDATE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def scripted_signal(steps: int, dt: float = DT_UPDATE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(e, edot, saturated) of the update workloads: two sines, saturated every 97th step.
 
     With the paper's parameters it grows ~7 rules in 60 s (both G modes)."""
@@ -90,10 +95,11 @@ def scripted_signal(steps: int,
 #: the bench's workloads: the print's laws at the PID-seeded start, which every peer
 #: (NumPy reference, Numba port) implements, so its numbers stay comparable over time.
 #: closed-loop group -> (packaged paper config, experiment overrides)
-LOOP_GROUPS = {"fwmav_averaged": ("paper_fwmav_pid_seeded.toml", {}),
-               "fwmav_resolved": ("paper_fwmav_pid_seeded.toml",
-                                  {"fidelity": "resolved", "dt": 0.0}),
-               "hexacopter_loops": ("paper_hexacopter.toml", {})}
+LOOP_GROUPS = {
+    "fwmav_averaged": ("paper_fwmav_pid_seeded.toml", {}),
+    "fwmav_resolved": ("paper_fwmav_pid_seeded.toml", {"fidelity": "resolved", "dt": 0.0}),
+    "hexacopter_loops": ("paper_hexacopter.toml", {}),
+}
 #: the config whose g.params the update and gradient groups use
 UPDATE_CONFIG = LOOP_GROUPS["fwmav_averaged"][0]
 
@@ -113,11 +119,12 @@ def g_params_overrides() -> dict[str, Any]:
 
 class Setup(NamedTuple):
     """A closed-loop group's plant, params, step, G section, scenarios and gust."""
+
     plant: object
     pp: object
     dt: float
     gcfg: dict
-    runs: list          # [(run_refs, with_gust)]
+    runs: list  # [(run_refs, with_gust)]
     gust: dict
 
 
@@ -134,8 +141,7 @@ def loop_setup(group: str) -> Setup:
     return Setup(plant, pp, dt, cfg["g"], runs, cfg["gust"])
 
 
-def g_for(setup: Setup, capacity: int,
-          g_mode: str) -> tuple[gcjax.Controller, gcjax.GParams]:
+def g_for(setup: Setup, capacity: int, g_mode: str) -> tuple[gcjax.Controller, gcjax.GParams]:
     """(controller, params stacked over channels) of the setup's G at this capacity, mode."""
     from sweeps import build
 
@@ -205,13 +211,15 @@ def bench_update(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
 
     buckets = capacity_buckets.ladder(w.capacity)
     (rules, _, _), ran_at, left = capacity_buckets.run_bucketed(run_at, buckets)
-    run_s, runs, cpu_s = median_time(lambda: capacity_buckets.run_bucketed(run_at, buckets),
-                                     repeats)
+    run_s, runs, cpu_s = median_time(
+        lambda: capacity_buckets.run_bucketed(run_at, buckets), repeats
+    )
     m = dict(programs[ran_at][1], run_s=run_s, runs_s=runs, run_cpu_s=cpu_s)
     for key in ("compile_s", "compile_cpu_s"):
         m[key] = sum(programs[c][1][key] for c in programs)
-    return dict(m, rules_final_mean=float(np.mean(np.asarray(rules))), ran_at=ran_at,
-                buckets_left=left)
+    return dict(
+        m, rules_final_mean=float(np.mean(np.asarray(rules))), ran_at=ran_at, buckets_left=left
+    )
 
 
 def bench_loop(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
@@ -240,13 +248,19 @@ def bench_grad(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     sc = tiled_scenarios(setup, w.batch)
 
     def cost_of(checkpoint):
-        sim = setups.flight(setup.plant, ctrl, horizon_steps=steps, dt=setup.dt,
-                            record_every=every, checkpoint=checkpoint)
+        sim = setups.flight(
+            setup.plant,
+            ctrl,
+            horizon_steps=steps,
+            dt=setup.dt,
+            record_every=every,
+            checkpoint=checkpoint,
+        )
 
         def cost(alpha, cp, sc):
-            tr = jax.vmap(sim, in_axes=(None, None, 0))(setup.pp, cp._replace(alpha_init=alpha),
-                                                        sc)
+            tr = jax.vmap(sim, in_axes=(None, None, 0))(setup.pp, cp._replace(alpha_init=alpha), sc)
             return jnp.mean(loop.rmse(tr))
+
         return cost
 
     args, plain = (cp.alpha_init, cp, sc), cost_of(False)
@@ -254,19 +268,38 @@ def bench_grad(w: Workload, steps: int, repeats: int) -> dict[str, Any]:
     grad, rev = measure(jax.grad(cost_of(True)), args, repeats)
     (_, g_fwd), m = measure(autodiff.value_and_grad(plain, "forward"), args, repeats)
     finite = bool(np.all(np.isfinite(np.asarray(grad))) and np.all(np.isfinite(np.asarray(g_fwd))))
-    m.update(forward_run_s=fwd["run_s"], forward_compile_s=fwd["compile_s"],
-             forward_peak_bytes=fwd["peak_bytes"], reverse_run_s=rev["run_s"],
-             reverse_compile_s=rev["compile_s"], reverse_peak_bytes=rev["peak_bytes"],
-             grad_over_forward=m["run_s"] / fwd["run_s"],
-             grad_over_forward_cpu=m["run_cpu_s"] / fwd["run_cpu_s"],
-             reverse_over_forward=rev["run_s"] / fwd["run_s"],
-             reverse_over_forward_cpu=rev["run_cpu_s"] / fwd["run_cpu_s"],
-             record_every=every, grad_finite=finite,
-             modes_agree=bool(np.allclose(np.asarray(grad), np.asarray(g_fwd), rtol=1e-3,
-                                          atol=1e-6)))
+    m.update(
+        forward_run_s=fwd["run_s"],
+        forward_compile_s=fwd["compile_s"],
+        forward_peak_bytes=fwd["peak_bytes"],
+        reverse_run_s=rev["run_s"],
+        reverse_compile_s=rev["compile_s"],
+        reverse_peak_bytes=rev["peak_bytes"],
+        grad_over_forward=m["run_s"] / fwd["run_s"],
+        grad_over_forward_cpu=m["run_cpu_s"] / fwd["run_cpu_s"],
+        reverse_over_forward=rev["run_s"] / fwd["run_s"],
+        reverse_over_forward_cpu=rev["run_cpu_s"] / fwd["run_cpu_s"],
+        record_every=every,
+        grad_finite=finite,
+        modes_agree=bool(np.allclose(np.asarray(grad), np.asarray(g_fwd), rtol=1e-3, atol=1e-6)),
+    )
     return m
 
 
-__all__ = ["DT_UPDATE", "Workload", "matrix", "default_steps", "scripted_signal", "LOOP_GROUPS",
-           "paper_config", "g_params_overrides", "Setup", "loop_setup", "g_for",
-           "tiled_scenarios", "bench_update", "bench_loop", "bench_grad"]
+__all__ = [
+    "DT_UPDATE",
+    "Workload",
+    "matrix",
+    "default_steps",
+    "scripted_signal",
+    "LOOP_GROUPS",
+    "paper_config",
+    "g_params_overrides",
+    "Setup",
+    "loop_setup",
+    "g_for",
+    "tiled_scenarios",
+    "bench_update",
+    "bench_loop",
+    "bench_grad",
+]

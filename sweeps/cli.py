@@ -5,6 +5,7 @@ open, execute, report) and one entry of `COMMANDS`; only the chosen module is im
 Bad input (any `InputError`, or a bad argument) exits with status 2 and one line on
 stderr; Ctrl-C exits with status 130 and one line saying what was kept and how to resume.
 """
+
 import argparse
 import importlib
 import sys
@@ -16,15 +17,21 @@ from gcjax.validate import InputError
 COMMANDS = {
     "paper": ("sweeps.paper", "the paper's comparison: PID, TS fuzzy and the G-controller"),
     "tune-pid": ("sweeps.tune", "find the PID baseline's gains offline (vmapped grid)"),
-    "tune-gamma": ("sweeps.tune_gamma", "find the G-controller's adaptation rates offline, "
-                   "by the PID's procedure and budget"),
+    "tune-gamma": (
+        "sweeps.tune_gamma",
+        "find the G-controller's adaptation rates offline, by the PID's procedure and budget",
+    ),
     "grid": ("sweeps.grid", "hyperparameter sweep over a grid, one compile"),
     "montecarlo": ("sweeps.montecarlo", "Monte Carlo wind robustness over N keys"),
-    "scenarios": ("sweeps.scenarios", "robustness suite: randomised plants, payload changes, "
-                  "faults, latency and dropouts"),
+    "scenarios": (
+        "sweeps.scenarios",
+        "robustness suite: randomised plants, payload changes, faults, latency and dropouts",
+    ),
     "grad": ("sweeps.grad", "gradients of a tracking cost w.r.t. the sliding gains, and tuning"),
-    "ablation": ("sweeps.ablation", "what each learning part is worth: variants, tuned "
-                 "baselines, held-out references"),
+    "ablation": (
+        "sweeps.ablation",
+        "what each learning part is worth: variants, tuned baselines, held-out references",
+    ),
     "bench": ("sweeps.bench", "throughput benchmark against the NumPy reference"),
 }
 
@@ -63,9 +70,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     chosen = next((a for a in argv if not a.startswith("-")), None)
     args = _parser(chosen if chosen in COMMANDS else None).parse_args(argv)
     from sweeps import execution
+
     execution.progress.reset()
     try:
         from sweeps import study
+
         return study.run(importlib.import_module(COMMANDS[args.command][0]).STUDY, args)
     except InputError as exc:
         print(f"error: {_one_line(exc)}", file=sys.stderr)

@@ -9,6 +9,7 @@ integers (1.5 is refused, not truncated), a float default finite numbers (nan an
 refused), a string strings, a list lists whose items have the kind of the default's
 items.
 """
+
 import copy
 import math
 import os
@@ -68,7 +69,7 @@ def _check_value(path, default, value):
         kinds = {_kind(d) for d in default}
         if len(kinds) == 1:
             item = default[0]
-            if kinds == {int}:      # a list of integer defaults: numbers are meant
+            if kinds == {int}:  # a list of integer defaults: numbers are meant
                 item = 0.0
             return [_check_value(f"{path}[{i}]", item, v) for i, v in enumerate(value)]
         return value
@@ -84,8 +85,7 @@ def _defaults(schema):
     return copy.deepcopy(schema)
 
 
-def merge(schema: dict[str, Any] | str, user: dict[str, Any],
-          prefix: str = "") -> dict[str, Any]:
+def merge(schema: dict[str, Any] | str, user: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """Return schema defaults updated by `user`, rejecting unknown keys and wrong types."""
     if schema == FREE:
         if not isinstance(user, dict):
@@ -121,8 +121,10 @@ def parse_set(item: str) -> tuple[list[str], Any]:
     except tomllib.TOMLDecodeError:
         value = raw.strip()
     if isinstance(value, dict):
-        raise ConfigError(f"--set {key}: a whole table is not replaced by --set; set its "
-                          f"keys one by one ({key}.KEY=VALUE)")
+        raise ConfigError(
+            f"--set {key}: a whole table is not replaced by --set; set its "
+            f"keys one by one ({key}.KEY=VALUE)"
+        )
     return [p.strip() for p in key.split(".")], value
 
 
@@ -131,8 +133,12 @@ def packaged(name: str) -> Path:
     return Path(str(resources.files("sweeps.configs").joinpath(name)))
 
 
-def load(schema: dict[str, Any] | str, path: Path | str | None = None,
-         sets: Iterable[str] = (), text: str | None = None) -> dict[str, Any]:
+def load(
+    schema: dict[str, Any] | str,
+    path: Path | str | None = None,
+    sets: Iterable[str] = (),
+    text: str | None = None,
+) -> dict[str, Any]:
     """Defaults <- TOML file (or `text`) <- `--set` overrides, all checked against `schema`."""
     user = {}
     if path is not None:
@@ -147,8 +153,11 @@ def read_toml(path: Path | str) -> dict[str, Any]:
 
     A bare file name that is not in the working folder names a packaged config
     (`--config paper_hexacopter_scratch.toml` works where the package is installed)."""
-    if not os.path.exists(path) and os.path.basename(path) == str(path) and \
-            packaged(str(path)).is_file():
+    if (
+        not os.path.exists(path)
+        and os.path.basename(path) == str(path)
+        and packaged(str(path)).is_file()
+    ):
         path = packaged(str(path))
     try:
         with open(path, "rb") as f:
@@ -180,8 +189,10 @@ def apply_sets(user: dict[str, Any], sets: Iterable[str]) -> dict[str, Any]:
         keys, value = parse_set(item)
         if _table_at(user, keys):
             key = ".".join(keys)
-            raise ConfigError(f"--set {key}: {key} is a table; a whole table is not replaced "
-                              f"by --set; set its keys one by one ({key}.KEY=VALUE)")
+            raise ConfigError(
+                f"--set {key}: {key} is a table; a whole table is not replaced "
+                f"by --set; set its keys one by one ({key}.KEY=VALUE)"
+            )
         patch = value
         for k in reversed(keys):
             patch = {k: patch}

@@ -5,6 +5,7 @@ An entry names the kind's config section, its labels, how it is built from the c
 and the projection box of its tunable fields. Nothing outside this module chooses by a
 controller's name (tests/test_kinds.py greps for that).
 """
+
 import math
 from types import MappingProxyType
 from collections.abc import Iterable
@@ -19,10 +20,10 @@ _INF = math.inf
 
 
 class ControllerKind(NamedTuple):
-    name: str          # its config section and its name in the studies
-    column: str        # its key in the paper job's results and tables
-    label: str         # in tables and plots
-    schema: Mapping    # its config section's schema (sweeps.config)
+    name: str  # its config section and its name in the studies
+    column: str  # its key in the paper job's results and tables
+    label: str  # in tables and plots
+    schema: Mapping  # its config section's schema (sweeps.config)
     #: (cfg, plant, dt) -> (controller, params stacked over channels); None: fitted
     build: Callable | None = None
     #: cfg -> (fields of one channel -> params): the host check of a swept point
@@ -35,7 +36,7 @@ class ControllerKind(NamedTuple):
     restore: Callable | None = None
     #: cfg -> None: host checks of its table (need_train: it must name training data)
     check: Callable = lambda cfg, need_train=False: None
-    learns: bool = False   # has the rule counters (n_grown, n_pruned, ...) in its state
+    learns: bool = False  # has the rule counters (n_grown, n_pruned, ...) in its state
     #: the gains an offline tuning (tune-pid, the ablation's baselines) searches over
     gains: tuple = ()
     #: tunable field -> (lo, hi, lo_open, hi_open), the projection box of a grad study
@@ -68,15 +69,26 @@ def _ts_restore(cfg):
     return ctrl, ts_fuzzy.TSParams
 
 
-G_BOUNDS = MappingProxyType({
-    "rho_a": (0.0, 1.0, True, False), "rho_b": (0.0, 1.0, True, True),
-    "g": (0.0, 1.0, False, False), "k_fs": (0.0, _INF, True, False),
-    "volume_power": (0.0, _INF, True, False), "prune_min_count": (0.0, _INF, False, False),
-    "k_win": (1.0, _INF, True, False), "eps": (0.0, 1.0, True, True),
-    "sigma_min": (0.0, _INF, True, False), "k_e": (0.0, _INF, False, False),
-    "merge_threshold": (0.0, 1.0, True, False), "g0": (0.0, _INF, True, False),
-    "gamma": (0.0, _INF, False, False), "nu": (0.0, _INF, False, False),
-    "u_arc_max": (0.0, _INF, True, False), "z_scale": (0.0, _INF, True, False)})
+G_BOUNDS = MappingProxyType(
+    {
+        "rho_a": (0.0, 1.0, True, False),
+        "rho_b": (0.0, 1.0, True, True),
+        "g": (0.0, 1.0, False, False),
+        "k_fs": (0.0, _INF, True, False),
+        "volume_power": (0.0, _INF, True, False),
+        "prune_min_count": (0.0, _INF, False, False),
+        "k_win": (1.0, _INF, True, False),
+        "eps": (0.0, 1.0, True, True),
+        "sigma_min": (0.0, _INF, True, False),
+        "k_e": (0.0, _INF, False, False),
+        "merge_threshold": (0.0, 1.0, True, False),
+        "g0": (0.0, _INF, True, False),
+        "gamma": (0.0, _INF, False, False),
+        "nu": (0.0, _INF, False, False),
+        "u_arc_max": (0.0, _INF, True, False),
+        "z_scale": (0.0, _INF, True, False),
+    }
+)
 
 
 def _build_pid(cfg, plant, dt):
@@ -92,17 +104,46 @@ def _ts_check(cfg, need_train=False):
 
 
 #: in the order the paper job runs them (a fitted kind after the one it is fitted on)
-REGISTRY = MappingProxyType({k.name: k for k in (
-    ControllerKind("pid", "pid", "PID", build.PID_SCHEMA, _build_pid, _pid_check,
-                   gains=("kp", "ki", "kd"),
-                   bounds=MappingProxyType({"tau_d": (0.0, _INF, False, False),
-                                            "u_max": (0.0, _INF, True, False)})),
-    ControllerKind("ts", "ts_fuzzy", "TS fuzzy", build.TS_SCHEMA, fitted_on="pid",
-                   fit=_ts_fit, restore=_ts_restore, check=_ts_check),
-    ControllerKind("g", "g_controller", "G-controller", build.G_SCHEMA, _build_g, _g_check,
-                   learns=True, bounds=G_BOUNDS,
-                   coupled_bounds=MappingProxyType({"alpha_init": ("alpha_min", "alpha_max")})),
-)})
+REGISTRY = MappingProxyType(
+    {
+        k.name: k
+        for k in (
+            ControllerKind(
+                "pid",
+                "pid",
+                "PID",
+                build.PID_SCHEMA,
+                _build_pid,
+                _pid_check,
+                gains=("kp", "ki", "kd"),
+                bounds=MappingProxyType(
+                    {"tau_d": (0.0, _INF, False, False), "u_max": (0.0, _INF, True, False)}
+                ),
+            ),
+            ControllerKind(
+                "ts",
+                "ts_fuzzy",
+                "TS fuzzy",
+                build.TS_SCHEMA,
+                fitted_on="pid",
+                fit=_ts_fit,
+                restore=_ts_restore,
+                check=_ts_check,
+            ),
+            ControllerKind(
+                "g",
+                "g_controller",
+                "G-controller",
+                build.G_SCHEMA,
+                _build_g,
+                _g_check,
+                learns=True,
+                bounds=G_BOUNDS,
+                coupled_bounds=MappingProxyType({"alpha_init": ("alpha_min", "alpha_max")}),
+            ),
+        )
+    }
+)
 #: the kinds built from their own config section (a study may sweep their params)
 BUILT = tuple(n for n, k in REGISTRY.items() if k.build is not None)
 BY_COLUMN = MappingProxyType({k.column: k for k in REGISTRY.values()})
@@ -115,10 +156,16 @@ def built(name: str, key: str) -> ControllerKind:
 
 def check_names(names: Any, key: str) -> list[str]:
     """A non-empty list of distinct registered names."""
-    if (not isinstance(names, list) or not names or any(c not in REGISTRY for c in names)
-            or len(set(names)) != len(names)):
-        raise ConfigError(f"config key {key} = {names!r}: must be a list of distinct names "
-                          f"from {', '.join(REGISTRY)}")
+    if (
+        not isinstance(names, list)
+        or not names
+        or any(c not in REGISTRY for c in names)
+        or len(set(names)) != len(names)
+    ):
+        raise ConfigError(
+            f"config key {key} = {names!r}: must be a list of distinct names "
+            f"from {', '.join(REGISTRY)}"
+        )
     return names
 
 
@@ -138,5 +185,13 @@ def fit_info(fitted: Mapping[str, Any]) -> dict[str, Any]:
     return {n: fitted.get(n) for n, k in REGISTRY.items() if k.fitted_on}
 
 
-__all__ = ["ControllerKind", "REGISTRY", "BUILT", "BY_COLUMN", "built", "check_names",
-           "needs", "fit_info"]
+__all__ = [
+    "ControllerKind",
+    "REGISTRY",
+    "BUILT",
+    "BY_COLUMN",
+    "built",
+    "check_names",
+    "needs",
+    "fit_info",
+]

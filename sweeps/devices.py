@@ -1,6 +1,7 @@
 """Devices and compiles of a study: `jax.distributed` set-up, the batch mesh of every
 visible device, global arrays from host rows, padding a batch to whole chunks, trace
 counts and one-compile checks."""
+
 import argparse
 import os
 import time
@@ -21,14 +22,28 @@ from sweeps.config import ConfigError
 
 def add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("multi-host (docs/scaling.md)")
-    g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize before anything runs")
-    g.add_argument("--coordinator", default=None,
-                   help="coordinator host:port (default: $JAX_COORDINATOR_ADDRESS, or auto-detect)")
-    g.add_argument("--num-processes", type=int, default=None,
-                   help="number of processes (default: $JAX_NUM_PROCESSES, or auto-detect)")
-    g.add_argument("--process-id", type=int, default=None,
-                   help="this process's id (default: $JAX_PROCESS_ID, or auto-detect)")
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize before anything runs",
+    )
+    g.add_argument(
+        "--coordinator",
+        default=None,
+        help="coordinator host:port (default: $JAX_COORDINATOR_ADDRESS, or auto-detect)",
+    )
+    g.add_argument(
+        "--num-processes",
+        type=int,
+        default=None,
+        help="number of processes (default: $JAX_NUM_PROCESSES, or auto-detect)",
+    )
+    g.add_argument(
+        "--process-id",
+        type=int,
+        default=None,
+        help="this process's id (default: $JAX_PROCESS_ID, or auto-detect)",
+    )
 
 
 def _env_int(name):
@@ -81,8 +96,10 @@ def to_host(tree: Any) -> Any:
     """Fetch a (possibly multi-process) result to host numpy on every process."""
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
-        return jax.tree_util.tree_map(np.asarray,
-                                      multihost_utils.process_allgather(tree, tiled=True))
+
+        return jax.tree_util.tree_map(
+            np.asarray, multihost_utils.process_allgather(tree, tiled=True)
+        )
     return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
 
 
@@ -99,6 +116,7 @@ class TraceCounter:
         def traced(*args):
             self.count += 1
             return fn(*args)
+
         return traced
 
     def check(self, name: str, limit: int = 1) -> None:
@@ -106,10 +124,13 @@ class TraceCounter:
             raise RuntimeError(f"{name} was traced {self.count} times (at most {limit} allowed)")
 
 
-def compile_once(fn: Callable[..., Any], example_args: Sequence[Any],
-                 in_shardings: Sharding | tuple[Sharding, ...] | None,
-                 out_shardings: Sharding | tuple[Sharding, ...] | None,
-                 name: str = "fn") -> tuple[Compiled, TraceCounter, float]:
+def compile_once(
+    fn: Callable[..., Any],
+    example_args: Sequence[Any],
+    in_shardings: Sharding | tuple[Sharding, ...] | None,
+    out_shardings: Sharding | tuple[Sharding, ...] | None,
+    name: str = "fn",
+) -> tuple[Compiled, TraceCounter, float]:
     """Trace and compile `fn` ahead of time for `example_args` (arrays or ShapeDtypeStructs).
 
     Returns (compiled, counter, seconds). The compiled object never retraces; the
@@ -133,14 +154,18 @@ def memory_bytes(compiled: Compiled) -> dict:
         return {}
     if m is None:
         return {}
-    return {"argument": int(m.argument_size_in_bytes), "output": int(m.output_size_in_bytes),
-            "temp": int(m.temp_size_in_bytes)}
+    return {
+        "argument": int(m.argument_size_in_bytes),
+        "output": int(m.output_size_in_bytes),
+        "temp": int(m.temp_size_in_bytes),
+    }
 
 
 def abstract(tree: Any, sharding: Sharding) -> Any:
     """ShapeDtypeStructs of `tree`'s leaves with `sharding`."""
     return jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sharding), tree)
+        lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sharding), tree
+    )
 
 
 # --------------------------------------------------------------------------- chunks
@@ -152,12 +177,14 @@ def rows(tree: Any, start: int, stop: int) -> Any:
 
 def pad_rows(tree: Any, n: int) -> Any:
     """Pad the leading axis to `n` rows by repeating the last row (valid values, dropped later)."""
+
     def pad(x):
         x = np.asarray(x)
         extra = n - x.shape[0]
         if extra <= 0:
             return x
         return np.concatenate([x, np.repeat(x[-1:], extra, axis=0)], axis=0)
+
     return jax.tree_util.tree_map(pad, tree)
 
 

@@ -1,6 +1,7 @@
 """The study folders' files: atomic writes (temporary file, fsync, `os.replace`), JSON
 and .npz readers that name a damaged file, content fingerprints, the run's versions and
 git revision, and the one summary.json shape every command writes."""
+
 import hashlib
 import io
 import json
@@ -103,8 +104,10 @@ def remove_temp_files(out_dir: Path | str) -> list:
                 except OSError:
                     pass
     if removed:
-        note(f"removed {len(removed)} leftover temporary file(s) of an interrupted write "
-             f"in {out_dir} ({', '.join(sorted(removed)[:3])})")
+        note(
+            f"removed {len(removed)} leftover temporary file(s) of an interrupted write "
+            f"in {out_dir} ({', '.join(sorted(removed)[:3])})"
+        )
     return removed
 
 
@@ -159,12 +162,18 @@ def _git_revision(here=None):
     """{commit, dirty} of the checkout at `here` (default: this package's), None outside one."""
     here = here or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                             text=True, timeout=10)
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10
+        )
         if rev.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=here, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return {"commit": rev.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
         return None
@@ -173,6 +182,7 @@ def _git_revision(here=None):
 def _version(module):
     try:
         from importlib import metadata
+
         return metadata.version(module)
     except Exception:  # noqa: BLE001 - not installed as a distribution
         mod = sys.modules.get(module)
@@ -182,11 +192,16 @@ def _version(module):
 def run_info() -> dict:
     """Versions, git revision, devices and processes of this run (for summary.json)."""
     import jaxlib
+
     return {
         "python": platform.python_version(),
-        "versions": {"jax": jax.__version__, "jaxlib": jaxlib.__version__,
-                     "numpy": np.__version__, "optax": _version("optax"),
-                     "gcjax": _version("gcjax")},
+        "versions": {
+            "jax": jax.__version__,
+            "jaxlib": jaxlib.__version__,
+            "numpy": np.__version__,
+            "optax": _version("optax"),
+            "gcjax": _version("gcjax"),
+        },
         "git": _git_revision(),
         "devices": [str(d) for d in jax.devices()],
         "platform": jax.devices()[0].platform,
@@ -200,26 +215,43 @@ def run_info() -> dict:
 def study_id(command: str, cfg: dict[str, Any], **options: Any) -> str:
     """A study's identity: its command, config and the command-line options that change
     what it computes (where it writes and whether it plots are not part of it)."""
-    return fingerprint({"command": command, **options,
-                        "config": {k: v for k, v in cfg.items() if k != "output"}})
+    return fingerprint(
+        {"command": command, **options, "config": {k: v for k, v in cfg.items() if k != "output"}}
+    )
 
 
-def write_study_record(out_dir: Path | str, command: str, cfg: dict[str, Any],
-                       **options: Any) -> str:
+def write_study_record(
+    out_dir: Path | str, command: str, cfg: dict[str, Any], **options: Any
+) -> str:
     """config.json (the resolved config) and study.json (command, options, study id), the
     first files of every study's folder; returns the study id."""
     sid = study_id(command, cfg, **options)
     atomic_write_json(os.path.join(out_dir, "config.json"), cfg)
-    atomic_write_json(os.path.join(out_dir, "study.json"),
-                      {"command": command, **options, "study_id": sid})
+    atomic_write_json(
+        os.path.join(out_dir, "study.json"), {"command": command, **options, "study_id": sid}
+    )
     return sid
 
 
-def summary(command: str, cfg: dict[str, Any], results: dict[str, Any], timings: dict[str, Any],
-            traces: dict[str, int], **run: Any) -> dict[str, Any]:
+def summary(
+    command: str,
+    cfg: dict[str, Any],
+    results: dict[str, Any],
+    timings: dict[str, Any],
+    traces: dict[str, int],
+    **run: Any,
+) -> dict[str, Any]:
     """The summary.json of every command: `results` (what was computed) and `run` (the
     command, its config, `run_info`, wall and compile times, trace counts, and `run`'s
     extra keys)."""
-    return {"results": results,
-            "run": {"command": command, "config": cfg, **run_info(), "timings_s": timings,
-                    "traces": traces, **run}}
+    return {
+        "results": results,
+        "run": {
+            "command": command,
+            "config": cfg,
+            **run_info(),
+            "timings_s": timings,
+            "traces": traces,
+            **run,
+        },
+    }

@@ -1,6 +1,7 @@
 """A study's output folder: its layout, the checks before anything is written, the
 single-writer lock (a live writer refuses, a stale lock is replaced), the refusal to
 overwrite a finished study, and what has been kept so far (the Ctrl-C line)."""
+
 import atexit
 import json
 import os
@@ -90,7 +91,7 @@ def _owner(path):
 
 def _alive(owner):
     if owner.get("host") != platform.node():
-        return True                   # another host's process cannot be checked from here
+        return True  # another host's process cannot be checked from here
     pid = owner["pid"]
     try:
         os.kill(pid, 0)
@@ -107,7 +108,7 @@ def _live_owner(path):
     if not os.path.exists(path):
         return None
     owner = _owner(path)
-    if owner is None:                 # being written this instant, or garbage
+    if owner is None:  # being written this instant, or garbage
         try:
             young = time.time() - os.path.getmtime(path) < 5.0
         except OSError:
@@ -120,9 +121,11 @@ def check_unlocked(out_dir: Path | str, flag: str = "--out") -> None:
     """Refuse a folder whose lock is held by a live process (another writer)."""
     owner = _live_owner(os.path.join(out_dir, LOCK))
     if owner is not None:
-        raise ConfigError(f"{flag} {out_dir}: in use by process {owner['pid']} on "
-                          f"{owner['host']} (lock {os.path.join(out_dir, LOCK)}); wait for it "
-                          f"to finish")
+        raise ConfigError(
+            f"{flag} {out_dir}: in use by process {owner['pid']} on "
+            f"{owner['host']} (lock {os.path.join(out_dir, LOCK)}); wait for it "
+            f"to finish"
+        )
 
 
 def acquire_lock(out_dir: Path | str, flag: str = "--out") -> str:
@@ -137,8 +140,10 @@ def acquire_lock(out_dir: Path | str, flag: str = "--out") -> str:
         except FileExistsError:
             check_unlocked(out_dir, flag)
             owner = _owner(path) or {}
-            note(f"{path}: stale lock of process {owner.get('pid', '?')} (no longer running) "
-                 f"replaced")
+            note(
+                f"{path}: stale lock of process {owner.get('pid', '?')} (no longer running) "
+                f"replaced"
+            )
             try:
                 os.remove(path)
             except FileNotFoundError:
@@ -189,5 +194,7 @@ def stop_on_exists(out_dir: Path | str, resume: bool) -> None:
     # `studies.open_study` writes study.json before a study writes anything of its own
     markers = ("study.json", os.path.join(CHUNK_DIR, INDEX), "summary.json")
     if any(os.path.exists(os.path.join(out_dir, m)) for m in markers):
-        raise ConfigError(f"--out {out_dir}: already holds a study (pass --resume {out_dir} "
-                          f"to continue it, or choose another folder)")
+        raise ConfigError(
+            f"--out {out_dir}: already holds a study (pass --resume {out_dir} "
+            f"to continue it, or choose another folder)"
+        )

@@ -4,6 +4,7 @@ Central differences at h and h/2 from the compiled forward cost, and the status 
 entry: "ok", "MISMATCH", or why the comparison says nothing (the rule structure moved
 within ±h, or the cost is not smooth there).
 """
+
 from typing import TYPE_CHECKING, Any
 
 import jax.numpy as jnp
@@ -11,7 +12,7 @@ import numpy as np
 
 from sweeps import execution
 
-if TYPE_CHECKING:                 # sweeps.grad imports this module
+if TYPE_CHECKING:  # sweeps.grad imports this module
     from sweeps.grad import Evaluator
 
 
@@ -21,8 +22,9 @@ def fd_steps(theta0: np.ndarray, scales: np.ndarray, rel: float) -> np.ndarray:
     return rel * scales
 
 
-def fd_check(ev: "Evaluator", theta0: np.ndarray, h: np.ndarray,
-             quiet: bool) -> tuple[list[dict[str, Any]], float]:
+def fd_check(
+    ev: "Evaluator", theta0: np.ndarray, h: np.ndarray, quiet: bool
+) -> tuple[list[dict[str, Any]], float]:
     """Central differences at h and h/2 for every entry, from the compiled forward.
 
     Returns per-entry dicts (fd, fd_half, h, structure_same: the discrete structure of
@@ -34,10 +36,12 @@ def fd_check(ev: "Evaluator", theta0: np.ndarray, h: np.ndarray,
         return all(np.array_equal(a[k], b[k]) for k in a)
 
     from tqdm import tqdm
+
     base_cost, base_sig = at(theta0)
     out = []
-    for j in tqdm(range(len(theta0)), desc="fd", unit="param",
-                  disable=quiet or not execution.is_writer()):
+    for j in tqdm(
+        range(len(theta0)), desc="fd", unit="param", disable=quiet or not execution.is_writer()
+    ):
         vals, sigs = [], []
         for step in (h[j], h[j] / 2):
             for sign in (1.0, -1.0):
@@ -46,14 +50,20 @@ def fd_check(ev: "Evaluator", theta0: np.ndarray, h: np.ndarray,
                 c, sig = at(t)
                 vals.append(c)
                 sigs.append(sig)
-        out.append({"fd": float((vals[0] - vals[1]) / (2 * h[j])),
-                    "fd_half": float((vals[2] - vals[3]) / h[j]), "h": float(h[j]),
-                    "structure_same": bool(same(base_sig, sigs[0]) and same(base_sig, sigs[1]))})
+        out.append(
+            {
+                "fd": float((vals[0] - vals[1]) / (2 * h[j])),
+                "fd_half": float((vals[2] - vals[3]) / h[j]),
+                "h": float(h[j]),
+                "structure_same": bool(same(base_sig, sigs[0]) and same(base_sig, sigs[1])),
+            }
+        )
     return out, base_cost
 
 
-def classify(g: float, fd: float, fd_half: float, structure_same: bool, tol: float,
-             g_scale: float) -> tuple[float, str]:
+def classify(
+    g: float, fd: float, fd_half: float, structure_same: bool, tol: float, g_scale: float
+) -> tuple[float, str]:
     """(relative error, status) of one entry's gradient against its central difference."""
     denom = max(abs(g), abs(fd), 1e-3 * g_scale, 1e-300)
     rel = abs(g - fd) / denom

@@ -6,6 +6,7 @@ their paths inside the run (`studies.apply_paths`). Output: results.csv (one row
 run), points.csv (one row per parameter point, averaged over references and keys),
 summary.json, and plots (a heatmap for a 2-D grid, lines for 1-D). docs/studies.md.
 """
+
 import argparse
 import itertools
 import math
@@ -25,14 +26,13 @@ from sweeps.config import ConfigError
 from sweeps.study import chunked
 
 GRID_SCHEMA = {
-    "controller": "g",            # the controller every run uses (controller_kinds.BUILT)
-    "mode": "product",            # product (a grid) | zip (explicit lists, equal lengths)
-    "axes": [],                   # [[grid.axes]] tables: path + values, or start/stop/num/scale
-    "references": ["sq01_a4"],    # reference ids crossed with the points
-    "seeds": 1,                   # wind keys (Dryden and sensor noise) crossed with the points
+    "controller": "g",  # the controller every run uses (controller_kinds.BUILT)
+    "mode": "product",  # product (a grid) | zip (explicit lists, equal lengths)
+    "axes": [],  # [[grid.axes]] tables: path + values, or start/stop/num/scale
+    "references": ["sq01_a4"],  # reference ids crossed with the points
+    "seeds": 1,  # wind keys (Dryden and sensor noise) crossed with the points
 }
-SCHEMA = studies.base_schema(("grid", GRID_SCHEMA),
-                             ("execution", studies.TIMED_EXECUTION_SCHEMA))
+SCHEMA = studies.base_schema(("grid", GRID_SCHEMA), ("execution", studies.TIMED_EXECUTION_SCHEMA))
 _AXIS_KEYS = ("path", "values", "start", "stop", "num", "scale")
 
 
@@ -43,19 +43,26 @@ def axis_values(axis: Any, where: str) -> list[float]:
         raise ConfigError(f"config key {where} = {axis!r}: must be a table")
     extra = sorted(set(axis) - set(_AXIS_KEYS))
     if extra:
-        raise ConfigError(f"config key {where}.{extra[0]}: unknown (allowed here: "
-                          f"{', '.join(_AXIS_KEYS)})")
+        raise ConfigError(
+            f"config key {where}.{extra[0]}: unknown (allowed here: {', '.join(_AXIS_KEYS)})"
+        )
     if "path" not in axis:
         raise ConfigError(f"config key {where}.path: missing")
     if "values" in axis:
         if any(k in axis for k in ("start", "stop", "num", "scale")):
             raise ConfigError(f"config key {where}: give values or start/stop/num, not both")
         vals = axis["values"]
-        if not isinstance(vals, list) or not vals or not all(
+        if (
+            not isinstance(vals, list)
+            or not vals
+            or not all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                for v in vals):
-            raise ConfigError(f"config key {where}.values = {vals!r}: must be a non-empty "
-                              f"list of finite numbers")
+                for v in vals
+            )
+        ):
+            raise ConfigError(
+                f"config key {where}.values = {vals!r}: must be a non-empty list of finite numbers"
+            )
         return [float(v) for v in vals]
     for k in ("start", "stop", "num"):
         if k not in axis:
@@ -72,13 +79,14 @@ def axis_values(axis: Any, where: str) -> list[float]:
     lo, hi = float(axis["start"]), float(axis["stop"])
     if scale == "log":
         if lo <= 0 or hi <= 0:
-            raise ConfigError(f"config key {where}: scale = \"log\" needs start, stop > 0")
+            raise ConfigError(f'config key {where}: scale = "log" needs start, stop > 0')
         return [float(v) for v in np.geomspace(lo, hi, num)]
     return [float(v) for v in np.linspace(lo, hi, num)]
 
 
-def plan(cfg: dict[str, Any],
-         setup: studies.Setup) -> tuple[list[studies.ParamPath], np.ndarray, list[list[float]]]:
+def plan(
+    cfg: dict[str, Any], setup: studies.Setup
+) -> tuple[list[studies.ParamPath], np.ndarray, list[list[float]]]:
     """(paths, points [P, n_paths], axis value lists) of the grid section, checked."""
     g = cfg["grid"]
     if g["mode"] not in ("product", "zip"):
@@ -99,8 +107,10 @@ def plan(cfg: dict[str, Any],
     if g["mode"] == "zip":
         lengths = {len(v) for v in values}
         if len(lengths) != 1:
-            raise ConfigError(f"config key grid.axes: mode = \"zip\" needs equal lengths "
-                              f"(got {[len(v) for v in values]})")
+            raise ConfigError(
+                f'config key grid.axes: mode = "zip" needs equal lengths '
+                f"(got {[len(v) for v in values]})"
+            )
         points = list(zip(*values))
     else:
         points = list(itertools.product(*values))
@@ -109,9 +119,13 @@ def plan(cfg: dict[str, Any],
     return paths, np.asarray(points, float), values
 
 
-def make_chunk_fn(setup: studies.Setup, paths: list[studies.ParamPath], wind_params: WindParams,
-                  events: loop.ScenarioEvents | None = None,
-                  max_latency: int = 0) -> execution.TimeSplit:
+def make_chunk_fn(
+    setup: studies.Setup,
+    paths: list[studies.ParamPath],
+    wind_params: WindParams,
+    events: loop.ScenarioEvents | None = None,
+    max_latency: int = 0,
+) -> execution.TimeSplit:
     """Each row: its point's values written at their paths, one run, its metrics.
     events: the neutral loop.ScenarioEvents every run starts from (events.* / sensing.*
     paths), else None."""
@@ -145,16 +159,29 @@ def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
         raise ConfigError(f"config key grid.seeds = {seeds!r}: must be an integer >= 1")
     ref_params = [studies.reference_params(setup, r, f"grid.references ({r})") for r in refs]
     wind_params = studies.scenario_wind(cfg)
-    events = (studies.neutral_events(setup)
-              if any(p.section in studies.EVENT_SECTIONS for p in paths) else None)
-    return {"setup": setup, "paths": paths, "points": points, "axis_vals": axis_vals,
-            "segments": segments, "refs": refs, "seeds": seeds, "ref_params": ref_params,
-            "wind_params": wind_params, "events": events,
-            "max_latency": studies.max_latency(paths, points)}
+    events = (
+        studies.neutral_events(setup)
+        if any(p.section in studies.EVENT_SECTIONS for p in paths)
+        else None
+    )
+    return {
+        "setup": setup,
+        "paths": paths,
+        "points": points,
+        "axis_vals": axis_vals,
+        "segments": segments,
+        "refs": refs,
+        "seeds": seeds,
+        "ref_params": ref_params,
+        "wind_params": wind_params,
+        "events": events,
+        "max_latency": studies.max_latency(paths, points),
+    }
 
 
-def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0,
-              segment_delay: float = 0.0) -> dict[str, Any] | None:
+def run_study(
+    study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0, segment_delay: float = 0.0
+) -> dict[str, Any] | None:
     """Run the grid of an opened study; returns the summary's results section."""
     t0 = time.perf_counter()
     cfg = study.cfg
@@ -167,17 +194,27 @@ def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0
     n = P * R * S
     i_pt, i_ref, i_seed = np.unravel_index(np.arange(n), (P, R, S))
     dtype = np.asarray(jnp.asarray(0.0)).dtype
-    batch = {"values": points[i_pt].astype(dtype),
-             "ref": studies.stack_host([ref_params[i] for i in i_ref]),
-             "key": keys[i_seed]}
+    batch = {
+        "values": points[i_pt].astype(dtype),
+        "ref": studies.stack_host([ref_params[i] for i in i_ref]),
+        "key": keys[i_seed],
+    }
     n_ch = len(setup.channels)
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((n_ch,), dtype))
     t_setup = time.perf_counter() - t0
 
     fn = make_chunk_fn(setup, paths, wind_params, pl["events"], pl["max_latency"])
-    res, info = studies.run_chunks(study, fn, batch, shared, segments, "grid",
-                                   quiet=quiet, chunk_delay=chunk_delay,
-                                   segment_delay=segment_delay)
+    res, info = studies.run_chunks(
+        study,
+        fn,
+        batch,
+        shared,
+        segments,
+        "grid",
+        quiet=quiet,
+        chunk_delay=chunk_delay,
+        segment_delay=segment_delay,
+    )
     t1 = time.perf_counter()
     cols = {"run": np.arange(n)}
     for j, p in enumerate(paths):
@@ -192,10 +229,14 @@ def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0
         results = summarize(study, paths, points, axis_vals, refs, S, res, cfg["grid"]["mode"])
         if studies.plots_enabled(study):
             plot(study.out_dir, paths, points, axis_vals, refs, S, res, cfg["grid"]["mode"])
-        timings = {"setup": t_setup, "compile": info["compile_s"], "chunks": info["run_s"],
-                   "write": time.perf_counter() - t1, "wall": time.perf_counter() - t0}
-        studies.write_summary(study, "grid", results, timings, info["traces_by_fn"],
-                              chunks=info)
+        timings = {
+            "setup": t_setup,
+            "compile": info["compile_s"],
+            "chunks": info["run_s"],
+            "write": time.perf_counter() - t1,
+            "wall": time.perf_counter() - t0,
+        }
+        studies.write_summary(study, "grid", results, timings, info["traces_by_fn"], chunks=info)
         results["execution"] = info
     return results
 
@@ -214,9 +255,16 @@ def _mean_ok(v, axis):
     return np.where(n > 0, np.nansum(v, axis=axis) / np.maximum(n, 1), np.nan)
 
 
-def summarize(study: studies.Opened, paths: list[studies.ParamPath], points: np.ndarray,
-              axis_vals: list[list[float]], refs: list[str], S: int,
-              res: dict[str, np.ndarray], mode: str) -> dict[str, Any]:
+def summarize(
+    study: studies.Opened,
+    paths: list[studies.ParamPath],
+    points: np.ndarray,
+    axis_vals: list[list[float]],
+    refs: list[str],
+    S: int,
+    res: dict[str, np.ndarray],
+    mode: str,
+) -> dict[str, Any]:
     P, R = len(points), len(refs)
     rmse = _per_point(res, "rmse", P, R, S)
     rules = _per_point(res, "final_rules", P, R, S)
@@ -224,23 +272,36 @@ def summarize(study: studies.Opened, paths: list[studies.ParamPath], points: np.
     ok_rmse = np.where(failed, np.nan, rmse)
     mean_rmse = _mean_ok(ok_rmse, (1, 2))
     cols = {p.text: points[:, j] for j, p in enumerate(paths)}
-    cols.update(rmse_mean=mean_rmse, final_rules_mean=rules.mean(axis=(1, 2)),
-                n_failed=failed.sum(axis=(1, 2)))
+    cols.update(
+        rmse_mean=mean_rmse,
+        final_rules_mean=rules.mean(axis=(1, 2)),
+        n_failed=failed.sum(axis=(1, 2)),
+    )
     for i, r in enumerate(refs):
         cols[f"rmse.{r}"] = _mean_ok(ok_rmse[:, i], (1,))
     studies.write_csv(os.path.join(study.out_dir, "points.csv"), cols)
     finite = np.isfinite(mean_rmse)
     best = int(np.nanargmin(np.where(finite, mean_rmse, np.nan))) if finite.any() else None
-    return {"n_runs": int(P * R * S), "n_points": int(P), "references": refs, "seeds": int(S),
-            "mode": mode, "paths": [p.text for p in paths],
-            "axes": {p.text: v for p, v in zip(paths, axis_vals)},
-            "n_failed": int(failed.sum()),
-            "best": None if best is None else {
-                "point": {p.text: float(points[best, j]) for j, p in enumerate(paths)},
-                "rmse_mean": float(mean_rmse[best]),
-                "final_rules_mean": float(rules[best].mean())},
-            "rmse_mean_range": [float(np.nanmin(mean_rmse)), float(np.nanmax(mean_rmse))]
-            if finite.any() else None}
+    return {
+        "n_runs": int(P * R * S),
+        "n_points": int(P),
+        "references": refs,
+        "seeds": int(S),
+        "mode": mode,
+        "paths": [p.text for p in paths],
+        "axes": {p.text: v for p, v in zip(paths, axis_vals)},
+        "n_failed": int(failed.sum()),
+        "best": None
+        if best is None
+        else {
+            "point": {p.text: float(points[best, j]) for j, p in enumerate(paths)},
+            "rmse_mean": float(mean_rmse[best]),
+            "final_rules_mean": float(rules[best].mean()),
+        },
+        "rmse_mean_range": [float(np.nanmin(mean_rmse)), float(np.nanmax(mean_rmse))]
+        if finite.any()
+        else None,
+    }
 
 
 def _log_axis(vals):
@@ -248,9 +309,16 @@ def _log_axis(vals):
     return bool(np.all(v > 0) and v.max() / v.min() > 20)
 
 
-def plot(out_dir: Path | str, paths: list[studies.ParamPath], points: np.ndarray,
-         axis_vals: list[list[float]], refs: list[str], S: int, res: dict[str, np.ndarray],
-         mode: str) -> None:
+def plot(
+    out_dir: Path | str,
+    paths: list[studies.ParamPath],
+    points: np.ndarray,
+    axis_vals: list[list[float]],
+    refs: list[str],
+    S: int,
+    res: dict[str, np.ndarray],
+    mode: str,
+) -> None:
     """Heatmap (2-D product grid) or lines (1-D) of RMSE and final rule count."""
     plt = studies.pyplot()
     P, R = len(points), len(refs)
@@ -260,8 +328,10 @@ def plot(out_dir: Path | str, paths: list[studies.ParamPath], points: np.ndarray
     if len(paths) == 2 and mode == "product":
         n0, n1 = len(axis_vals[0]), len(axis_vals[1])
         fig, axs = plt.subplots(1, 2, figsize=(11, 4.5))
-        for ax, data, title in ((axs[0], rmse.mean(axis=(1, 2)), "RMSE (mean over runs)"),
-                                (axs[1], rules.mean(axis=(1, 2)), "final rule count (mean)")):
+        for ax, data, title in (
+            (axs[0], rmse.mean(axis=(1, 2)), "RMSE (mean over runs)"),
+            (axs[1], rules.mean(axis=(1, 2)), "final rule count (mean)"),
+        ):
             img = ax.imshow(data.reshape(n0, n1), origin="lower", aspect="auto", cmap="viridis")
             fig.colorbar(img, ax=ax)
             ax.set_xticks(range(n1), [f"{v:.3g}" for v in axis_vals[1]], rotation=45)
@@ -271,8 +341,15 @@ def plot(out_dir: Path | str, paths: list[studies.ParamPath], points: np.ndarray
             ax.set_title(title)
             for a in range(n0):
                 for b in range(n1):
-                    ax.text(b, a, f"{data.reshape(n0, n1)[a, b]:.3g}", ha="center",
-                            va="center", fontsize=7, color="w")
+                    ax.text(
+                        b,
+                        a,
+                        f"{data.reshape(n0, n1)[a, b]:.3g}",
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="w",
+                    )
         fig.tight_layout()
         fig.savefig(os.path.join(out_dir, "plots", "heatmap.png"), dpi=120)
         plt.close(fig)
@@ -295,11 +372,13 @@ def plot(out_dir: Path | str, paths: list[studies.ParamPath], points: np.ndarray
 
 def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
     best = results["best"]
-    print(f"grid: {results['n_runs']} runs ({results['n_points']} points) -> "
-          f"{study.out_dir}; best {best['point'] if best else None} "
-          f"RMSE {best['rmse_mean'] if best else float('nan'):.4g}; "
-          f"compile {results['execution']['compile_s']:.1f} s, "
-          f"chunks {results['execution']['run_s']:.1f} s")
+    print(
+        f"grid: {results['n_runs']} runs ({results['n_points']} points) -> "
+        f"{study.out_dir}; best {best['point'] if best else None} "
+        f"RMSE {best['rmse_mean'] if best else float('nan'):.4g}; "
+        f"compile {results['execution']['compile_s']:.1f} s, "
+        f"chunks {results['execution']['run_s']:.1f} s"
+    )
 
 
 STUDY = chunked("grid", SCHEMA, prepare, run_study, _report)

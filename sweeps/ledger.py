@@ -6,6 +6,7 @@ A file is kept only if it is indexed and intact (present, its digest matching); 
 damaged one is named in one line and recomputed. The index is rewritten (atomically)
 after every file it lists, so it never names a file that was not completely written.
 """
+
 import dataclasses
 import os
 from collections.abc import Iterable
@@ -17,8 +18,14 @@ import numpy as np
 from jax.tree_util import PyTreeDef
 
 from sweeps.config import ConfigError
-from sweeps.files import (atomic_savez, atomic_write_json, load_npz, note, read_json_checked,
-                          sha256_file)
+from sweeps.files import (
+    atomic_savez,
+    atomic_write_json,
+    load_npz,
+    note,
+    read_json_checked,
+    sha256_file,
+)
 from sweeps.folders import CHUNK_DIR, INDEX
 
 
@@ -30,8 +37,10 @@ def chunk_path(out_dir: Path | str, i: int) -> str:
     return os.path.join(out_dir, CHUNK_DIR, chunk_name(i))
 
 
-_HINTS = {"chunk_rows": "chunk_rows = chunk_size x devices",
-          "n_segments": "n_segments = horizon / execution.time_chunk"}
+_HINTS = {
+    "chunk_rows": "chunk_rows = chunk_size x devices",
+    "n_segments": "n_segments = horizon / execution.time_chunk",
+}
 
 
 def read_index(out_dir: Path | str, expect: dict[str, Any]) -> dict[str, Any] | None:
@@ -47,16 +56,20 @@ def read_index(out_dir: Path | str, expect: dict[str, Any]) -> dict[str, Any] | 
         if not isinstance(index.get("done", []), list):
             raise ConfigError("done is not a list")
     except ConfigError:
-        note(f"{os.path.join(CHUNK_DIR, INDEX)} in {out_dir}: damaged (not a valid index); "
-             f"recomputing every chunk")
+        note(
+            f"{os.path.join(CHUNK_DIR, INDEX)} in {out_dir}: damaged (not a valid index); "
+            f"recomputing every chunk"
+        )
         return None
     for key, value in expect.items():
         # an index written before time segments existed ran whole horizons
         found = index.get(key, 1 if key == "n_segments" else None)
         if found != value:
             hint = f"{_HINTS[key]}; " if key in _HINTS else ""
-            raise ConfigError(f"--resume {out_dir}: the study there has {key} = "
-                              f"{found!r}, this one {value!r} ({hint}use a new --out)")
+            raise ConfigError(
+                f"--resume {out_dir}: the study there has {key} = "
+                f"{found!r}, this one {value!r} ({hint}use a new --out)"
+            )
     return index
 
 
@@ -70,7 +83,7 @@ def _damage(path, digest):
         except OSError:
             ok = False
         return None if ok else "damaged (checksum mismatch)"
-    try:               # an index without checksums: the file must at least load
+    try:  # an index without checksums: the file must at least load
         load_npz(path)
     except Exception:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError, ...
         return "damaged (unreadable)"
@@ -94,13 +107,18 @@ def done_chunks(out_dir: Path | str, index: dict[str, Any] | None) -> set[int]:
     return done
 
 
-def write_index(out_dir: Path | str, expect: dict[str, Any], done: Iterable[int],
-                segments: dict[int, int] | None = None,
-                sums: dict[str, str] | None = None) -> None:
+def write_index(
+    out_dir: Path | str,
+    expect: dict[str, Any],
+    done: Iterable[int],
+    segments: dict[int, int] | None = None,
+    sums: dict[str, str] | None = None,
+) -> None:
     extra = {"segments": {str(k): v for k, v in sorted(segments.items())}} if segments else {}
-    atomic_write_json(os.path.join(out_dir, CHUNK_DIR, INDEX),
-                      {**expect, "done": sorted(done), **extra,
-                       "sha256": dict(sorted((sums or {}).items()))})
+    atomic_write_json(
+        os.path.join(out_dir, CHUNK_DIR, INDEX),
+        {**expect, "done": sorted(done), **extra, "sha256": dict(sorted((sums or {}).items()))},
+    )
 
 
 def segment_path(out_dir: Path | str, i: int, j: int) -> str:
@@ -114,13 +132,14 @@ def save_segment(path: Path | str, carry: Any, records: Any) -> str:
     return atomic_savez(path, arrays)
 
 
-def load_segment(path: Path | str, carry_def: PyTreeDef,
-                 records_def: PyTreeDef) -> tuple[Any, Any]:
+def load_segment(path: Path | str, carry_def: PyTreeDef, records_def: PyTreeDef) -> tuple[Any, Any]:
     z = load_npz(path)
     carry = [z[f"c{k:04d}"] for k in range(carry_def.num_leaves)]
     records = [z[f"r{k:04d}"] for k in range(records_def.num_leaves)]
-    return (jax.tree_util.tree_unflatten(carry_def, carry),
-            jax.tree_util.tree_unflatten(records_def, records))
+    return (
+        jax.tree_util.tree_unflatten(carry_def, carry),
+        jax.tree_util.tree_unflatten(records_def, records),
+    )
 
 
 def segment_name(i: int, j: int) -> str:
@@ -156,27 +175,36 @@ class Ledger:
         """The intact files of a previous run of this study in `out_dir` (none if new)."""
         index = read_index(out_dir, expect)
         done = done_chunks(out_dir, index)
-        seg_done = {i: segments_on_disk(out_dir, index, i)
-                    for i in range(n_chunks) if i not in done}
+        seg_done = {
+            i: segments_on_disk(out_dir, index, i) for i in range(n_chunks) if i not in done
+        }
         seg_done = {i: k for i, k in seg_done.items() if k}
         old = (index or {}).get("sha256") or {}
         sums = {chunk_name(i): old.get(chunk_name(i)) for i in done}
-        sums.update({segment_name(i, j): old.get(segment_name(i, j))
-                     for i, k in seg_done.items() for j in range(k)})
+        sums.update(
+            {
+                segment_name(i, j): old.get(segment_name(i, j))
+                for i, k in seg_done.items()
+                for j in range(k)
+            }
+        )
         return cls(out_dir, expect, done, seg_done, {k: v for k, v in sums.items() if v})
 
-    def saved_segments(self, i: int, carry_def: PyTreeDef,
-                       records_def: PyTreeDef) -> tuple[Any, list[Any]]:
+    def saved_segments(
+        self, i: int, carry_def: PyTreeDef, records_def: PyTreeDef
+    ) -> tuple[Any, list[Any]]:
         """(carry after the last saved segment of chunk i or None, their records)."""
         k = self.seg_done.get(i, 0)
-        parts = [load_segment(segment_path(self.out_dir, i, j), carry_def, records_def)
-                 for j in range(k)]
+        parts = [
+            load_segment(segment_path(self.out_dir, i, j), carry_def, records_def) for j in range(k)
+        ]
         return (parts[-1][0] if parts else None), [rec for _, rec in parts]
 
     def add_segment(self, i: int, j: int, carry: Any, records: Any) -> None:
         """Save segment j of chunk i (host arrays) and index it."""
-        self.sums[segment_name(i, j)] = save_segment(segment_path(self.out_dir, i, j),
-                                                     carry, records)
+        self.sums[segment_name(i, j)] = save_segment(
+            segment_path(self.out_dir, i, j), carry, records
+        )
         self.seg_done[i] = j + 1
         self._write()
 

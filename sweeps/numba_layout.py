@@ -4,15 +4,38 @@ Imported by `sweeps.numba_peer` (which packs and reads the arrays) and by the ke
 modules (`numba_linalg`, `numba_step`, which freeze these module-level
 ints into the compiled code). Needs NumPy only, never numba.
 """
+
 from gcjax import numpy_reference as _ref
 
 FEATURES = _ref.FEATURES
 
 # ---------------------------------------------------------------- parameter vector p
-_SCALARS = ("rho_a", "rho_b", "g", "k_fs", "volume_power", "prune_min_count", "k_win", "eps",
-            "sigma_min", "k_e", "merge_threshold", "g0", "u_arc_max", "dt", "g_leak")
-_VECTORS = (("alpha_init", 3), ("gamma", 3), ("nu", 3), ("alpha_min", 3), ("alpha_max", 3),
-            ("z_scale", len(FEATURES)), ("x_scale", len(_ref.CONSEQUENT_INPUTS)))
+_SCALARS = (
+    "rho_a",
+    "rho_b",
+    "g",
+    "k_fs",
+    "volume_power",
+    "prune_min_count",
+    "k_win",
+    "eps",
+    "sigma_min",
+    "k_e",
+    "merge_threshold",
+    "g0",
+    "u_arc_max",
+    "dt",
+    "g_leak",
+)
+_VECTORS = (
+    ("alpha_init", 3),
+    ("gamma", 3),
+    ("nu", 3),
+    ("alpha_min", 3),
+    ("alpha_max", 3),
+    ("z_scale", len(FEATURES)),
+    ("x_scale", len(_ref.CONSEQUENT_INPUTS)),
+)
 _IX = {name: i for i, name in enumerate(_SCALARS)}
 _off = len(_SCALARS)
 for _name, _size in _VECTORS:

@@ -3,6 +3,7 @@
 Module level so numba can cache them; imported only through `sweeps.numba_peer.kernels()`
 (numba is an optional extra). Loops over the active prefix only, no allocation.
 """
+
 import math
 
 import numpy as np

@@ -30,6 +30,7 @@ when any of these files changed.
 parallel=...)` steps B trajectories (inputs scaled per trajectory) in one compiled loop,
 `prange` over the batch when `parallel`.
 """
+
 import hashlib
 from pathlib import Path
 from typing import Any, Callable
@@ -45,9 +46,26 @@ except ImportError:  # the optional extra: pip install -e ".[bench]"
 from gcjax import numpy_reference as _ref
 
 # the array layout: sweeps/numba_layout.py
-from sweeps.numba_layout import (_IX, _SCALARS, _VECTORS, ACTIVE, ALPHA_INIT, BAD_OBS, COUNTERS,
-                                 FEATURES, GROWN, INT_E, INTO_PARTNER, MERGED, N_P, OVERFLOW,
-                                 PORTED, PRUNE_KEPT, PRUNED, REPAIRS)
+from sweeps.numba_layout import (
+    _IX,
+    _SCALARS,
+    _VECTORS,
+    ACTIVE,
+    ALPHA_INIT,
+    BAD_OBS,
+    COUNTERS,
+    FEATURES,
+    GROWN,
+    INT_E,
+    INTO_PARTNER,
+    MERGED,
+    N_P,
+    OVERFLOW,
+    PORTED,
+    PRUNE_KEPT,
+    PRUNED,
+    REPAIRS,
+)
 
 
 def pack_params(k: int, nx: int, **params: Any) -> np.ndarray:
@@ -57,15 +75,17 @@ def pack_params(k: int, nx: int, **params: Any) -> np.ndarray:
         raise ValueError(f"params {sorted(unknown)!r}: unknown, allowed {sorted(_ref.DEFAULTS)}")
     for name in set(params) - PORTED:
         if not np.all(np.asarray(params[name], float) == np.asarray(_ref.DEFAULTS[name], float)):
-            raise ValueError(f"param {name}={params[name]!r}: not ported to the Numba peer "
-                             f"(only its default {_ref.DEFAULTS[name]!r})")
+            raise ValueError(
+                f"param {name}={params[name]!r}: not ported to the Numba peer "
+                f"(only its default {_ref.DEFAULTS[name]!r})"
+            )
     p = {**_ref.DEFAULTS, **params}
     out = np.zeros(N_P)
     for name in _SCALARS:
         out[_IX[name]] = float(np.asarray(p[name]))
     for name, size in _VECTORS:
         n = k if name == "z_scale" else nx if name == "x_scale" else size
-        out[_IX[name]:_IX[name] + n] = np.broadcast_to(np.asarray(p[name], float), (n,))
+        out[_IX[name] : _IX[name] + n] = np.broadcast_to(np.asarray(p[name], float), (n,))
     return out
 
 
@@ -77,9 +97,10 @@ def kernels() -> tuple[Callable[..., float], Callable[..., None], Callable[..., 
     global _KERNELS
     if numba is None:
         raise ImportError("numba is not installed: pip install -e '.[bench]'")
-    if _KERNELS is None:     # import here: the kernel modules import numba at top level
+    if _KERNELS is None:  # import here: the kernel modules import numba at top level
         _drop_stale_cache()
         from sweeps import numba_batch, numba_step
+
         _KERNELS = (numba_step.step, numba_batch.serial, numba_batch.parallel)
     return _KERNELS
 
@@ -88,8 +109,9 @@ def _drop_stale_cache():
     """Delete numba's cached kernels unless they were compiled from these very sources
     (a digest of sweeps/numba_*.py stamped beside them)."""
     here = Path(__file__).parent
-    digest = hashlib.sha256(b"".join(f.read_bytes()
-                                     for f in sorted(here.glob("numba_*.py")))).hexdigest()
+    digest = hashlib.sha256(
+        b"".join(f.read_bytes() for f in sorted(here.glob("numba_*.py")))
+    ).hexdigest()
     cache = here / "__pycache__"
     stamp = cache / "numba_kernels.sha256"
     try:
@@ -102,7 +124,7 @@ def _drop_stale_cache():
             f.unlink(missing_ok=True)
         cache.mkdir(exist_ok=True)
         stamp.write_text(digest)
-    except OSError:   # a read-only install: numba caches elsewhere, nobody edits it
+    except OSError:  # a read-only install: numba caches elsewhere, nobody edits it
         pass
 
 
@@ -114,11 +136,23 @@ def scratch_size(R: int, k: int, n: int) -> int:
 class NumbaController:
     """The reference controller in fixed arrays; `batch` independent trajectories."""
 
-    def __init__(self, capacity, features=("e", "edot"), g_mode="global", prune=False,
-                 merge=False, width_init="kfs", consequent_inputs=None, g_law="paper",
-                 alpha_law="paper", batch=1, **params):
+    def __init__(
+        self,
+        capacity,
+        features=("e", "edot"),
+        g_mode="global",
+        prune=False,
+        merge=False,
+        width_init="kfs",
+        consequent_inputs=None,
+        g_law="paper",
+        alpha_law="paper",
+        batch=1,
+        **params,
+    ):
         features, consequent_inputs, _ = _ref.check_options(
-            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law)
+            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law
+        )
         R, k, B = int(capacity), len(features), int(batch)
         ci = () if consequent_inputs is None else consequent_inputs
         n = 1 + (len(ci) if consequent_inputs is not None else k)
@@ -126,8 +160,14 @@ class NumbaController:
         self.p = pack_params(k, n - 1, **params)
         self.fidx = np.array([FEATURES.index(f) for f in features], np.int64)
         self.cidx = np.array([_ref.CONSEQUENT_INPUTS.index(c) for c in ci], np.int64)
-        self.opts = (g_mode == "local", bool(prune), bool(merge), width_init == "distance",
-                     g_law == "leak", alpha_law == "gradient")
+        self.opts = (
+            g_mode == "local",
+            bool(prune),
+            bool(merge),
+            width_init == "distance",
+            g_law == "leak",
+            alpha_law == "gradient",
+        )
         local = self.opts[0]
         self.C = np.zeros((B, R, k))
         self.P = np.zeros((B, R, k, k))
@@ -135,7 +175,7 @@ class NumbaController:
         self.W = np.zeros((B, R, n))
         self.G = np.zeros((B, 1, 1) if local else (B, R * n, R * n))
         self.GL = np.zeros((B, R, n, n) if local else (B, 1, 1, 1))
-        self.A = np.tile(self.p[ALPHA_INIT:ALPHA_INIT + 3], (B, 1))
+        self.A = np.tile(self.p[ALPHA_INIT : ALPHA_INIT + 3], (B, 1))
         self.S = np.zeros((B, 5))
         self.K = np.zeros((B, 9), np.int64)
         self.X = np.zeros((B, scratch_size(R, k, n)))
@@ -154,28 +194,65 @@ class NumbaController:
     def _call_opts(self):
         return (self.p, self.fidx, self.cidx, *self.opts)
 
-    def step(self, e: float, edot: float, y: float = 0.0, r: float = 0.0,
-             saturated: bool = False, rdot: float = 0.0, rddot: float = 0.0,
-             b: int = 0) -> tuple[float, dict[str, float | int | bool]]:
+    def step(
+        self,
+        e: float,
+        edot: float,
+        y: float = 0.0,
+        r: float = 0.0,
+        saturated: bool = False,
+        rdot: float = 0.0,
+        rddot: float = 0.0,
+        b: int = 0,
+    ) -> tuple[float, dict[str, float | int | bool]]:
         """One step of trajectory b; (u, info) as `RefController.step`."""
         st = kernels()[0]
         arrays = tuple(a[b] for a in self._arrays())
-        u = st(*arrays, *self._call_opts(), float(e), float(edot), float(y), float(r),
-               bool(saturated), float(rdot), float(rddot), self._info)
+        u = st(
+            *arrays,
+            *self._call_opts(),
+            float(e),
+            float(edot),
+            float(y),
+            float(r),
+            bool(saturated),
+            float(rdot),
+            float(rddot),
+            self._info,
+        )
         i = self._info
-        return u, dict(u_arc=i[0], u_g=i[1], n_rules=int(i[2]), case=int(i[3]),
-                       grew=bool(i[4]), pruned=bool(i[5]), merged=bool(i[6]))
+        return u, dict(
+            u_arc=i[0],
+            u_g=i[1],
+            n_rules=int(i[2]),
+            case=int(i[3]),
+            grew=bool(i[4]),
+            pruned=bool(i[5]),
+            merged=bool(i[6]),
+        )
 
-    def run(self, e: npt.ArrayLike, edot: npt.ArrayLike, saturated: npt.ArrayLike,
-            scale: npt.ArrayLike | None = None, parallel: bool = False) -> np.ndarray:
+    def run(
+        self,
+        e: npt.ArrayLike,
+        edot: npt.ArrayLike,
+        saturated: npt.ArrayLike,
+        scale: npt.ArrayLike | None = None,
+        parallel: bool = False,
+    ) -> np.ndarray:
         """Step every trajectory over the signal in one compiled call; returns Σ_t u per
         trajectory. `parallel`: prange over the batch (numba.set_num_threads sets threads)."""
         _, serial, par = kernels()
         scale = np.ones(self.batch) if scale is None else np.asarray(scale, float)
         acc = np.zeros(self.batch)
-        (par if parallel else serial)(*self._arrays(), *self._call_opts(),
-                                      np.asarray(e, float), np.asarray(edot, float),
-                                      np.asarray(saturated, np.bool_), scale, acc)
+        (par if parallel else serial)(
+            *self._arrays(),
+            *self._call_opts(),
+            np.asarray(e, float),
+            np.asarray(edot, float),
+            np.asarray(saturated, np.bool_),
+            scale,
+            acc,
+        )
         return acc
 
     # ------------------------------------------------------------ read-out
@@ -183,12 +260,17 @@ class NumbaController:
         return int(self.K[b, ACTIVE])
 
     def counters(self, b: int = 0) -> dict[str, int]:
-        return {name: int(self.K[b, i]) for name, i in
-                zip(COUNTERS, (GROWN, PRUNED, MERGED, OVERFLOW, REPAIRS))}
+        return {
+            name: int(self.K[b, i])
+            for name, i in zip(COUNTERS, (GROWN, PRUNED, MERGED, OVERFLOW, REPAIRS))
+        }
 
     def diagnostics(self, b: int = 0) -> dict[str, int]:
-        return dict(n_prune_kept=int(self.K[b, PRUNE_KEPT]), n_bad_obs=int(self.K[b, BAD_OBS]),
-                    n_merge_into_partner=int(self.K[b, INTO_PARTNER]))
+        return dict(
+            n_prune_kept=int(self.K[b, PRUNE_KEPT]),
+            n_bad_obs=int(self.K[b, BAD_OBS]),
+            n_merge_into_partner=int(self.K[b, INTO_PARTNER]),
+        )
 
     def rules(self, b: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(centres, precisions, counts, ω) of the active rules, in list order."""
@@ -197,10 +279,10 @@ class NumbaController:
 
     def global_G(self, b: int = 0) -> np.ndarray:
         na, n = self.n_rules(b), self.W.shape[2]
-        return self.G[b, :na * n, :na * n]
+        return self.G[b, : na * n, : na * n]
 
     def local_G(self, b: int = 0) -> np.ndarray:
-        return self.GL[b, :self.n_rules(b)]
+        return self.GL[b, : self.n_rules(b)]
 
     def alpha(self, b: int = 0) -> np.ndarray:
         return self.A[b]

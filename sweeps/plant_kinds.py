@@ -5,6 +5,7 @@ need to know of it beyond the `Plant` interface. Nothing outside this module cho
 a plant's name (tests/test_kinds.py greps for that); a command takes `--plant X` where
 its packaged config `COMMAND_X.toml` exists (`with_config`).
 """
+
 from types import MappingProxyType
 from typing import Any, Callable, Mapping, NamedTuple
 
@@ -16,7 +17,7 @@ from sweeps.config import check_choice, packaged
 
 class PlantKind(NamedTuple):
     name: str
-    factory: Callable[..., Plant]      # keyword options -> Plant (every option has a default)
+    factory: Callable[..., Plant]  # keyword options -> Plant (every option has a default)
     #: experiment-table keys passed to the factory -> their allowed values
     options: Mapping = MappingProxyType({})
     #: channel -> the channel whose reference it follows (and is plotted with, not alone)
@@ -27,17 +28,33 @@ class PlantKind(NamedTuple):
     references: Mapping = MappingProxyType({})
 
 
-REGISTRY = MappingProxyType({k.name: k for k in (
-    PlantKind("fwmav", fwmav.fwmav, paper_table="bifw_table.csv",
-              options=MappingProxyType({"fidelity": ("resolved", "averaged"),
-                                        "attitude": ("hold", "free")}),
-              references=MappingProxyType(altitude_references.REFERENCES)),
-    PlantKind("hexacopter", hexacopter.hexacopter,
-              reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"}),
-              references=MappingProxyType(hexacopter.REFERENCES)),
-    PlantKind("vertical_mass", small.vertical_mass,
-              references=MappingProxyType(altitude_references.REFERENCES)),
-)})
+REGISTRY = MappingProxyType(
+    {
+        k.name: k
+        for k in (
+            PlantKind(
+                "fwmav",
+                fwmav.fwmav,
+                paper_table="bifw_table.csv",
+                options=MappingProxyType(
+                    {"fidelity": ("resolved", "averaged"), "attitude": ("hold", "free")}
+                ),
+                references=MappingProxyType(altitude_references.REFERENCES),
+            ),
+            PlantKind(
+                "hexacopter",
+                hexacopter.hexacopter,
+                reference_alias=MappingProxyType({"cg_x": "pitch", "cg_y": "roll"}),
+                references=MappingProxyType(hexacopter.REFERENCES),
+            ),
+            PlantKind(
+                "vertical_mass",
+                small.vertical_mass,
+                references=MappingProxyType(altitude_references.REFERENCES),
+            ),
+        )
+    }
+)
 
 
 def _merged(kinds):
@@ -63,8 +80,12 @@ def reference(name: str, **overrides: Any) -> RefParams:
 def build(exp: Mapping[str, Any]) -> Plant:
     """The plant the experiment table names, with the options its kind reads from it."""
     kind = get(exp["plant"])
-    return kind.factory(**{k: check_choice(f"experiment.{k}", exp[k], allowed)
-                           for k, allowed in kind.options.items()})
+    return kind.factory(
+        **{
+            k: check_choice(f"experiment.{k}", exp[k], allowed)
+            for k, allowed in kind.options.items()
+        }
+    )
 
 
 def get(name: str, key: str = "experiment.plant") -> PlantKind:
@@ -94,5 +115,13 @@ def plotted_channels(plant: Plant) -> list[int]:
     return [c for c, ch in enumerate(plant.channels) if ch not in alias]
 
 
-__all__ = ["PlantKind", "REGISTRY", "build", "get", "of", "with_config", "with_events",
-           "plotted_channels"]
+__all__ = [
+    "PlantKind",
+    "REGISTRY",
+    "build",
+    "get",
+    "of",
+    "with_config",
+    "with_events",
+    "plotted_channels",
+]

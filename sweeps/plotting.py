@@ -1,6 +1,7 @@
 """matplotlib where it is installed (the optional `plot` extra): every job asks
 `available()` before drawing, which says in one line that the plots are skipped when
 matplotlib is missing, so a job never ends in an ImportError nor skips them silently."""
+
 import importlib.util
 from types import ModuleType
 from typing import Any, Callable
@@ -22,6 +23,8 @@ def available(say: Callable[..., Any] = print) -> bool:
 
 def pyplot() -> ModuleType:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt

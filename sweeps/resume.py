@@ -3,6 +3,7 @@ options and folder from `--plant`, `--config`, `--set`, `--quick`, `--out`, or, 
 `--resume DIR`, the config and options that folder records (config.json, study.json), so
 nothing that would change it may be given beside the flag; and the `Study` of such a job
 (`folder_study`)."""
+
 import argparse
 from collections.abc import Callable
 from pathlib import Path
@@ -17,13 +18,18 @@ FROM_FOLDER = ("config", "set", "quick", "out")
 
 
 def add_argument(p: argparse.ArgumentParser, command: str) -> None:
-    p.add_argument("--resume", default=None, metavar="DIR",
-                   help=f"continue the {command} study in DIR with its own config and options "
-                        f"(what it finished is kept)")
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help=f"continue the {command} study in DIR with its own config and options "
+        f"(what it finished is kept)",
+    )
 
 
-def study_of(args: argparse.Namespace, command: str,
-             schema: dict[str, Any]) -> tuple[dict[str, Any], bool, Path, Path]:
+def study_of(
+    args: argparse.Namespace, command: str, schema: dict[str, Any]
+) -> tuple[dict[str, Any], bool, Path, Path]:
     """(config, quick, config file, output folder) of the `command` study the arguments
     name: the one in `--resume DIR`, else a new one (default plant fwmav, its packaged
     `COMMAND_PLANT.toml`, `runs/COMMAND_PLANT`)."""
@@ -36,35 +42,41 @@ def study_of(args: argparse.Namespace, command: str,
     return cfg, args.quick, path, Path(args.out or f"runs/{command}_{plant}")
 
 
-def resumed(args: argparse.Namespace, command: str,
-            schema: dict[str, Any]) -> tuple[dict[str, Any], bool, Path]:
+def resumed(
+    args: argparse.Namespace, command: str, schema: dict[str, Any]
+) -> tuple[dict[str, Any], bool, Path]:
     """(config, quick, config.json) of the `command` study in `--resume DIR`, checked."""
     where = f"--resume {args.resume}"
     for name in FROM_FOLDER:
         if getattr(args, name):
-            raise ConfigError(f"{where}: --{name} cannot be given (the study's folder holds "
-                              f"its config, options and outputs)")
+            raise ConfigError(
+                f"{where}: --{name} cannot be given (the study's folder holds "
+                f"its config, options and outputs)"
+            )
     folders.stop_on_exists(args.resume, True)
     record_path, cfg_path = Path(args.resume) / "study.json", Path(args.resume) / "config.json"
     if not record_path.exists() or not cfg_path.exists():
-        raise ConfigError(f"{where}: no study.json and config.json there (not a {command} "
-                          f"study)")
+        raise ConfigError(f"{where}: no study.json and config.json there (not a {command} study)")
     record = files.read_json_checked(record_path, f"{where}: study.json")
     if record.get("command") != command:
-        raise ConfigError(f"{where}: holds a {record.get('command')!r} study, not a {command} "
-                          f"study")
+        raise ConfigError(
+            f"{where}: holds a {record.get('command')!r} study, not a {command} study"
+        )
     cfg = config.merge(schema, files.read_json_checked(cfg_path, f"{where}: config.json"))
     if args.plant:
         build.check_plant_matches(cfg, args.plant)
     quick = bool(record.get("quick", False))
     if files.study_id(command, cfg, quick=quick) != record.get("study_id"):
-        raise ConfigError(f"{where}: study.json's study_id does not match its config.json "
-                          f"(edited by hand?); use a new --out")
+        raise ConfigError(
+            f"{where}: study.json's study_id does not match its config.json "
+            f"(edited by hand?); use a new --out"
+        )
     return cfg, quick, cfg_path
 
 
 class Folder(NamedTuple):
     """An opened folder study: config, quick, config file, folder, what `prepare` built."""
+
     cfg: dict[str, Any]
     quick: bool
     config_file: Path
@@ -72,27 +84,39 @@ class Folder(NamedTuple):
     prepared: Any
 
 
-def folder_study(command: str, schema: dict[str, Any], prepare: Callable[..., Any],
-                 run_study: Callable[..., dict[str, Any]],
-                 add_arguments: Callable[[argparse.ArgumentParser], None],
-                 report: Callable[[Folder, dict[str, Any]], None]) -> Study:
+def folder_study(
+    command: str,
+    schema: dict[str, Any],
+    prepare: Callable[..., Any],
+    run_study: Callable[..., dict[str, Any]],
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    report: Callable[[Folder, dict[str, Any]], None],
+) -> Study:
     """A job that owns one folder (`study_of`): `prepare(cfg, quick=)` runs before the
     folder is claimed; `run_study(cfg, out, ...)` returns summary.json's content;
     `report(folder, summary)` prints unless --quiet."""
+
     def open_(args):
         cfg, quick, path, out = study_of(args, command, schema)
         prepared = execution.claim_out_dir(str(out), lambda: prepare(cfg, quick=quick))
         return Folder(cfg, quick, path, out, prepared)
 
     def execute(f, args):
-        return run_study(f.cfg, f.out, quick=f.quick, plots=not args.no_plots,
-                         say=(lambda *a: None) if args.quiet else print,
-                         config_file=f.config_file, prepared=f.prepared,
-                         resume=bool(args.resume))
+        return run_study(
+            f.cfg,
+            f.out,
+            quick=f.quick,
+            plots=not args.no_plots,
+            say=(lambda *a: None) if args.quiet else print,
+            config_file=f.config_file,
+            prepared=f.prepared,
+            resume=bool(args.resume),
+        )
 
     def report_(f, summary, args):
         if not args.quiet:
             report(f, summary)
             if not args.no_plots:
-                plotting.available()            # one line where matplotlib is missing
+                plotting.available()  # one line where matplotlib is missing
+
     return Study(add_arguments, open_, execute, report_, schema)

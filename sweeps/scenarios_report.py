@@ -1,5 +1,6 @@
 """Outputs of `python -m sweeps scenarios`: results.csv, stats.csv, table.md and the
 per-class error-band plots (docs/scenarios.md)."""
+
 import datetime
 import os
 import platform
@@ -13,9 +14,13 @@ from sweeps.scenario_classes import CLASS_KEYS
 
 LABEL = {n: k.label for n, k in controller_kinds.REGISTRY.items()}
 #: table.md columns: (metric, heading)
-TABLE = (("rmse_before", "RMSE before"), ("rmse_after", "RMSE after"),
-         ("rmse_late", "RMSE late"), ("peak_after", "peak |e| after"),
-         ("recovery_time", "recovery s"))
+TABLE = (
+    ("rmse_before", "RMSE before"),
+    ("rmse_after", "RMSE after"),
+    ("rmse_late", "RMSE late"),
+    ("peak_after", "peak |e| after"),
+    ("recovery_time", "recovery s"),
+)
 
 
 def quantiles_with_inf(values: np.ndarray, failed: np.ndarray) -> dict[str, int | float]:
@@ -25,8 +30,7 @@ def quantiles_with_inf(values: np.ndarray, failed: np.ndarray) -> dict[str, int 
     if v.size == 0:
         return {"q50": float("nan"), "q95": float("nan"), "n_inf": 0, "n": 0}
     q50, q95 = np.quantile(v, [0.5, 0.95], method="inverted_cdf")
-    return {"q50": float(q50), "q95": float(q95), "n_inf": int(np.isinf(v).sum()),
-            "n": int(v.size)}
+    return {"q50": float(q50), "q95": float(q95), "n_inf": int(np.isinf(v).sum()), "n": int(v.size)}
 
 
 class Report:
@@ -48,9 +52,12 @@ class Report:
         keys = sorted({k for d in self.draws for k in d})
         parts = []
         for name in self.names:
-            cols = {"controller": np.full(N, name, object),
-                    "class": np.asarray(self.classes, object)[self.i_cls], "seed": self.i_seed}
-            for k in keys:   # what each row drew (blank where its class has no such draw)
+            cols = {
+                "controller": np.full(N, name, object),
+                "class": np.asarray(self.classes, object)[self.i_cls],
+                "seed": self.i_seed,
+            }
+            for k in keys:  # what each row drew (blank where its class has no such draw)
                 col = np.full(N, "", object)
                 for c_i, d in enumerate(self.draws):
                     if k in d:
@@ -63,8 +70,9 @@ class Report:
                     cols.update(studies.channel_columns(m, res[key], self.channels))
                 else:
                     width = 1 if len(self.channels) == 1 else len(self.channels)
-                    cols.update(studies.channel_columns(m, np.full((N, width), "", object),
-                                                        self.channels))
+                    cols.update(
+                        studies.channel_columns(m, np.full((N, width), "", object), self.channels)
+                    )
             parts.append(cols)
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         studies.write_csv(os.path.join(self.out_dir, "results.csv"), merged)
@@ -88,35 +96,59 @@ class Report:
                             s.update(q50=q["q50"], q95=q["q95"], n_unrecovered=q["n_inf"])
                         s["n_diverged"] = int(np.asarray(self.res[f"{name}.diverged"])[sel].sum())
                         out.setdefault(name, {}).setdefault(cls, {}).setdefault(ch, {})[m] = s
-                        rows.append({"controller": name, "class": cls, "channel": ch,
-                                     "metric": m, **{k: s.get(k, "") for k in (
-                                         "n", "n_failed", "n_diverged", "n_undefined",
-                                         "mean", "std", "q05", "q50", "q95", "worst")},
-                                     "n_unrecovered": s.get("n_unrecovered", "")})
+                        rows.append(
+                            {
+                                "controller": name,
+                                "class": cls,
+                                "channel": ch,
+                                "metric": m,
+                                **{
+                                    k: s.get(k, "")
+                                    for k in (
+                                        "n",
+                                        "n_failed",
+                                        "n_diverged",
+                                        "n_undefined",
+                                        "mean",
+                                        "std",
+                                        "q05",
+                                        "q50",
+                                        "q95",
+                                        "worst",
+                                    )
+                                },
+                                "n_unrecovered": s.get("n_unrecovered", ""),
+                            }
+                        )
         cols = {k: np.asarray([r[k] for r in rows], object) for k in rows[0]}
         studies.write_csv(os.path.join(self.out_dir, "stats.csv"), cols)
         return out
 
-    def write_table(self, stats: dict[str, Any], meta: dict[str, Any],
-                    class_cfg: dict[str, dict[str, Any]]) -> None:
+    def write_table(
+        self, stats: dict[str, Any], meta: dict[str, Any], class_cfg: dict[str, dict[str, Any]]
+    ) -> None:
         ch = self.channels[0]
-        lines = [f"# Scenario suite: {meta['plant']}", "",
-                 f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; "
-                 f"machine: {platform.machine()}, {os.cpu_count()} CPUs "
-                 f"({platform.processor() or platform.platform()})",
-                 f"- {meta['seeds']} seeds per class; horizon {meta['horizon_s']:g} s "
-                 f"(dt {meta['dt']:g} s); reference {meta['reference']}; wind: Dryden "
-                 f"{meta['turbulence']}; event at {meta['event_time']:g} s; windows "
-                 f"{meta['window']:g} s; recovery band |e| <= {meta['band'][0]:g} "
-                 f"(channel {ch})",
-                 f"- wall {meta['wall_s']:.1f} s (compile {meta['compile_s']:.1f} s, "
-                 f"chunks {meta['run_s']:.1f} s)", "",
-                 f"Channel {ch}; cells: median [5 %, 95 %] over the non-failed seeds. "
-                 "Recovery: median / 95 % (inf: still outside the band at the end); "
-                 "unrec.: seeds never back in the band; failed: diverged or blown up.", "",
-                 "| class | controller | " + " | ".join(h for _, h in TABLE)
-                 + " | unrec. | failed |",
-                 "|---|---|" + "---|" * (len(TABLE) + 2)]
+        lines = [
+            f"# Scenario suite: {meta['plant']}",
+            "",
+            f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; "
+            f"machine: {platform.machine()}, {os.cpu_count()} CPUs "
+            f"({platform.processor() or platform.platform()})",
+            f"- {meta['seeds']} seeds per class; horizon {meta['horizon_s']:g} s "
+            f"(dt {meta['dt']:g} s); reference {meta['reference']}; wind: Dryden "
+            f"{meta['turbulence']}; event at {meta['event_time']:g} s; windows "
+            f"{meta['window']:g} s; recovery band |e| <= {meta['band'][0]:g} "
+            f"(channel {ch})",
+            f"- wall {meta['wall_s']:.1f} s (compile {meta['compile_s']:.1f} s, "
+            f"chunks {meta['run_s']:.1f} s)",
+            "",
+            f"Channel {ch}; cells: median [5 %, 95 %] over the non-failed seeds. "
+            "Recovery: median / 95 % (inf: still outside the band at the end); "
+            "unrec.: seeds never back in the band; failed: diverged or blown up.",
+            "",
+            "| class | controller | " + " | ".join(h for _, h in TABLE) + " | unrec. | failed |",
+            "|---|---|" + "---|" * (len(TABLE) + 2),
+        ]
         for cls in self.classes:
             for name in self.names:
                 s = stats[name][cls][ch]
@@ -128,13 +160,15 @@ class Report:
                     else:
                         cells.append(f"{_fmt(x['q50'])} [{_fmt(x['q05'])}, {_fmt(x['q95'])}]")
                 unrec, failed = s["recovery_time"].get("n_unrecovered", 0), s["rmse"]["n_failed"]
-                lines.append(f"| {cls} | {LABEL.get(name, name)} | " + " | ".join(cells)
-                             + f" | {unrec} | {failed} |")
+                lines.append(
+                    f"| {cls} | {LABEL.get(name, name)} | "
+                    + " | ".join(cells)
+                    + f" | {unrec} | {failed} |"
+                )
         lines += ["", "Classes (non-neutral keys):", ""]
         for cls, c in class_cfg.items():
             lines.append(f"- {cls}: {describe(c)}")
-        execution.atomic_write_text(os.path.join(self.out_dir, "table.md"),
-                                    "\n".join(lines) + "\n")
+        execution.atomic_write_text(os.path.join(self.out_dir, "table.md"), "\n".join(lines) + "\n")
 
     def plot(self, t_band: np.ndarray, t_event: float, window: float) -> None:
         plt = studies.pyplot()
@@ -148,7 +182,7 @@ class Report:
                 if e.shape[0] == 0:
                     continue
                 lo, mid, hi = np.quantile(e, [0.05, 0.5, 0.95], axis=0)
-                line, = ax.plot(t_band, mid, lw=1, label=f"{LABEL.get(name, name)} median")
+                (line,) = ax.plot(t_band, mid, lw=1, label=f"{LABEL.get(name, name)} median")
                 ax.fill_between(t_band, lo, hi, alpha=0.25, color=line.get_color())
             ax.axvline(t_event, color="k", lw=0.8, ls="--", label="event")
             ax.axvspan(t_event - window, t_event, color="0.9", zorder=0)

@@ -14,6 +14,7 @@ A study is one module exposing `STUDY` and one entry of `sweeps.cli.COMMANDS`
 (docs/architecture.md, "Adding a study"). `chunked` and `sweeps.resume.folder_study`
 build the two common shapes.
 """
+
 import argparse
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -23,6 +24,7 @@ from sweeps import studies
 
 class Study(NamedTuple):
     """A command: its flags, its three phases, and its config schema (None: no config)."""
+
     add_arguments: Callable[[argparse.ArgumentParser], None]
     open: Callable[[argparse.Namespace], Any]
     execute: Callable[[Any, argparse.Namespace], Any]
@@ -37,18 +39,22 @@ def run(study: Study, args: argparse.Namespace) -> int:
     return 0
 
 
-def chunked(command: str, schema: dict[str, Any], prepare: Callable[[dict[str, Any]], Any],
-            run_study: Callable[..., Any], report: Callable[[Any, Any, argparse.Namespace], None],
-            add_arguments: Callable[[argparse.ArgumentParser], None] =
-            studies.add_common_arguments,
-            flags: Callable[[argparse.Namespace], Callable[[dict[str, Any]], None] | None]
-            | None = None,
-            segments: bool = True) -> Study:
+def chunked(
+    command: str,
+    schema: dict[str, Any],
+    prepare: Callable[[dict[str, Any]], Any],
+    run_study: Callable[..., Any],
+    report: Callable[[Any, Any, argparse.Namespace], None],
+    add_arguments: Callable[[argparse.ArgumentParser], None] = studies.add_common_arguments,
+    flags: Callable[[argparse.Namespace], Callable[[dict[str, Any]], None] | None] | None = None,
+    segments: bool = True,
+) -> Study:
     """A study of a config that runs in chunks (`studies.open_study`, `studies.run_chunks`).
 
     `flags(args)` (optional) turns the command's own flags into `--set` overrides on
     `args` and may return a check of the loaded config, run before `prepare`. `run_study`
     takes the opened study and the progress options (`segment_delay` where `segments`)."""
+
     def open_(args):
         check = flags(args) if flags is not None else None
 
@@ -56,6 +62,7 @@ def chunked(command: str, schema: dict[str, Any], prepare: Callable[[dict[str, A
             if check is not None:
                 check(cfg)
             return prepare(cfg)
+
         return studies.open_study(args, command, schema, prepare_checked)
 
     def execute(opened, args):
@@ -63,8 +70,9 @@ def chunked(command: str, schema: dict[str, Any], prepare: Callable[[dict[str, A
         return run_study(opened, quiet=args.quiet, chunk_delay=args.chunk_delay, **kw)
 
     def report_(opened, results, args):
-        if results is not None:          # None: another process of a cluster wrote them
+        if results is not None:  # None: another process of a cluster wrote them
             report(opened, results, args)
+
     return Study(add_arguments, open_, execute, report_, schema)
 
 

@@ -3,6 +3,7 @@ the `slow` marker on subprocess, study and bench tests, the shared/ paper data f
 
 `python -m pytest -q -n 2 -m "not slow"` is the quick loop; the full suite is CI's.
 """
+
 import inspect
 import os
 import sys
@@ -18,6 +19,7 @@ QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitter
 os.environ.setdefault("XLA_FLAGS", QUICK_CODEGEN)
 if os.environ["XLA_FLAGS"]:
     from gcjax import xla_flags  # noqa: E402
+
     xla_flags.apply()
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     # one XLA cache for this run, shared by the xdist workers and the subprocesses they
@@ -25,6 +27,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import atexit
     import shutil
     import tempfile
+
     _cache = tempfile.mkdtemp(prefix="gcjax-test-xla-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
@@ -38,8 +41,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 from shared_data import shared_file  # noqa: E402
 
 #: modules whose every test runs a study, the bench, an installed wheel or a subprocess
-SLOW_MODULES = {"test_studies.py", "test_bench.py", "test_execution.py", "test_installed.py",
-                "test_time_chunks.py"}
+SLOW_MODULES = {
+    "test_studies.py",
+    "test_bench.py",
+    "test_execution.py",
+    "test_installed.py",
+    "test_time_chunks.py",
+}
 #: a test (or a fixture it uses, defined in its module) that calls one of these is slow
 SLOW_CALLS = ("subprocess.", "cli.main(", "_cli(", "paper.run_study(", "bench.main(")
 
@@ -49,7 +57,7 @@ def _sources(item):
     funcs = [getattr(item, "function", None)]
     info = getattr(item, "_fixtureinfo", None)
     module = getattr(getattr(item, "module", None), "__name__", None)
-    for defs in (info.name2fixturedefs.values() if info else ()):
+    for defs in info.name2fixturedefs.values() if info else ():
         funcs.extend(d.func for d in defs if getattr(d.func, "__module__", None) == module)
     for fn in funcs:
         try:

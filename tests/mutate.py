@@ -17,6 +17,7 @@ every mutant that is run faces every test before it counts as a survivor. Each w
 folder's mutants run in children of one fork server (tests/mutate_fork.py) that has
 imported JAX and pytest once; `--no-fork` starts a new interpreter for each.
 """
+
 import argparse
 import ast
 import json
@@ -36,17 +37,26 @@ from mutate_fork import Server
 
 ROOT = Path(__file__).resolve().parents[1]
 TREE = ("gcjax", "plants_jax", "sweeps", "tests", "configs", "pyproject.toml")
-CONTROLLER_TESTS = ("tests/test_agreement_learning.py", "tests/test_agreement.py",
-                    "tests/test_controller_invariants.py")
+CONTROLLER_TESTS = (
+    "tests/test_agreement_learning.py",
+    "tests/test_agreement.py",
+    "tests/test_controller_invariants.py",
+)
 #: module -> the test files (or test ids) that should catch a bug in it
 TARGETS = {
     "gcjax/_adapt.py": CONTROLLER_TESTS,
     # the step-by-step agreement on growth, pruning and merging decides most mutants
-    "gcjax/_structure.py": ("tests/test_agreement.py", "tests/test_agreement_learning.py",
-                            "tests/test_controller_invariants.py"),
+    "gcjax/_structure.py": (
+        "tests/test_agreement.py",
+        "tests/test_agreement_learning.py",
+        "tests/test_controller_invariants.py",
+    ),
     "gcjax/_rules.py": CONTROLLER_TESTS,
-    "gcjax/_linalg.py": ("tests/test_linalg.py", "tests/test_controller_invariants.py",
-                         "tests/test_agreement.py"),
+    "gcjax/_linalg.py": (
+        "tests/test_linalg.py",
+        "tests/test_controller_invariants.py",
+        "tests/test_agreement.py",
+    ),
     "gcjax/g_controller.py": ("tests/test_bad_samples.py",) + CONTROLLER_TESTS,
     "gcjax/pid.py": ("tests/test_baselines.py", "tests/test_bad_samples.py"),
     # blown_up, frozen_since and LATE_AFTER are held by the failed-run tests
@@ -54,13 +64,22 @@ TARGETS = {
     "plants_jax/integrate.py": ("tests/test_integrate.py", "tests/test_loop.py"),
     "plants_jax/wind.py": ("tests/test_wind.py",),
     # the time-segmented chunk loop is held by test_time_chunks.py
-    "sweeps/execution.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
-                            "tests/test_time_chunks.py"),
-    "sweeps/ledger.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
-                         "tests/test_time_chunks.py"),
+    "sweeps/execution.py": (
+        "tests/test_folder_faults.py",
+        "tests/test_execution.py",
+        "tests/test_time_chunks.py",
+    ),
+    "sweeps/ledger.py": (
+        "tests/test_folder_faults.py",
+        "tests/test_execution.py",
+        "tests/test_time_chunks.py",
+    ),
     "sweeps/files.py": ("tests/test_folder_faults.py", "tests/test_execution.py"),
-    "sweeps/folders.py": ("tests/test_folder_faults.py", "tests/test_execution.py",
-                          "tests/test_bad_inputs.py"),
+    "sweeps/folders.py": (
+        "tests/test_folder_faults.py",
+        "tests/test_execution.py",
+        "tests/test_bad_inputs.py",
+    ),
     "sweeps/devices.py": ("tests/test_execution.py",),
     # the paper job's and the ablation's --resume DIR (test ids: the other paper tests
     # need a git checkout, and the tree's copy is none)
@@ -68,14 +87,33 @@ TARGETS = {
         "tests/test_paper.py::test_resume_refuses_a_folder_without_a_paper_study",
         "tests/test_paper.py::test_resume_takes_the_config_and_options_from_the_folder",
         "tests/test_paper.py::test_a_killed_paper_study_resumes_with_its_finished_kinds_kept",
-        "tests/test_paper.py::test_a_new_study_takes_its_plant_config_and_folder_from_the_flags"),
+        "tests/test_paper.py::test_a_new_study_takes_its_plant_config_and_folder_from_the_flags",
+    ),
 }
-SWAP_OPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
-            ast.Eq: ast.NotEq, ast.NotEq: ast.Eq, ast.Add: ast.Sub, ast.Sub: ast.Add,
-            ast.Mult: ast.Div, ast.Div: ast.Mult, ast.BitAnd: ast.BitOr, ast.BitOr: ast.BitAnd,
-            ast.And: ast.Or, ast.Or: ast.And}
-SWAP_CALLS = {"maximum": "minimum", "minimum": "maximum", "any": "all", "all": "any",
-              "max": "min", "min": "max"}
+SWAP_OPS = {
+    ast.Lt: ast.LtE,
+    ast.LtE: ast.Lt,
+    ast.Gt: ast.GtE,
+    ast.GtE: ast.Gt,
+    ast.Eq: ast.NotEq,
+    ast.NotEq: ast.Eq,
+    ast.Add: ast.Sub,
+    ast.Sub: ast.Add,
+    ast.Mult: ast.Div,
+    ast.Div: ast.Mult,
+    ast.BitAnd: ast.BitOr,
+    ast.BitOr: ast.BitAnd,
+    ast.And: ast.Or,
+    ast.Or: ast.And,
+}
+SWAP_CALLS = {
+    "maximum": "minimum",
+    "minimum": "maximum",
+    "any": "all",
+    "all": "any",
+    "max": "min",
+    "min": "max",
+}
 
 
 def _docstrings(tree):
@@ -83,8 +121,12 @@ def _docstrings(tree):
     out = set()
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
-                and isinstance(body[0].value, ast.Constant):
+        if (
+            isinstance(body, list)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+        ):
             out.add(id(body[0].value))
     return out
 
@@ -100,13 +142,15 @@ def _candidates(tree):
         elif isinstance(node, ast.Compare):
             for i, op in enumerate(node.ops):
                 if type(op) in SWAP_OPS:
-                    yield (node, i), "cmp", line, \
-                        f"{type(op).__name__} -> {SWAP_OPS[type(op)].__name__}"
-        elif isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.Invert,
-                                                                   ast.Not)):
+                    yield (
+                        (node, i),
+                        "cmp",
+                        line,
+                        f"{type(op).__name__} -> {SWAP_OPS[type(op)].__name__}",
+                    )
+        elif isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.Invert, ast.Not)):
             yield node, "unary", line, f"drop {type(node.op).__name__}"
-        elif (isinstance(node, ast.Constant) and type(node.value) is float
-              and id(node) not in skip):
+        elif isinstance(node, ast.Constant) and type(node.value) is float and id(node) not in skip:
             yield node, "const", line, f"{node.value!r} -> {_new_const(node.value)!r}"
         elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
             name = node.func.attr
@@ -153,9 +197,9 @@ class _Apply(ast.NodeTransformer):
 class Mutant(NamedTuple):
     line: int
     desc: str
-    text: str      # the mutated line of the original, stripped: what names it in EQUIVALENT
-    nth: int       # 1-based, among the mutants with this text and description
-    index: int     # its place among the module's candidates (`mutated` builds it)
+    text: str  # the mutated line of the original, stripped: what names it in EQUIVALENT
+    nth: int  # 1-based, among the mutants with this text and description
+    index: int  # its place among the module's candidates (`mutated` builds it)
 
 
 def mutants(source):
@@ -188,9 +232,14 @@ def _copy_tree(src_root, dest):
 def _env(workdir, cache, **extra):
     # one XLA cache for the whole run, every program in it: a program a mutant leaves
     # unchanged is compiled once (a changed one has another key)
-    return {**os.environ, "PYTHONPATH": f"{workdir}{os.pathsep}{workdir / 'tests'}",
-            "PYTHONDONTWRITEBYTECODE": "1", "JAX_COMPILATION_CACHE_DIR": str(cache),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", **extra}
+    return {
+        **os.environ,
+        "PYTHONPATH": f"{workdir}{os.pathsep}{workdir / 'tests'}",
+        "PYTHONDONTWRITEBYTECODE": "1",
+        "JAX_COMPILATION_CACHE_DIR": str(cache),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        **extra,
+    }
 
 
 def _pytest(workdir, args, env, timeout, stop_first=True, server=None):
@@ -204,8 +253,9 @@ def _pytest(workdir, args, env, timeout, stop_first=True, server=None):
         rc = server.run(workdir, pargs, env, timeout, out)
         return rc, _first_failure(out.read_text()), time.perf_counter() - t0
     try:
-        done = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,
-                              timeout=timeout)
+        done = subprocess.run(
+            cmd, cwd=workdir, env=env, capture_output=True, text=True, timeout=timeout
+        )
     except subprocess.TimeoutExpired:
         return "timeout", None, time.perf_counter() - t0
     return done.returncode, _first_failure(done.stdout), time.perf_counter() - t0
@@ -224,11 +274,17 @@ def trace_tests(workdir, modules, cache, jobs, log):
     the run if any of them fails."""
     tests = list(dict.fromkeys(t for m in modules for t in TARGETS[m]))
     out = workdir / "trace"
-    env = _env(workdir, cache, MUTATE_TRACE_ROOT=str(workdir),
-               MUTATE_TRACE_FILES=os.pathsep.join(modules), MUTATE_TRACE_OUT=str(out))
+    env = _env(
+        workdir,
+        cache,
+        MUTATE_TRACE_ROOT=str(workdir),
+        MUTATE_TRACE_FILES=os.pathsep.join(modules),
+        MUTATE_TRACE_OUT=str(out),
+    )
     spread = ["-n", str(jobs)] if jobs > 1 else []
-    rc, failed, sec = _pytest(workdir, ["-p", "mutate_trace", *spread, *tests], env, None,
-                              stop_first=False)
+    rc, failed, sec = _pytest(
+        workdir, ["-p", "mutate_trace", *spread, *tests], env, None, stop_first=False
+    )
     if rc != 0:
         raise SystemExit(f"the unmutated tests fail (rc {rc}, first {failed}); fix them first")
     record = {}
@@ -249,8 +305,10 @@ class KillOrder:
         self.kills = dict.fromkeys(record, 0)
 
     def tests_for(self, line):
-        return sorted(self.seconds, key=lambda t: (line not in self.lines[t],
-                                                   self.seconds[t] / (1 + self.kills[t])))
+        return sorted(
+            self.seconds,
+            key=lambda t: (line not in self.lines[t], self.seconds[t] / (1 + self.kills[t])),
+        )
 
     def killed_by(self, test):
         if test in self.kills:
@@ -261,6 +319,7 @@ def split_listed(module, todo, listed):
     """(the mutants to run, the listed-equivalent ones, stale list entries): a mutant is
     listed when its line's text, its description and its `nth` (unless 0) match an
     entry of `listed`."""
+
     def matches(m, entry):
         text, desc, nth, _ = entry
         return (m.text, m.desc) == (text, desc) and nth in (0, m.nth)
@@ -268,16 +327,19 @@ def split_listed(module, todo, listed):
     run, skipped = [], []
     for m in todo:
         (skipped if any(matches(m, e) for e in listed) else run).append(m)
-    stale = [f"{module}: {e[0]!r} {e[1]}" for e in listed
-             if not any(matches(m, e) for m in skipped)]
+    stale = [
+        f"{module}: {e[0]!r} {e[1]}" for e in listed if not any(matches(m, e) for m in skipped)
+    ]
     return run, skipped, stale
 
 
 def _module_tests(record, module):
     """The part of the traced record that belongs to the module's test files and ids (a
     test id names every parametrisation of the test)."""
+
     def named(test, entry):
         return test.split("::", 1)[0] == entry or test.split("[", 1)[0] == entry
+
     return {t: r for t, r in record.items() if any(named(t, e) for e in TARGETS[module])}
 
 
@@ -286,34 +348,39 @@ def run_module(module, dirs, record, cache, log, run_listed=False, servers=None)
     `Result`. `record`: `trace_tests`' record of the unmutated tests; `servers`: {folder:
     its fork server} (else each mutant's tests start a new interpreter)."""
     source = (dirs[0] / module).read_text()
-    todo, listed, stale = split_listed(module, mutants(source),
-                                       EQUIVALENT.get(module, ()))
+    todo, listed, stale = split_listed(module, mutants(source), EQUIVALENT.get(module, ()))
     if run_listed:
         todo, listed = todo + listed, []
     t0 = time.perf_counter()
     mine = _module_tests(record, module)
     order = KillOrder(mine, module)
     limit = max(60.0, 4 * sum(r["seconds"] for r in mine.values()))
-    log(f"{module}: {len(todo)} mutants to run, {len(listed)} listed equivalent, "
-        f"{len(mine)} tests")
+    log(f"{module}: {len(todo)} mutants to run, {len(listed)} listed equivalent, {len(mine)} tests")
     free = queue.SimpleQueue()
     for d in dirs:
         free.put(d)
 
     def one(job):
         k, m = job
-        work = free.get()        # a folder holds one mutant at a time
+        work = free.get()  # a folder holds one mutant at a time
         try:
             (work / module).write_text(mutated(source, m))
-            rc, failed, sec = _pytest(work, order.tests_for(m.line), _env(work, cache), limit,
-                                      server=(servers or {}).get(work))
+            rc, failed, sec = _pytest(
+                work,
+                order.tests_for(m.line),
+                _env(work, cache),
+                limit,
+                server=(servers or {}).get(work),
+            )
         finally:
             (work / module).write_text(source)
             free.put(work)
         order.killed_by(failed)
-        log(f"  {k + 1}/{len(todo)} {module}:{m.line} {m.desc}: "
+        log(
+            f"  {k + 1}/{len(todo)} {module}:{m.line} {m.desc}: "
             f"{'survived' if rc == 0 else 'killed'} ({sec:.0f} s"
-            f"{', ' + failed if failed else ''})")
+            f"{', ' + failed if failed else ''})"
+        )
         return m, rc
 
     with ThreadPoolExecutor(len(dirs)) as pool:
@@ -321,9 +388,14 @@ def run_module(module, dirs, record, cache, log, run_listed=False, servers=None)
     survivors = sorted((m.line, m.desc) for m, rc in results if rc == 0)
     for line, desc in survivors:
         log(f"  survived {module}:{line}  {desc}")
-    return Result(len(todo) + len(listed), len(todo) - len(survivors), survivors,
-                  sorted((m.line, m.desc) for m in listed), stale,
-                  time.perf_counter() - t0)
+    return Result(
+        len(todo) + len(listed),
+        len(todo) - len(survivors),
+        survivors,
+        sorted((m.line, m.desc) for m in listed),
+        stale,
+        time.perf_counter() - t0,
+    )
 
 
 class Result(NamedTuple):
@@ -344,9 +416,11 @@ def report(results, seconds):
     unlisted survivors and any stale list entries."""
     rows, lines, stale = [], [], []
     for module, r in results.items():
-        rows.append(f"| `{module}` | {r.n} | {r.killed} | {len(r.listed)} | "
-                    f"{len(r.survivors)} | {100 * r.killed / max(r.n, 1):.0f} % | "
-                    f"{r.seconds / 60:.1f} |")
+        rows.append(
+            f"| `{module}` | {r.n} | {r.killed} | {len(r.listed)} | "
+            f"{len(r.survivors)} | {100 * r.killed / max(r.n, 1):.0f} % | "
+            f"{r.seconds / 60:.1f} |"
+        )
         lines += [f"- `{module}:{line}` {desc}" for line, desc in r.survivors]
         stale += r.stale
     n = sum(r.n for r in results.values())
@@ -354,27 +428,42 @@ def report(results, seconds):
     eq = sum(len(r.listed) for r in results.values())
     sv = sum(len(r.survivors) for r in results.values())
     minutes = seconds / 60
-    out = ["| module | mutants | killed | listed equivalent (not run) | survived | score | "
-           "minutes |", "|---|---|---|---|---|---|---|", *rows,
-           f"| all | {n} | {k} | {eq} | {sv} | {100 * k / max(n, 1):.0f} % | {minutes:.1f} |",
-           "", "Survivors not listed in tests/mutants_equivalent.py:", "",
-           *(lines or ["- none"])]
+    out = [
+        "| module | mutants | killed | listed equivalent (not run) | survived | score | minutes |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        f"| all | {n} | {k} | {eq} | {sv} | {100 * k / max(n, 1):.0f} % | {minutes:.1f} |",
+        "",
+        "Survivors not listed in tests/mutants_equivalent.py:",
+        "",
+        *(lines or ["- none"]),
+    ]
     if stale:
-        out += ["", "Entries of tests/mutants_equivalent.py that match no mutant:", "",
-                *(f"- {s}" for s in stale)]
+        out += [
+            "",
+            "Entries of tests/mutants_equivalent.py that match no mutant:",
+            "",
+            *(f"- {s}" for s in stale),
+        ]
     return "\n".join(out) + "\n"
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("modules", nargs="*", default=list(TARGETS),
-                    help="modules to mutate (default: all in TARGETS)")
+    ap.add_argument(
+        "modules",
+        nargs="*",
+        default=list(TARGETS),
+        help="modules to mutate (default: all in TARGETS)",
+    )
     ap.add_argument("--jobs", type=int, default=1, help="mutants run at once")
-    ap.add_argument("--all", action="store_true",
-                    help="run the mutants listed as equivalent too")
+    ap.add_argument("--all", action="store_true", help="run the mutants listed as equivalent too")
     ap.add_argument("--report", type=Path, help="write the markdown report here")
-    ap.add_argument("--no-fork", action="store_true",
-                    help="start a new interpreter for every mutant (no fork server)")
+    ap.add_argument(
+        "--no-fork",
+        action="store_true",
+        help="start a new interpreter for every mutant (no fork server)",
+    )
     args = ap.parse_args(argv)
     bad = [m for m in args.modules if m not in TARGETS]
     if bad:
@@ -392,11 +481,14 @@ def main(argv=None):
         servers = {} if args.no_fork else {d: Server(_env(d, cache)) for d in dirs}
         try:
             for module in args.modules:
-                r = run_module(module, dirs, record, cache, log, run_listed=args.all,
-                               servers=servers)
+                r = run_module(
+                    module, dirs, record, cache, log, run_listed=args.all, servers=servers
+                )
                 results[module] = r
-                log(f"{module}: {r.killed} of {r.n} killed, {len(r.listed)} listed "
-                    f"equivalent, {len(r.survivors)} survived, {r.seconds / 60:.1f} min")
+                log(
+                    f"{module}: {r.killed} of {r.n} killed, {len(r.listed)} listed "
+                    f"equivalent, {len(r.survivors)} survived, {r.seconds / 60:.1f} min"
+                )
         finally:
             for s in servers.values():
                 s.close()

@@ -10,6 +10,7 @@ Protocol: one JSON line per request on stdin ({"cwd", "args", "env", "timeout", 
 pytest's arguments, its stdout and stderr go to the file `out`), one JSON line per
 reply on stdout ({"rc": code or "timeout"}).
 """
+
 import importlib
 import json
 import os
@@ -22,7 +23,7 @@ PRELOAD = ("numpy", "jax", "jax.numpy", "chex", "optax", "pytest", "xdist")
 
 
 def _child(req):
-    os.setsid()                    # its own group: a timeout kills what it started too
+    os.setsid()  # its own group: a timeout kills what it started too
     os.chdir(req["cwd"])
     os.environ.clear()
     os.environ.update(req["env"])
@@ -31,9 +32,10 @@ def _child(req):
     os.dup2(fd, 1)
     os.dup2(fd, 2)
     import pytest
+
     try:
         rc = int(pytest.main(req["args"]))
-    except BaseException:          # anything pytest lets escape is a failed run
+    except BaseException:  # anything pytest lets escape is a failed run
         rc = 3
     sys.stdout.flush()
     sys.stderr.flush()
@@ -56,7 +58,7 @@ def _wait(pid, timeout):
 
 def serve():
     sys.dont_write_bytecode = True
-    sys.path.pop(0)                # this file's folder: the original tree's tests/
+    sys.path.pop(0)  # this file's folder: the original tree's tests/
     for name in PRELOAD:
         importlib.import_module(name)
     for line in sys.stdin:
@@ -73,9 +75,14 @@ class Server:
     "timeout". Requests to one server run one at a time."""
 
     def __init__(self, env):
-        self.proc = subprocess.Popen([sys.executable, __file__], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True, env=env,
-                                     cwd="/")
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd="/",
+        )
 
     def run(self, cwd, args, env, timeout, out):
         req = dict(cwd=str(cwd), args=list(args), env=dict(env), timeout=timeout, out=str(out))

@@ -11,6 +11,7 @@ caches would fail the trace-count tests). The record only orders the tests a mut
 runs (those that reach its line first); a mutant still faces every test before it
 survives.
 """
+
 import json
 import os
 import sys
@@ -19,8 +20,11 @@ import time
 import pytest
 
 _ROOT = os.environ.get("MUTATE_TRACE_ROOT", "")
-_FILES = {os.path.join(_ROOT, m): m
-          for m in os.environ.get("MUTATE_TRACE_FILES", "").split(os.pathsep) if m}
+_FILES = {
+    os.path.join(_ROOT, m): m
+    for m in os.environ.get("MUTATE_TRACE_FILES", "").split(os.pathsep)
+    if m
+}
 _OUT = os.environ.get("MUTATE_TRACE_OUT", "")
 _record: dict[str, dict] = {}
 _lines: dict[str, set[int]] = {}
@@ -33,6 +37,7 @@ def _tracer(module):
         if event == "line":
             seen.add(frame.f_lineno)
         return local
+
     return local
 
 
@@ -53,8 +58,10 @@ def pytest_runtest_protocol(item, nextitem):
         yield
     finally:
         sys.settrace(None)
-        _record[item.nodeid] = {"seconds": time.perf_counter() - t0,
-                                "lines": {m: sorted(v) for m, v in _lines.items()}}
+        _record[item.nodeid] = {
+            "seconds": time.perf_counter() - t0,
+            "lines": {m: sorted(v) for m, v in _lines.items()},
+        }
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -6,6 +6,7 @@ every vigilance case, growth, overflow at a small capacity, pruning (also with
 every rule a candidate) and merging;
 `coverage` counts those on the NumPy reference so tests can assert it.
 """
+
 from typing import NamedTuple
 
 import numpy as np
@@ -18,10 +19,10 @@ DT = 1e-3
 
 class Scenario(NamedTuple):
     name: str
-    spec: dict        # GSpec / RefController keywords: capacity, features, ...
-    params: dict      # every parameter, explicitly
-    inputs: dict      # e, edot, saturated, y, r: arrays of length T
-    expect: tuple     # coverage keys that must be > 0
+    spec: dict  # GSpec / RefController keywords: capacity, features, ...
+    params: dict  # every parameter, explicitly
+    inputs: dict  # e, edot, saturated, y, r: arrays of length T
+    expect: tuple  # coverage keys that must be > 0
 
 
 def _sat_windows(T, windows):
@@ -47,7 +48,7 @@ def chirp(seed, T=T, f0=0.5, f1=4.0, amp=1.0, noise=0.01):
     rng = np.random.default_rng(seed)
     t = np.arange(T) * DT
     dur = T * DT
-    phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / dur * t ** 2)
+    phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / dur * t**2)
     freq = 2 * np.pi * (f0 + (f1 - f0) / dur * t)
     e = amp * np.sin(phase) + noise * rng.standard_normal(T)
     edot = amp * freq * np.cos(phase) + noise * rng.standard_normal(T)
@@ -77,65 +78,140 @@ def scenarios():
     out = []
 
     e, edot = levels(seed=1)
-    out.append(Scenario(
-        "levels",
-        dict(capacity=8, features=("e", "edot"), g_mode="global", prune=False,
-             merge=False, width_init="kfs"),
-        _params(rho_a=0.9, rho_b=0.05, g=0.3, k_fs=20.0, g0=10.0, z_scale=(1.0, 0.5),
-                gamma=(2.0, 0.5, 0.1), alpha_max=(5.0, 1.0, 1.0), u_arc_max=2.0),
-        dict(e=e, edot=edot, saturated=_sat_windows(T, [(300, 420), (1500, 1560)]),
-             y=np.zeros(T), r=np.zeros(T)),
-        ("case1", "case2", "case3", "case4", "grown"),
-    ))
+    out.append(
+        Scenario(
+            "levels",
+            dict(
+                capacity=8,
+                features=("e", "edot"),
+                g_mode="global",
+                prune=False,
+                merge=False,
+                width_init="kfs",
+            ),
+            _params(
+                rho_a=0.9,
+                rho_b=0.05,
+                g=0.3,
+                k_fs=20.0,
+                g0=10.0,
+                z_scale=(1.0, 0.5),
+                gamma=(2.0, 0.5, 0.1),
+                alpha_max=(5.0, 1.0, 1.0),
+                u_arc_max=2.0,
+            ),
+            dict(
+                e=e,
+                edot=edot,
+                saturated=_sat_windows(T, [(300, 420), (1500, 1560)]),
+                y=np.zeros(T),
+                r=np.zeros(T),
+            ),
+            ("case1", "case2", "case3", "case4", "grown"),
+        )
+    )
 
     e, edot = chirp(seed=2)
     y = 0.3 * np.sin(np.arange(T) * DT * 2 * np.pi * 0.7)
-    out.append(Scenario(
-        "overflow",
-        dict(capacity=3, features=("e", "edot", "int_e"), g_mode="global",
-             prune=False, merge=False, width_init="distance"),
-        _params(rho_a=0.9, rho_b=0.05, g=0.2, k_fs=10.0, g0=5.0,
-                z_scale=(1.0, 10.0, 0.5), gamma=(1.0, 0.1, 0.5), u_arc_max=1.0,
-                sigma_min=0.05),
-        dict(e=e, edot=edot, saturated=_sat_windows(T, [(800, 1000)]), y=y,
-             r=y + e),
-        ("case2", "case3", "grown", "overflow"),
-    ))
+    out.append(
+        Scenario(
+            "overflow",
+            dict(
+                capacity=3,
+                features=("e", "edot", "int_e"),
+                g_mode="global",
+                prune=False,
+                merge=False,
+                width_init="distance",
+            ),
+            _params(
+                rho_a=0.9,
+                rho_b=0.05,
+                g=0.2,
+                k_fs=10.0,
+                g0=5.0,
+                z_scale=(1.0, 10.0, 0.5),
+                gamma=(1.0, 0.1, 0.5),
+                u_arc_max=1.0,
+                sigma_min=0.05,
+            ),
+            dict(e=e, edot=edot, saturated=_sat_windows(T, [(800, 1000)]), y=y, r=y + e),
+            ("case2", "case3", "grown", "overflow"),
+        )
+    )
 
     e, edot = levels(seed=3, dwell=200)
     y = np.cumsum(e) * DT
-    out.append(Scenario(
-        "prune",
-        dict(capacity=6, features=("e", "edot", "y"), g_mode="global", prune=True,
-             merge=False, width_init="kfs"),
-        _params(rho_a=0.9, rho_b=0.05, g=0.2, k_fs=20.0, g0=20.0,
-                z_scale=(1.0, 0.5, 1.0), k_e=5e-3, prune_min_count=20.0,
-                volume_power=0.5, gamma=(2.0, 0.5, 0.0), u_arc_max=2.0),
-        dict(e=e, edot=edot, saturated=_sat_windows(T, [(1000, 1100)]), y=y,
-             r=y + e),
-        ("grown", "pruned"),
-    ))
+    out.append(
+        Scenario(
+            "prune",
+            dict(
+                capacity=6,
+                features=("e", "edot", "y"),
+                g_mode="global",
+                prune=True,
+                merge=False,
+                width_init="kfs",
+            ),
+            _params(
+                rho_a=0.9,
+                rho_b=0.05,
+                g=0.2,
+                k_fs=20.0,
+                g0=20.0,
+                z_scale=(1.0, 0.5, 1.0),
+                k_e=5e-3,
+                prune_min_count=20.0,
+                volume_power=0.5,
+                gamma=(2.0, 0.5, 0.0),
+                u_arc_max=2.0,
+            ),
+            dict(e=e, edot=edot, saturated=_sat_windows(T, [(1000, 1100)]), y=y, r=y + e),
+            ("grown", "pruned"),
+        )
+    )
 
     prune = out[-1]
-    out.append(prune._replace(
-        name="prune_all",
-        params={**prune.params, "k_e": 1.0, "prune_min_count": 1.0},
-        expect=("grown", "pruned", "prune_kept"),
-    ))
+    out.append(
+        prune._replace(
+            name="prune_all",
+            params={**prune.params, "k_e": 1.0, "prune_min_count": 1.0},
+            expect=("grown", "pruned", "prune_kept"),
+        )
+    )
 
     e, edot = converging(seed=4, noise=0.05)
     r = 0.5 * np.ones(T)
-    out.append(Scenario(
-        "merge",
-        dict(capacity=6, features=("e", "edot", "r"), g_mode="global", prune=True,
-             merge=True, width_init="distance"),
-        _params(rho_a=0.9, rho_b=0.05, g=0.2, k_fs=10.0, g0=10.0,
-                z_scale=(1.0, 1.0, 1.0), merge_threshold=0.8, k_e=1e-4,
-                prune_min_count=50.0, sigma_min=0.05, u_arc_max=2.0),
-        dict(e=e, edot=edot, saturated=_sat_windows(T, [(200, 260), (2000, 2100)]),
-             y=r - e, r=r),
-        ("grown", "merged", "merge_into_partner"),
-    ))
+    out.append(
+        Scenario(
+            "merge",
+            dict(
+                capacity=6,
+                features=("e", "edot", "r"),
+                g_mode="global",
+                prune=True,
+                merge=True,
+                width_init="distance",
+            ),
+            _params(
+                rho_a=0.9,
+                rho_b=0.05,
+                g=0.2,
+                k_fs=10.0,
+                g0=10.0,
+                z_scale=(1.0, 1.0, 1.0),
+                merge_threshold=0.8,
+                k_e=1e-4,
+                prune_min_count=50.0,
+                sigma_min=0.05,
+                u_arc_max=2.0,
+            ),
+            dict(
+                e=e, edot=edot, saturated=_sat_windows(T, [(200, 260), (2000, 2100)]), y=r - e, r=r
+            ),
+            ("grown", "merged", "merge_into_partner"),
+        )
+    )
     return out
 
 
@@ -153,13 +229,22 @@ def run_reference(scn, g_mode=None):
 def coverage(ctrl, info):
     """Counts of each vigilance case and of the structural events of one run."""
     cases = np.bincount(info["case"], minlength=5)
-    return dict(case0=int(cases[0]), case1=int(cases[1]), case2=int(cases[2]),
-                case3=int(cases[3]), case4=int(cases[4]), grown=ctrl.n_grown,
-                overflow=ctrl.n_overflow, pruned=ctrl.n_pruned,
-                merged=ctrl.n_merged, repairs=ctrl.n_repairs,
-                prune_kept=ctrl.n_prune_kept,
-                merge_into_partner=ctrl.n_merge_into_partner,
-                final_rules=len(ctrl.rules), max_rules=int(info["n_rules"].max()))
+    return dict(
+        case0=int(cases[0]),
+        case1=int(cases[1]),
+        case2=int(cases[2]),
+        case3=int(cases[3]),
+        case4=int(cases[4]),
+        grown=ctrl.n_grown,
+        overflow=ctrl.n_overflow,
+        pruned=ctrl.n_pruned,
+        merged=ctrl.n_merged,
+        repairs=ctrl.n_repairs,
+        prune_kept=ctrl.n_prune_kept,
+        merge_into_partner=ctrl.n_merge_into_partner,
+        final_rules=len(ctrl.rules),
+        max_rules=int(info["n_rules"].max()),
+    )
 
 
 if __name__ == "__main__":

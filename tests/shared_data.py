@@ -4,6 +4,7 @@ A test that needs a file from it asks `shared_file`; where the file is missing t
 test is skipped on a developer's machine and fails in CI (environment variable CI
 set, as CI runs), so a CI run never passes by silently not checking the paper data.
 """
+
 import os
 from pathlib import Path
 

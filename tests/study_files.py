@@ -1,4 +1,5 @@
 """Reading and comparing the output folders of studies (shared by the study tests)."""
+
 import json
 import os
 
@@ -25,9 +26,14 @@ def same_tables(a, b, names):
 
 def same_chunks(a, b):
     """Both folders hold the same chunk files, array for array (at least one)."""
-    def chunks(d):      # a kill can leave a .tmp-* file behind; it is never read
-        return sorted(f for f in os.listdir(os.path.join(d, "chunks"))
-                      if f.startswith("chunk_") and f.endswith(".npz"))
+
+    def chunks(d):  # a kill can leave a .tmp-* file behind; it is never read
+        return sorted(
+            f
+            for f in os.listdir(os.path.join(d, "chunks"))
+            if f.startswith("chunk_") and f.endswith(".npz")
+        )
+
     ca, cb = chunks(a), chunks(b)
     assert ca == cb and ca
     for f in ca:

@@ -6,6 +6,7 @@ modes. Every step must give the same u (1e-9) and the same discrete info; at a f
 checkpoints and at the end the active rules (matched by centre), their G blocks,
 α, ∫e and the counters must agree too.
 """
+
 import math
 
 import jax
@@ -36,15 +37,27 @@ def reference_runs():
         if (name, mode) not in cache:
             cache[name, mode] = _run_reference_with_snapshots(SCENARIOS[name], mode)
         return cache[name, mode]
+
     return get
 
 
 def _snapshot(ctrl):
     return dict(
-        rules=[(r.center.copy(), r.prec.copy(), r.count, r.omega.copy(),
-                None if r.G is None else r.G.copy()) for r in ctrl.rules],
-        G=None if ctrl.G is None else ctrl.G.copy(), alpha=ctrl.alpha.copy(),
-        int_e=ctrl.int_e, counters=ctrl.counters())
+        rules=[
+            (
+                r.center.copy(),
+                r.prec.copy(),
+                r.count,
+                r.omega.copy(),
+                None if r.G is None else r.G.copy(),
+            )
+            for r in ctrl.rules
+        ],
+        G=None if ctrl.G is None else ctrl.G.copy(),
+        alpha=ctrl.alpha.copy(),
+        int_e=ctrl.int_e,
+        counters=ctrl.counters(),
+    )
 
 
 def _run_reference_with_snapshots(scn, mode, steps=None, ctrl=None):
@@ -54,8 +67,9 @@ def _run_reference_with_snapshots(scn, mode, steps=None, ctrl=None):
     steps = range(T) if steps is None else steps
     us, infos, snaps = [], [], {}
     for t in steps:
-        u, info = ctrl.step(inp["e"][t], inp["edot"][t], inp["y"][t], inp["r"][t],
-                            inp["saturated"][t])
+        u, info = ctrl.step(
+            inp["e"][t], inp["edot"][t], inp["y"][t], inp["r"][t], inp["saturated"][t]
+        )
         us.append(u)
         infos.append({**info, **{f: getattr(ctrl, a) for f, a in TREND.items()}})
         if t in CHECKPOINTS:
@@ -85,8 +99,7 @@ def test_scenarios_cover_everything(reference_runs):
         ctrl, _, info, _ = reference_runs(name, "global")
         for key, val in coverage(ctrl, info).items():
             total[key] = total.get(key, 0) + val
-    for key in ("case1", "case2", "case3", "case4", "grown", "overflow", "pruned",
-                "merged"):
+    for key in ("case1", "case2", "case3", "case4", "grown", "overflow", "pruned", "merged"):
         assert total[key] > 0, (key, total)
     small = [s.name for s in SCENARIOS.values() if s.spec["capacity"] <= 3]
     assert small
@@ -96,7 +109,7 @@ def test_scenarios_cover_everything(reference_runs):
 
 def test_reference_adapt_is_exact_inverse():
     """The rank-one precision update is the inverse of (1-a)Σ + a d dᵀ."""
-    ctrl = RefController(4, rho_a=0.0, rho_b=1.0)   # every later sample adapts
+    ctrl = RefController(4, rho_a=0.0, rho_b=1.0)  # every later sample adapts
     ctrl.step(0.1, 0.2)
     rule = ctrl.rules[0]
     prec0, c0 = rule.prec.copy(), rule.center.copy()
@@ -135,6 +148,7 @@ def test_reference_g_stays_spd(reference_runs):
 @pytest.fixture(scope="module")
 def gcjax():
     import gcjax as mod
+
     return mod
 
 
@@ -152,14 +166,15 @@ def jax_runner(gcjax):
             @jax.jit
             def run(state, params, xs):
                 def body(state, x):
-                    obs = gcjax.make_obs(x["e"], x["edot"], x["y"], x["r"],
-                                         x["saturated"])
+                    obs = gcjax.make_obs(x["e"], x["edot"], x["y"], x["r"], x["saturated"])
                     state, u, info = ctrl.update(state, obs, params)
                     return state, (u, info, state)
+
                 return jax.lax.scan(body, state, xs)
 
             built[key] = (spec, ctrl, run)
         return built[key]
+
     return get
 
 
@@ -171,8 +186,9 @@ def _params(gcjax, spec, scn):
     params = gcjax.make_params(spec, **scn.params)
     for name, want in scn.params.items():
         got = np.asarray(getattr(params, name))
-        np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), rtol=0,
-                                   err_msg=f"make_params changed {name}")
+        np.testing.assert_allclose(
+            got, np.broadcast_to(want, got.shape), rtol=0, err_msg=f"make_params changed {name}"
+        )
     return params
 
 
@@ -196,10 +212,14 @@ def _compare_steps(u_j, info_j, u_r, info_r, label, offset=0):
         np.testing.assert_allclose(np.asarray(info_j["u_g"]), info_r["u_g"], **TOL)
         return
     lo = max(t - 2, 0)
-    rows = {k: (np.asarray(info_j[k])[lo:t + 1].tolist(), info_r[k][lo:t + 1].tolist())
-            for k in ("u_arc", "u_g") + DISCRETE}
-    pytest.fail(f"{label}: first disagreement at step {t + offset}: u jax "
-                f"{float(u_j[t])!r} ref {u_r[t]!r}; (jax, ref) from step {lo + offset}: {rows}")
+    rows = {
+        k: (np.asarray(info_j[k])[lo : t + 1].tolist(), info_r[k][lo : t + 1].tolist())
+        for k in ("u_arc", "u_g") + DISCRETE
+    }
+    pytest.fail(
+        f"{label}: first disagreement at step {t + offset}: u jax "
+        f"{float(u_j[t])!r} ref {u_r[t]!r}; (jax, ref) from step {lo + offset}: {rows}"
+    )
 
 
 def _compare_state(st, snap, params, spec, label):
@@ -214,18 +234,21 @@ def _compare_state(st, snap, params, spec, label):
         assert slot not in order, f"{label}: two rules match slot {slot}"
         order.append(slot)
         np.testing.assert_allclose(st.center[slot], center, **TOL, err_msg=f"{label} center")
-        np.testing.assert_allclose(st.prec[slot], prec, rtol=1e-8, atol=1e-9,
-                                   err_msg=f"{label} prec")
+        np.testing.assert_allclose(
+            st.prec[slot], prec, rtol=1e-8, atol=1e-9, err_msg=f"{label} prec"
+        )
         np.testing.assert_allclose(st.count[slot], count, rtol=0, err_msg=f"{label} count")
         np.testing.assert_allclose(st.omega[slot], omega, **TOL, err_msg=f"{label} omega")
         if G is not None:
             np.testing.assert_allclose(st.G[slot], G, **TOL, err_msg=f"{label} G block")
     n = st.omega.shape[1]
     if snap["G"] is not None:
-        idx = np.concatenate([np.arange(s * n, (s + 1) * n) for s in order]) if order \
+        idx = (
+            np.concatenate([np.arange(s * n, (s + 1) * n) for s in order])
+            if order
             else np.zeros(0, int)
-        np.testing.assert_allclose(st.G[np.ix_(idx, idx)], snap["G"], **TOL,
-                                   err_msg=f"{label} G")
+        )
+        np.testing.assert_allclose(st.G[np.ix_(idx, idx)], snap["G"], **TOL, err_msg=f"{label} G")
     np.testing.assert_allclose(st.alpha, snap["alpha"], **TOL, err_msg=f"{label} alpha")
     np.testing.assert_allclose(st.int_e, snap["int_e"], **TOL, err_msg=f"{label} int_e")
     got = {c: int(getattr(st, c)) for c in COUNTERS}
@@ -242,9 +265,9 @@ def _check_free_slots(st, params, spec, label):
         assert st.count[s] == 0 and not st.center[s].any() and not st.omega[s].any(), label
         np.testing.assert_array_equal(st.prec[s], k_fs * np.eye(k), err_msg=f"{label} free prec")
         if spec.g_mode == "global":
-            rows = st.G[s * n:(s + 1) * n]
+            rows = st.G[s * n : (s + 1) * n]
             want = np.zeros_like(rows)
-            want[:, s * n:(s + 1) * n] = g0 * np.eye(n)
+            want[:, s * n : (s + 1) * n] = g0 * np.eye(n)
             np.testing.assert_array_equal(rows, want, err_msg=f"{label} free G rows")
         else:
             np.testing.assert_array_equal(st.G[s], g0 * np.eye(n), err_msg=f"{label} free G")
@@ -271,8 +294,10 @@ def _compare_trend(states, info_r, label):
     flag is compared with the discrete info)."""
     for field in TREND:
         t = _first_bad(np.asarray(getattr(states, field)), info_r[field], TOL)
-        assert t is None, (f"{label}: {field} first differs at step {t}: jax "
-                           f"{float(getattr(states, field)[t])!r} ref {info_r[field][t]!r}")
+        assert t is None, (
+            f"{label}: {field} first differs at step {t}: jax "
+            f"{float(getattr(states, field)[t])!r} ref {info_r[field][t]!r}"
+        )
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -290,11 +315,9 @@ def test_agreement_after_planted_nan(mode, gcjax, jax_runner):
     assert len(ref.rules) >= 2
     active = np.flatnonzero(np.asarray(st.active))
     centers = np.asarray(st.center)[active]
-    slots = [int(active[np.argmin(np.linalg.norm(centers - r.center, axis=1))])
-             for r in ref.rules]
+    slots = [int(active[np.argmin(np.linalg.norm(centers - r.center, axis=1))]) for r in ref.rules]
     nan = jnp.nan
-    st = st._replace(prec=st.prec.at[slots[0]].set(nan),
-                     omega=st.omega.at[slots[1], 0].set(nan))
+    st = st._replace(prec=st.prec.at[slots[0]].set(nan), omega=st.omega.at[slots[1], 0].set(nan))
     ref.rules[0].prec = np.full_like(ref.rules[0].prec, np.nan)
     ref.rules[1].omega[0] = np.nan
     if mode == "global":

@@ -7,6 +7,7 @@ the e-modification leak of either α law, every
 Every step must give the same u, u_ARC, u_g, case and rule count; at the end α,
 ∫e, the rules' ω and G and the counters must agree.
 """
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,38 +18,81 @@ from gcjax.numpy_reference import DEFAULTS, RefController
 from scripted_inputs import DT, T, chirp, levels
 
 TOL = dict(rtol=1e-9, atol=1e-9)
-BASE = dict(rho_a=0.9, rho_b=0.05, g=0.3, k_fs=2.0, g0=10.0, z_scale=(1.0, 0.5),
-            gamma=(2.0, 0.5, 0.1), alpha_max=(5.0, 1.0, 1.0), u_arc_max=2.0, dt=DT)
+BASE = dict(
+    rho_a=0.9,
+    rho_b=0.05,
+    g=0.3,
+    k_fs=2.0,
+    g0=10.0,
+    z_scale=(1.0, 0.5),
+    gamma=(2.0, 0.5, 0.1),
+    alpha_max=(5.0, 1.0, 1.0),
+    u_arc_max=2.0,
+    dt=DT,
+)
 FF = dict(consequent_inputs=("rdot", "rddot"))
 CASES = {
     "feedforward": (dict(FF), dict(x_scale=(2.0, 4.0))),
     "e_edot_rdot": (dict(consequent_inputs=("e", "edot", "rdot")), dict(x_scale=(1.0, 0.5, 2.0))),
     "g_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0)),
-    "omega_sat_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0,
-                                                    omega_sat_leak=5.0)),
-    "omega_leak": (dict(FF, g_law="leak"), dict(x_scale=(2.0, 4.0), g_leak=20.0,
-                                                omega_leak=5.0, omega_sat_leak=5.0)),
-    "alpha_gradient_leak": (dict(alpha_law="gradient"),
-                            dict(nu=(0.5, 0.5, 0.5), gamma=(3.0, 1.0, 0.5),
-                                 alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),
-    "alpha_paper_leak_floor": (dict(), dict(nu=(40.0, 40.0, 40.0), alpha_min=(0.5, 0.1, 0.0),
-                                            alpha_init=(1.0, 0.3, 0.1))),
-    "alpha_emod": (dict(FF, alpha_leak="emod"),
-                   dict(x_scale=(2.0, 4.0), nu=(2.0, 2.0, 2.0), alpha_min=(0.1, 0.0, 0.0),
-                        alpha_init=(1.0, 0.3, 0.1))),
-    "alpha_gradient_emod": (dict(alpha_law="gradient", alpha_leak="emod"),
-                            dict(nu=(3.0, 3.0, 3.0), gamma=(3.0, 1.0, 0.5),
-                                 alpha_min=(0.3, 0.05, 0.0), alpha_init=(0.5, 0.1, 0.0))),
+    "omega_sat_leak": (
+        dict(FF, g_law="leak"),
+        dict(x_scale=(2.0, 4.0), g_leak=20.0, omega_sat_leak=5.0),
+    ),
+    "omega_leak": (
+        dict(FF, g_law="leak"),
+        dict(x_scale=(2.0, 4.0), g_leak=20.0, omega_leak=5.0, omega_sat_leak=5.0),
+    ),
+    "alpha_gradient_leak": (
+        dict(alpha_law="gradient"),
+        dict(
+            nu=(0.5, 0.5, 0.5),
+            gamma=(3.0, 1.0, 0.5),
+            alpha_min=(0.3, 0.05, 0.0),
+            alpha_init=(0.5, 0.1, 0.0),
+        ),
+    ),
+    "alpha_paper_leak_floor": (
+        dict(),
+        dict(nu=(40.0, 40.0, 40.0), alpha_min=(0.5, 0.1, 0.0), alpha_init=(1.0, 0.3, 0.1)),
+    ),
+    "alpha_emod": (
+        dict(FF, alpha_leak="emod"),
+        dict(
+            x_scale=(2.0, 4.0),
+            nu=(2.0, 2.0, 2.0),
+            alpha_min=(0.1, 0.0, 0.0),
+            alpha_init=(1.0, 0.3, 0.1),
+        ),
+    ),
+    "alpha_gradient_emod": (
+        dict(alpha_law="gradient", alpha_leak="emod"),
+        dict(
+            nu=(3.0, 3.0, 3.0),
+            gamma=(3.0, 1.0, 0.5),
+            alpha_min=(0.3, 0.05, 0.0),
+            alpha_init=(0.5, 0.1, 0.0),
+        ),
+    ),
     "frozen_consequents": (dict(FF, learn=("alpha", "structure")), dict(x_scale=(2.0, 4.0))),
     "frozen_alpha": (dict(learn=("consequents", "structure")), dict()),
     "frozen_structure": (dict(learn=("consequents", "alpha"), prune=True), dict()),
     "all_frozen": (dict(learn=()), dict(alpha_init=(0.8, 0.2, 0.3))),
     # consequents frozen at ω = 0: every rule's E is exactly 0 = k_e, a tie ERS prunes on
-    "ers_tie_at_k_e": (dict(learn=("alpha", "structure"), prune=True),
-                       dict(k_e=0.0, prune_min_count=5.0, prune_utility=1.0)),
-    "prune_utility": (dict(FF, prune=True, merge=True),
-                      dict(x_scale=(2.0, 4.0), k_e=0.05, prune_min_count=20.0,
-                           prune_utility=0.3, merge_threshold=0.5)),
+    "ers_tie_at_k_e": (
+        dict(learn=("alpha", "structure"), prune=True),
+        dict(k_e=0.0, prune_min_count=5.0, prune_utility=1.0),
+    ),
+    "prune_utility": (
+        dict(FF, prune=True, merge=True),
+        dict(
+            x_scale=(2.0, 4.0),
+            k_e=0.05,
+            prune_min_count=20.0,
+            prune_utility=0.3,
+            merge_threshold=0.5,
+        ),
+    ),
 }
 
 
@@ -58,8 +102,9 @@ def _inputs(seed=4):
     rddot = np.gradient(rdot, DT)
     sat = np.zeros(T, bool)
     sat[700:760] = True
-    x = dict(e=e, edot=edot, y=np.zeros(T), r=np.cumsum(rdot) * DT, rdot=rdot, rddot=rddot,
-             saturated=sat)
+    x = dict(
+        e=e, edot=edot, y=np.zeros(T), r=np.cumsum(rdot) * DT, rdot=rdot, rddot=rddot, saturated=sat
+    )
     for t, field in ((300, "e"), (301, "edot"), (900, "rdot"), (1400, "rddot"), (1401, "e")):
         x[field] = x[field].copy()
         x[field][t] = np.nan if t % 2 == 0 else np.inf
@@ -70,10 +115,12 @@ def _run_jax(spec, params, x):
     ctrl = gcjax.g_controller(spec)
 
     def body(state, xs):
-        obs = gcjax.make_obs(xs["e"], xs["edot"], xs["y"], xs["r"], xs["saturated"],
-                             xs["rdot"], xs["rddot"])
+        obs = gcjax.make_obs(
+            xs["e"], xs["edot"], xs["y"], xs["r"], xs["saturated"], xs["rdot"], xs["rddot"]
+        )
         state, u, info = ctrl.update(state, obs, params)
         return state, (u, info)
+
     xs = {k: jnp.asarray(v) for k, v in x.items()}
     return jax.jit(lambda s: jax.lax.scan(body, s, xs))(ctrl.init(params))
 
@@ -102,16 +149,23 @@ def test_flat_error_trend_is_not_rising(mode):
     (rho_b near 1: the lone rule's case-III shrinks stay far from overflowing Σ⁻¹.)"""
     x = _inputs()
     t = np.arange(T) * DT
-    x.update(e=6.0 + 3.0 * np.sign(np.sin(0.7 * t)) + np.sin(3.1 * t),
-             edot=0.8 * np.cos(1.3 * t), saturated=np.zeros(T, bool))
+    x.update(
+        e=6.0 + 3.0 * np.sign(np.sin(0.7 * t)) + np.sin(3.1 * t),
+        edot=0.8 * np.cos(1.3 * t),
+        saturated=np.zeros(T, bool),
+    )
     pkw = {**BASE, "alpha_init": (1.0, 0.5, 0.1), "rho_b": 0.9}
     _agree("flat_trend", mode, dict(), pkw, x, expect_cases=(2, 3))
     ref = RefController(capacity=6, features=("e", "edot"), **{**DEFAULTS, **pkw})
     _, info = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
-    finite = np.isfinite(x["e"]) & np.isfinite(x["edot"]) & np.isfinite(x["rdot"]) & \
-        np.isfinite(x["rddot"])
+    finite = (
+        np.isfinite(x["e"])
+        & np.isfinite(x["edot"])
+        & np.isfinite(x["rdot"])
+        & np.isfinite(x["rddot"])
+    )
     assert np.all(np.abs(info["u_arc"][finite]) == BASE["u_arc_max"])
-    assert info["n_rules"].max() == 1 and info["rising"].sum() == 1   # the first step only
+    assert info["n_rules"].max() == 1 and info["rising"].sum() == 1  # the first step only
 
 
 #: two samples far apart: each grows a rule
@@ -143,8 +197,9 @@ def _two_unit_rules(mode, merge=False, **pkw_extra):
     eye = np.eye(2)
     for rule in ref.rules:
         rule.prec = eye.copy()
-    state = state._replace(prec=jnp.where(state.active[:, None, None], jnp.asarray(eye),
-                                          state.prec))
+    state = state._replace(
+        prec=jnp.where(state.active[:, None, None], jnp.asarray(eye), state.prec)
+    )
     return spec, params, ctrl, ref, state
 
 
@@ -169,8 +224,9 @@ def test_merge_on_a_tie_of_counts_stays_in_the_winners_slot(mode):
         rule.count = count
     act = state.active
     first_slot = np.asarray(state.born) == np.asarray(state.born)[np.asarray(act)].min()
-    state = state._replace(count=jnp.where(act, jnp.where(jnp.asarray(first_slot), 1.0, 2.0),
-                                           state.count))
+    state = state._replace(
+        count=jnp.where(act, jnp.where(jnp.asarray(first_slot), 1.0, 2.0), state.count)
+    )
     state, u_j, info_j = ctrl.update(state, _obs(*TWO_RULES[0]), params)
     u_r, info_r = ref.step(*TWO_RULES[0])
     assert info_r["case"] == int(info_j["case"]) == 1
@@ -181,8 +237,11 @@ def test_merge_on_a_tie_of_counts_stays_in_the_winners_slot(mode):
     # one), which decides the next steps' u_g
     slot = int(np.flatnonzero(np.asarray(state.active))[0])
     n = spec.n
-    G = state.G[slot] if mode == "local" else state.G[slot * n:(slot + 1) * n,
-                                                       slot * n:(slot + 1) * n]
+    G = (
+        state.G[slot]
+        if mode == "local"
+        else state.G[slot * n : (slot + 1) * n, slot * n : (slot + 1) * n]
+    )
     np.testing.assert_allclose(G, ref.rules[0].G if mode == "local" else ref.G, **TOL)
     for e, de in ((0.3, 0.2), (0.2, -0.1)):
         state, u_j, _ = ctrl.update(state, _obs(e, de), params)
@@ -209,7 +268,7 @@ def test_case_three_shrink_is_capped_at_64_stages(mode):
     assert info_r["case"] == int(info_j["case"]) == 3 and len(ref.rules) == 1
     slot = int(np.flatnonzero(np.asarray(state.active))[0])
     np.testing.assert_allclose(state.prec[slot], ref.rules[0].prec, **TOL)
-    np.testing.assert_allclose(precs[2], precs[1] * 1.01 ** 64, rtol=1e-12)
+    np.testing.assert_allclose(precs[2], precs[1] * 1.01**64, rtol=1e-12)
 
 
 def _agree(name, mode, spec_kw, pkw, x, expect_cases=()):
@@ -218,16 +277,23 @@ def _agree(name, mode, spec_kw, pkw, x, expect_cases=()):
     params = gcjax.make_params(spec, **pkw)
     state, (u_j, info_j) = _run_jax(spec, params, x)
     ref = RefController(**spec_kw, **{**DEFAULTS, **pkw})
-    u_r, info_r = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"],
-                          x["rddot"])
-    for key, got, want in (("u", u_j, u_r), ("u_arc", info_j["u_arc"], info_r["u_arc"]),
-                           ("u_g", info_j["u_g"], info_r["u_g"])):
+    u_r, info_r = ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
+    for key, got, want in (
+        ("u", u_j, u_r),
+        ("u_arc", info_j["u_arc"], info_r["u_arc"]),
+        ("u_g", info_j["u_g"], info_r["u_g"]),
+    ):
         bad = np.flatnonzero(~np.isclose(np.asarray(got), want, **TOL))
         assert bad.size == 0, f"{name}/{mode}: {key} differs first at step {bad[0]}"
     for key in ("case", "n_rules"):
         np.testing.assert_array_equal(np.asarray(info_j[key]), info_r[key], err_msg=key)
-    assert int(state.n_bad_obs) == ref.n_bad_obs == np.sum(
-        ~np.all(np.isfinite(np.stack([x[k] for k in ("e", "edot", "rdot", "rddot")])), axis=0))
+    assert (
+        int(state.n_bad_obs)
+        == ref.n_bad_obs
+        == np.sum(
+            ~np.all(np.isfinite(np.stack([x[k] for k in ("e", "edot", "rdot", "rddot")])), axis=0)
+        )
+    )
     np.testing.assert_allclose(state.alpha, ref.alpha, **TOL)
     np.testing.assert_allclose(state.int_e, ref.int_e, **TOL)
     got = {c: int(getattr(state, c)) for c in ref.counters()}
@@ -235,7 +301,7 @@ def _agree(name, mode, spec_kw, pkw, x, expect_cases=()):
     active = np.flatnonzero(np.asarray(state.active))
     assert len(active) == len(ref.rules)
     n = spec.n
-    born = np.asarray(state.born)[active]   # freed slots are reused: match by creation step
+    born = np.asarray(state.born)[active]  # freed slots are reused: match by creation step
     slots = [int(active[np.flatnonzero(born == r.born)[0]]) for r in ref.rules]
     assert len(set(slots)) == len(slots)
     active = np.asarray(slots, int)
@@ -276,8 +342,9 @@ def test_options_reach_their_branches():
     spec_kw, extra = CASES["prune_utility"]
     pruned = {}
     for u in (0.3, 1.0):
-        ref = RefController(capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra,
-                                                      "prune_utility": u})
+        ref = RefController(
+            capacity=6, **spec_kw, **{**DEFAULTS, **BASE, **extra, "prune_utility": u}
+        )
         ref.run(x["e"], x["edot"], x["saturated"], x["y"], x["r"], x["rdot"], x["rddot"])
         pruned[u] = ref.n_pruned
     assert 0 < pruned[0.3] < pruned[1.0], pruned
@@ -308,8 +375,17 @@ def test_merge_on_a_tie_of_similarity_at_threshold_one(mode):
     very Σ⁻¹, so their similarity is S = exp(0) = 1, the largest merge_threshold: the
     tie `S >= merge_threshold` merges them into one rule."""
     spec = gcjax.GSpec(capacity=4, features=("e", "edot"), g_mode=mode, merge=True)
-    params = gcjax.make_params(spec, **{**BASE, "rho_a": 0.5, "rho_b": 0.9, "g": 1e-3,
-                                        "z_scale": (1.0, 1.0), "merge_threshold": 1.0})
+    params = gcjax.make_params(
+        spec,
+        **{
+            **BASE,
+            "rho_a": 0.5,
+            "rho_b": 0.9,
+            "g": 1e-3,
+            "z_scale": (1.0, 1.0),
+            "merge_threshold": 1.0,
+        },
+    )
     ctrl = gcjax.g_controller(spec)
     state = ctrl.init(params)
     for e, de in TWO_RULES:
@@ -320,12 +396,11 @@ def test_merge_on_a_tie_of_similarity_at_threshold_one(mode):
     centre = np.asarray(state.center)[first][0]
     eye = np.eye(2)
     prec = np.where(first[:, None, None], eye, eye / (1.0 - 1.0 / 5.0))
-    state = state._replace(center=jnp.where(jnp.asarray(act)[:, None], jnp.asarray(centre),
-                                            state.center),
-                           prec=jnp.where(jnp.asarray(act)[:, None, None], jnp.asarray(prec),
-                                          state.prec),
-                           count=jnp.where(jnp.asarray(act), jnp.where(jnp.asarray(first),
-                                                                       4.0, 1.0), state.count))
+    state = state._replace(
+        center=jnp.where(jnp.asarray(act)[:, None], jnp.asarray(centre), state.center),
+        prec=jnp.where(jnp.asarray(act)[:, None, None], jnp.asarray(prec), state.prec),
+        count=jnp.where(jnp.asarray(act), jnp.where(jnp.asarray(first), 4.0, 1.0), state.count),
+    )
     z = centre * np.asarray(params.z_scale)
     state, _, info = ctrl.update(state, _obs(float(z[0]), float(z[1])), params)
     assert int(info["case"]) == 1 and bool(info["merged"]) and int(info["n_rules"]) == 1

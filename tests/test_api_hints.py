@@ -1,6 +1,7 @@
 """The public API of gcjax, plants_jax and sweeps carries type hints: every public function
 and public method of a public module (and every function or class a package re-exports
 from a private module) annotates its parameters and its return."""
+
 import ast
 from pathlib import Path
 
@@ -8,8 +9,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 #: the Numba peer's kernels: numba compiles them from their arguments' types
-NOT_API = {"sweeps/numba_step.py", "sweeps/numba_linalg.py", "sweeps/numba_batch.py",
-           "sweeps/__main__.py"}
+NOT_API = {
+    "sweeps/numba_step.py",
+    "sweeps/numba_linalg.py",
+    "sweeps/numba_batch.py",
+    "sweeps/__main__.py",
+}
 
 
 def _reexported(package):
@@ -41,9 +46,11 @@ def missing_hints(source, only=None):
         if isinstance(node, ast.FunctionDef) and _unannotated(node):
             found.append(node.name)
         elif isinstance(node, ast.ClassDef):
-            found += [f"{node.name}.{m.name}" for m in node.body
-                      if isinstance(m, ast.FunctionDef) and not m.name.startswith("_")
-                      and _unannotated(m)]
+            found += [
+                f"{node.name}.{m.name}"
+                for m in node.body
+                if isinstance(m, ast.FunctionDef) and not m.name.startswith("_") and _unannotated(m)
+            ]
     return found
 
 
@@ -61,16 +68,17 @@ def _modules():
             yield rel, None
 
 
-@pytest.mark.parametrize("rel,only", list(_modules()),
-                         ids=[rel for rel, _ in _modules()])
+@pytest.mark.parametrize("rel,only", list(_modules()), ids=[rel for rel, _ in _modules()])
 def test_public_functions_are_annotated(rel, only):
     assert missing_hints((ROOT / rel).read_text(), only) == []
 
 
 def test_the_scan_finds_a_missing_hint():
-    source = ("def ok(x: int) -> int:\n    return x\n\n\ndef bare(x, y: int):\n    return x\n\n\n"
-              "def _private(x):\n    return x\n\n\nclass Thing:\n"
-              "    def method(self, a: int):\n        return a\n\n"
-              "    def fine(self) -> None:\n        pass\n")
+    source = (
+        "def ok(x: int) -> int:\n    return x\n\n\ndef bare(x, y: int):\n    return x\n\n\n"
+        "def _private(x):\n    return x\n\n\nclass Thing:\n"
+        "    def method(self, a: int):\n        return a\n\n"
+        "    def fine(self) -> None:\n        pass\n"
+    )
     assert missing_hints(source) == ["bare", "Thing.method"]
     assert missing_hints(source, only={"ok", "Thing"}) == ["Thing.method"]

@@ -7,6 +7,7 @@ the folder as it was (no output folder, no config.json) and call `jax.jit` zero 
 (every compile of the commands goes through it). A few cases run as subprocesses, for
 the real exit status. API cases must raise a one-line ValueError naming the field.
 """
+
 import json
 import math
 import os
@@ -26,28 +27,44 @@ from sweeps import cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
-GRID = os.path.join(DATA, "grid_small.toml")           # G-controller grid
-PGRID = os.path.join(DATA, "grid_pid_small.toml")      # PID grid
+GRID = os.path.join(DATA, "grid_small.toml")  # G-controller grid
+PGRID = os.path.join(DATA, "grid_pid_small.toml")  # PID grid
 MC = os.path.join(DATA, "mc_small.toml")
 GRAD = os.path.join(DATA, "grad_small.toml")
 PGRAD = os.path.join(DATA, "grad_pid_small.toml")
 
 
 def _study(command, conf, *sets, out="out"):
-    return [command, "--config", conf, "--out", out, "--quiet",
-            *[a for s in sets for a in ("--set", s)]]
+    return [
+        command,
+        "--config",
+        conf,
+        "--out",
+        out,
+        "--quiet",
+        *[a for s in sets for a in ("--set", s)],
+    ]
 
 
-G = lambda *s: _study("grid", GRID, *s)          # noqa: E731
-PG = lambda *s: _study("grid", PGRID, *s)        # noqa: E731
-M = lambda *s: _study("montecarlo", MC, *s)      # noqa: E731
-D = lambda *s: _study("grad", GRAD, *s)          # noqa: E731
-PD = lambda *s: _study("grad", PGRAD, *s)        # noqa: E731
+G = lambda *s: _study("grid", GRID, *s)  # noqa: E731
+PG = lambda *s: _study("grid", PGRID, *s)  # noqa: E731
+M = lambda *s: _study("montecarlo", MC, *s)  # noqa: E731
+D = lambda *s: _study("grad", GRAD, *s)  # noqa: E731
+PD = lambda *s: _study("grad", PGRAD, *s)  # noqa: E731
 
 
 def P(*sets, extra=()):
-    return ["paper", "--plant", "fwmav", "--out", "out", "--quiet", "--no-plots", *extra,
-            *[a for s in sets for a in ("--set", s)]]
+    return [
+        "paper",
+        "--plant",
+        "fwmav",
+        "--out",
+        "out",
+        "--quiet",
+        "--no-plots",
+        *extra,
+        *[a for s in sets for a in ("--set", s)],
+    ]
 
 
 def T(*sets):
@@ -98,10 +115,16 @@ CLI_CASES = [
     ("grid-axes-empty", PG("grid.axes=[]"), "grid.axes"),
     ("axis-field", G('grid.axes=[{path="g.rho_bb", values=[0.1]}]'), "grid.axes[0].path"),
     ("axis-nan", G('grid.axes=[{path="g.rho_b", values=[nan]}]'), "grid.axes[0].values"),
-    ("axis-num-0", G('grid.axes=[{path="g.rho_b", start=0.1, stop=0.2, num=0}]'),
-     "grid.axes[0].num"),
-    ("axis-scale", G('grid.axes=[{path="g.rho_b", start=0.1, stop=0.2, num=2, scale="x"}]'),
-     "grid.axes[0].scale"),
+    (
+        "axis-num-0",
+        G('grid.axes=[{path="g.rho_b", start=0.1, stop=0.2, num=0}]'),
+        "grid.axes[0].num",
+    ),
+    (
+        "axis-scale",
+        G('grid.axes=[{path="g.rho_b", start=0.1, stop=0.2, num=2, scale="x"}]'),
+        "grid.axes[0].scale",
+    ),
     ("axis-range", G('grid.axes=[{path="g.rho_b", values=[1.5]}]'), "rho_b"),
     # execution section, divisibility
     ("chunk-0", PG("execution.chunk_size=0"), "execution.chunk_size"),
@@ -126,8 +149,7 @@ CLI_CASES = [
     ("mc-range-len", M("montecarlo.gust_amplitude=[0.0]"), "montecarlo.gust_amplitude"),
     ("mc-range-nan", M("montecarlo.gust_hold=[0.0, nan]"), "montecarlo.gust_hold"),
     ("mc-controller", M('montecarlo.controllers=["lqr"]'), "montecarlo.controllers"),
-    ("mc-controller-twice", M('montecarlo.controllers=["pid", "pid"]'),
-     "montecarlo.controllers"),
+    ("mc-controller-twice", M('montecarlo.controllers=["pid", "pid"]'), "montecarlo.controllers"),
     ("mc-turbulence", M('montecarlo.turbulence="storm"'), "montecarlo.turbulence"),
     ("mc-band-every", M("montecarlo.band_every=0"), "montecarlo.band_every"),
     ("mc-altitude", M("montecarlo.altitude=0.0"), "montecarlo.altitude"),
@@ -155,8 +177,11 @@ CLI_CASES = [
     ("paper-ts-inputs", P('ts.inputs=["e"]'), "ts.inputs"),
     ("paper-run-typo", P('paper.runs=["nope"]'), "paper.runs[0]"),
     ("paper-plot-name", P('paper.tracking_plots=["zzz"]'), "paper.tracking_plots[0]"),
-    ("paper-quick-horizon", P("experiment.quick_horizon=0.0", extra=("--quick",)),
-     "experiment.quick_horizon"),
+    (
+        "paper-quick-horizon",
+        P("experiment.quick_horizon=0.0", extra=("--quick",)),
+        "experiment.quick_horizon",
+    ),
     ("paper-plant-mismatch", P('experiment.plant="hexacopter"'), "experiment.plant"),
     ("paper-out-file", ["paper", "--plant", "fwmav", "--out", "afile", "--quiet"], "--out afile"),
     ("paper-config-dir", ["paper", "--plant", "fwmav", "--config", "adir"], "--config adir"),
@@ -173,8 +198,11 @@ CLI_CASES = [
     # paths: --config, --out, --resume
     ("config-missing", ["grid", "--config", "none.toml", "--out", "out"], "--config none.toml"),
     ("config-dir", ["grid", "--config", "adir", "--out", "out"], "--config adir"),
-    ("config-garbled", ["grid", "--config", "garbled.toml", "--out", "out"],
-     "--config garbled.toml"),
+    (
+        "config-garbled",
+        ["grid", "--config", "garbled.toml", "--out", "out"],
+        "--config garbled.toml",
+    ),
     ("config-required", ["grid", "--out", "out"], "--config"),
     ("out-file", [*PG(), "--out", "afile"], "--out afile"),
     ("out-under-file", [*PG(), "--out", "afile/sub"], "--out afile/sub"),
@@ -182,8 +210,11 @@ CLI_CASES = [
     ("resume-file", ["grid", "--resume", "afile", "--quiet"], "--resume afile"),
     ("resume-no-config", ["grid", "--resume", "adir", "--quiet"], "--resume adir"),
     ("resume-garbled-config", ["grid", "--resume", "damaged", "--quiet"], "config.json"),
-    ("resume-garbled-study", ["grid", "--config", PGRID, "--resume", "damaged", "--quiet"],
-     "study.json"),
+    (
+        "resume-garbled-study",
+        ["grid", "--config", PGRID, "--resume", "damaged", "--quiet"],
+        "study.json",
+    ),
     ("out-locked", [*PG(), "--out", "locked"], "--out locked"),
     # argparse
     ("no-command", [], "command"),
@@ -209,15 +240,22 @@ def workdir(tmp_path, monkeypatch):
     (dmg / "study.json").write_text('{"command": "gr')
     locked = tmp_path / "locked"
     locked.mkdir()
-    (locked / folders.LOCK).write_text(json.dumps(
-        {"pid": os.getpid(), "host": os.uname().nodename,
-         "start": folders._start_time(os.getpid())}))
+    (locked / folders.LOCK).write_text(
+        json.dumps(
+            {
+                "pid": os.getpid(),
+                "host": os.uname().nodename,
+                "start": folders._start_time(os.getpid()),
+            }
+        )
+    )
     calls = []
     real_jit = jax.jit
 
     def counting_jit(*a, **k):
         calls.append(a[0] if a else k)
         return real_jit(*a, **k)
+
     monkeypatch.setattr(jax, "jit", counting_jit)
     return tmp_path, calls
 
@@ -236,7 +274,7 @@ def _tree(root):
 def _main(argv, capsys):
     try:
         rc = cli.main(argv)
-    except SystemExit as exc:       # argparse exits itself
+    except SystemExit as exc:  # argparse exits itself
         rc = exc.code
     cap = capsys.readouterr()
     return rc, cap.err
@@ -260,8 +298,8 @@ def test_cli_bad_input(workdir, capsys, name, argv, needle):
     assert len(lines) == 1, err
     assert "Traceback" not in err and lines[0].startswith("error: "), err
     assert needle in lines[0], lines[0]
-    assert _tree(root) == before                 # no file or folder written or touched
-    assert jit_calls == []                       # nothing compiled
+    assert _tree(root) == before  # no file or folder written or touched
+    assert jit_calls == []  # nothing compiled
 
 
 def test_cli_unwritable_out(workdir, capsys):
@@ -275,16 +313,27 @@ def test_cli_unwritable_out(workdir, capsys):
     assert jit_calls == []
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["paper", "--plant", "fwmavv"], "--plant"),
-    ([], "command"),
-    (["grid", "--config", PGRID, "--out", "never", "--set", "experiment.seed=1.5"],
-     "experiment.seed"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["paper", "--plant", "fwmavv"], "--plant"),
+        ([], "command"),
+        (
+            ["grid", "--config", PGRID, "--out", "never", "--set", "experiment.seed=1.5"],
+            "experiment.seed",
+        ),
+    ],
+)
 def test_cli_subprocess_exit_status(tmp_path, argv, needle):
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, "-m", "sweeps", *argv], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "sweeps", *argv],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert needle in lines[0]
@@ -313,8 +362,11 @@ API_CASES = [
     ("ts-rules", lambda: ts_fuzzy.make_ts_params(n_rules=0), "n_rules"),
     ("ts-inputs", lambda: ts_fuzzy.ts_controller(5, 4), "n_inputs"),
     ("ts-fit-nan", lambda: ts_fuzzy.fit_ts(np.full((10, 2), np.nan), np.zeros(10)), "z_data"),
-    ("ts-fit-mode", lambda: ts_fuzzy.fit_ts(np.zeros((10, 2)), np.zeros(10),
-                                            consequents="x"), "consequents"),
+    (
+        "ts-fit-mode",
+        lambda: ts_fuzzy.fit_ts(np.zeros((10, 2)), np.zeros(10), consequents="x"),
+        "consequents",
+    ),
     ("ref-id", lambda: references.make_reference("nope"), "name"),
     ("ref-freq", lambda: references.make_reference("sine", freq=-1.0), "freq"),
     ("wind-nan", lambda: wind.make_params(gust_amplitude=math.nan), "gust_amplitude"),
@@ -341,10 +393,12 @@ def test_api_bad_input(name, call, field):
 #: every params factory, called with one unknown keyword: (where, call)
 UNKNOWN_FIELD = [
     ("GParams", lambda **kw: gcjax.make_params(_SPEC, **kw)),
-    ("PIDParams", pid.make_pid_params), ("TSParams", ts_fuzzy.make_ts_params),
+    ("PIDParams", pid.make_pid_params),
+    ("TSParams", ts_fuzzy.make_ts_params),
     ("SlidingParams", sliding_law.make_sliding_params),
     ("RefParams", lambda **kw: references.make_reference("step", **kw)),
-    ("WindParams", wind.make_params), ("fwmav", fwmav.make_params),
+    ("WindParams", wind.make_params),
+    ("fwmav", fwmav.make_params),
     ("hexacopter", lambda **kw: hexacopter.hexacopter().make_params(**kw)),
     ("vertical_mass", lambda **kw: _VM().make_params(**kw)),
     ("pendulum", lambda **kw: small.pendulum().make_params(**kw)),
@@ -359,8 +413,12 @@ def test_every_params_factory_refuses_an_unknown_field_alike(where, call):
     with pytest.raises(InputError) as info:
         call(bogus_field=0.5)
     msg = str(info.value)
-    assert msg.startswith(f"{where}.bogus_field = 0.5: must be a field of {where} (unknown "
-                          f"name; the fields are ") and "\n" not in msg, msg
+    assert (
+        msg.startswith(
+            f"{where}.bogus_field = 0.5: must be a field of {where} (unknown name; the fields are "
+        )
+        and "\n" not in msg
+    ), msg
 
 
 def test_the_jit_counter_sees_a_compile(workdir):

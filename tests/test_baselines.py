@@ -1,4 +1,5 @@
 """PID and TS fuzzy baselines: hand-computed outputs, anti-windup, offline fit, jit/vmap."""
+
 import math
 
 import jax
@@ -16,12 +17,14 @@ PID = pid_controller()
 
 def run_open_loop(ctrl, params, e, edot, sat):
     """Scan a controller over an open-loop observation sequence -> (u [T], info, final state)."""
+
     def body(state, x):
         state, u, info = ctrl.update(state, Obs(x[0], x[1], 0 * x[0], 0 * x[0], x[2]), params)
         return state, (u, info)
 
-    state, (u, info) = jax.lax.scan(body, ctrl.init(params),
-                                    (jnp.asarray(e), jnp.asarray(edot), jnp.asarray(sat)))
+    state, (u, info) = jax.lax.scan(
+        body, ctrl.init(params), (jnp.asarray(e), jnp.asarray(edot), jnp.asarray(sat))
+    )
     return u, info, state
 
 
@@ -31,11 +34,14 @@ EDOT_SEQ = [0.0, -5.0, -7.0]
 NOSAT = [False, False, False]
 
 
-@pytest.mark.parametrize("tau_d, u_max, expected", [
-    (0.0, math.inf, [2.05, 0.575, -1.035]),
-    (0.1, math.inf, [2.05, 0.825, -0.81]),      # filter a = dt/(tau_d+dt) = 0.5
-    (0.0, 1.0, [1.0, 0.575, -1.0]),
-])
+@pytest.mark.parametrize(
+    "tau_d, u_max, expected",
+    [
+        (0.0, math.inf, [2.05, 0.575, -1.035]),
+        (0.1, math.inf, [2.05, 0.825, -0.81]),  # filter a = dt/(tau_d+dt) = 0.5
+        (0.0, 1.0, [1.0, 0.575, -1.0]),
+    ],
+)
 def test_pid_hand_computed(tau_d, u_max, expected):
     p = make_pid_params(kp=2.0, ki=0.5, kd=0.1, dt=0.1, tau_d=tau_d, u_max=u_max)
     u, info, state = RUN(PID, p, E_SEQ, EDOT_SEQ, NOSAT)
@@ -65,8 +71,9 @@ def test_pid_vmap_over_params_and_float32():
     e = jnp.sin(jnp.arange(50) * 0.1)
     ed = jnp.cos(jnp.arange(50) * 0.1)
     sat = jnp.arange(50) % 7 == 0
-    ub, _, _ = jax.jit(jax.vmap(run_open_loop, in_axes=(None, 0, None, None, None)),
-                       static_argnums=0)(PID, batch, e, ed, sat)
+    ub, _, _ = jax.jit(
+        jax.vmap(run_open_loop, in_axes=(None, 0, None, None, None)), static_argnums=0
+    )(PID, batch, e, ed, sat)
     for i, p in enumerate(ps):
         np.testing.assert_allclose(ub[i], RUN(PID, p, e, ed, sat)[0], rtol=1e-12)
     p32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), ps[0])
@@ -85,11 +92,19 @@ def test_pid_grad_through_gain():
     assert float(jax.grad(cost)(1.0)) == pytest.approx(float(jnp.sum(e)))
 
 
-@pytest.mark.parametrize("kw, field", [
-    (dict(dt=0.0), "dt"), (dict(tau_d=-1.0), "tau_d"), (dict(u_max=0.0), "u_max"),
-    (dict(u_max=float("nan")), "u_max"), (dict(kp=float("nan")), "kp"),
-    (dict(ki=float("inf")), "ki"), (dict(kd="x"), "kd"), (dict(kp=[1.0, 2.0]), "kp"),
-])
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        (dict(dt=0.0), "dt"),
+        (dict(tau_d=-1.0), "tau_d"),
+        (dict(u_max=0.0), "u_max"),
+        (dict(u_max=float("nan")), "u_max"),
+        (dict(kp=float("nan")), "kp"),
+        (dict(ki=float("inf")), "ki"),
+        (dict(kd="x"), "kd"),
+        (dict(kp=[1.0, 2.0]), "kp"),
+    ],
+)
 def test_pid_bad_params_one_line(kw, field):
     with pytest.raises(ValueError) as err:
         make_pid_params(**kw)
@@ -97,6 +112,7 @@ def test_pid_bad_params_one_line(kw, field):
 
 
 # --- TS fuzzy ---------------------------------------------------------------------------
+
 
 def test_ts_hand_computed_two_rules():
     c = np.asarray([[-0.5, 0.0], [0.5, 0.2]])
@@ -146,10 +162,13 @@ def test_fit_reduces_error():
     p5, err5 = TS.fit_ts(z, u, 5, n_iter=30)
     p1, err1 = TS.fit_ts(z, u, 1, n_iter=30)
     _, err5g = TS.fit_ts(z, u, 5, n_iter=30, consequents="global")
-    err0 = float(np.sqrt(np.mean((np.asarray(TS.predict(TS.make_ts_params(z_scale=p5.z_scale), z))
-                                  - u) ** 2)))
+    err0 = float(
+        np.sqrt(
+            np.mean((np.asarray(TS.predict(TS.make_ts_params(z_scale=p5.z_scale), z)) - u) ** 2)
+        )
+    )
     assert err5 < 0.6 * err1 < err0
-    assert err5g <= err5 * (1 + 1e-6)    # the joint fit minimises the same error over more
+    assert err5g <= err5 * (1 + 1e-6)  # the joint fit minimises the same error over more
     # the reported error is the RMSE of the returned params' predictions
     pred = np.asarray(TS.predict(p5, z))
     assert err5 == pytest.approx(float(np.sqrt(np.mean((pred - u) ** 2))), rel=1e-6)
@@ -162,6 +181,7 @@ def test_fit_reduces_error():
 
 def mass_loop(ctrl, params, ref, n=1000, dt=0.01, m=1.0, c=0.5, u_sat=15.0):
     """Inline Euler mass x'' = (sat(u) - c x')/m tracking `ref`; returns (rmse, z[T,3], u[T])."""
+
     def body(carry, k):
         (x, v), cs, sat = carry
         t = k * dt
@@ -171,8 +191,10 @@ def mass_loop(ctrl, params, ref, n=1000, dt=0.01, m=1.0, c=0.5, u_sat=15.0):
         ua = jnp.clip(u, -u_sat, u_sat)
         x, v = x + dt * v, v + dt * (ua - c * v) / m
         integ = cs.integral
-        return (((x, v), cs, jnp.abs(u) >= u_sat),
-                (r - obs.y, jnp.stack([obs.e, obs.edot, integ]), u))
+        return (
+            ((x, v), cs, jnp.abs(u) >= u_sat),
+            (r - obs.y, jnp.stack([obs.e, obs.edot, integ]), u),
+        )
 
     zero = jnp.zeros(())
     carry0 = ((zero, zero), ctrl.init(params), jnp.asarray(False))
@@ -189,7 +211,7 @@ def test_ts_trained_on_pid_loop_tracks():
     pid_p = make_pid_params(kp=40.0, ki=10.0, kd=10.0, dt=0.01, u_max=15.0)
     rmse_pid, z, u = MASS_LOOP(PID, pid_p, ref)
     z, u = np.asarray(z), np.asarray(u)
-    assert np.any(np.abs(u) >= 15.0)                   # the clip makes the map nonlinear
+    assert np.any(np.abs(u) >= 15.0)  # the clip makes the map nonlinear
     p5, err5 = TS.fit_ts(z, u, 5, dt=0.01, u_max=15.0)
     _, err1 = TS.fit_ts(z, u, 1, dt=0.01, u_max=15.0)
     assert err5 < 0.7 * err1
@@ -199,34 +221,38 @@ def test_ts_trained_on_pid_loop_tracks():
 
 def test_ts_vmap_over_params():
     z, u = nonlinear_data()
-    ps = [TS.fit_ts(z, u * s, 5, n_iter=30)[0] for s in (1.0, 2.0)]   # reuses the fit's compile
+    ps = [TS.fit_ts(z, u * s, 5, n_iter=30)[0] for s in (1.0, 2.0)]  # reuses the fit's compile
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
     ctrl = TS.ts_controller()
     e, ed = jnp.linspace(-2, 2, 30), jnp.linspace(4, -4, 30)
     sat = jnp.zeros(30, bool)
-    ub = jax.jit(jax.vmap(run_open_loop, in_axes=(None, 0, None, None, None)),
-                 static_argnums=0)(ctrl, batch, e, ed, sat)[0]
+    ub = jax.jit(jax.vmap(run_open_loop, in_axes=(None, 0, None, None, None)), static_argnums=0)(
+        ctrl, batch, e, ed, sat
+    )[0]
     for i, p in enumerate(ps):
         np.testing.assert_allclose(ub[i], RUN(ctrl, p, e, ed, sat)[0], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(ub[1], 2 * ub[0], rtol=1e-6, atol=1e-9)   # LS is linear in u
+    np.testing.assert_allclose(ub[1], 2 * ub[0], rtol=1e-6, atol=1e-9)  # LS is linear in u
 
 
-@pytest.mark.parametrize("call, field", [
-    (lambda: TS.make_ts_params(sigmas=np.zeros((5, 2))), "sigmas"),
-    (lambda: TS.make_ts_params(centers=np.zeros((4, 2))), "centers"),
-    (lambda: TS.make_ts_params(conseq=np.zeros((5, 2))), "conseq"),
-    (lambda: TS.make_ts_params(z_scale=[1.0, -1.0]), "z_scale"),
-    (lambda: TS.make_ts_params(n_inputs=4), "n_inputs"),
-    (lambda: TS.make_ts_params(n_rules=0), "n_rules"),
-    (lambda: TS.make_ts_params(dt=-1.0), "dt"),
-    (lambda: TS.ts_controller(n_rules=2.5), "n_rules"),
-    (lambda: TS.fit_ts(np.zeros((10, 4)), np.zeros(10)), "z_data"),
-    (lambda: TS.fit_ts(np.zeros((3, 2)), np.zeros(3)), "z_data"),
-    (lambda: TS.fit_ts(np.zeros((10, 2)), np.zeros(9)), "u_data"),
-    (lambda: TS.fit_ts(np.zeros((10, 2)), np.zeros(10), ridge=-1.0), "ridge"),
-    (lambda: TS.fit_ts(np.zeros((10, 2)), np.zeros(10), consequents="both"), "consequents"),
-    (lambda: TS.ts_controller(3, 2).init(TS.make_ts_params(5, 2)), "TSParams.centers"),
-])
+@pytest.mark.parametrize(
+    "call, field",
+    [
+        (lambda: TS.make_ts_params(sigmas=np.zeros((5, 2))), "sigmas"),
+        (lambda: TS.make_ts_params(centers=np.zeros((4, 2))), "centers"),
+        (lambda: TS.make_ts_params(conseq=np.zeros((5, 2))), "conseq"),
+        (lambda: TS.make_ts_params(z_scale=[1.0, -1.0]), "z_scale"),
+        (lambda: TS.make_ts_params(n_inputs=4), "n_inputs"),
+        (lambda: TS.make_ts_params(n_rules=0), "n_rules"),
+        (lambda: TS.make_ts_params(dt=-1.0), "dt"),
+        (lambda: TS.ts_controller(n_rules=2.5), "n_rules"),
+        (lambda: TS.fit_ts(np.zeros((10, 4)), np.zeros(10)), "z_data"),
+        (lambda: TS.fit_ts(np.zeros((3, 2)), np.zeros(3)), "z_data"),
+        (lambda: TS.fit_ts(np.zeros((10, 2)), np.zeros(9)), "u_data"),
+        (lambda: TS.fit_ts(np.zeros((10, 2)), np.zeros(10), ridge=-1.0), "ridge"),
+        (lambda: TS.fit_ts(np.zeros((10, 2)), np.zeros(10), consequents="both"), "consequents"),
+        (lambda: TS.ts_controller(3, 2).init(TS.make_ts_params(5, 2)), "TSParams.centers"),
+    ],
+)
 def test_ts_bad_input_one_line(call, field):
     with pytest.raises(ValueError) as err:
         call()

@@ -1,5 +1,6 @@
 """Capacity buckets (gcjax.capacity): a run at a small capacity that did not overflow,
 padded, is the run at the configured capacity; one that overflowed moves up a bucket."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +12,7 @@ from gcjax._types import Obs
 from gcjax.validate import InputError
 from sweeps.bench_workloads import g_params_overrides, scripted_signal
 
-STEPS = 1500    # 30 s of the scripted signal: 5-7 rules under the paper's parameters
+STEPS = 1500  # 30 s of the scripted signal: 5-7 rules under the paper's parameters
 
 
 def _runner(spec_kw, steps=STEPS, scale=1.0):
@@ -30,24 +31,30 @@ def _runner(spec_kw, steps=STEPS, scale=1.0):
             return st, u
 
         return jax.jit(lambda: jax.lax.scan(body, ctrl.init(p), xs))(), spec, p
+
     return run
 
 
 def _assert_same_state(a, b, rtol=0.0, atol=0.0):
     for f in a._fields:
-        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)),
-                                   rtol=rtol, atol=atol, err_msg=f)
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=rtol, atol=atol, err_msg=f
+        )
 
 
 #: a smaller capacity sums over fewer slots in another order: the same run to rounding
 CLOSE = dict(rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("spec_kw", [
-    dict(g_mode="global"),
-    dict(g_mode="local"),
-    dict(g_mode="global", prune=True, merge=True, consequent_inputs=("e", "edot", "rdot")),
-], ids=["global", "local", "prune_merge_ff"])
+@pytest.mark.parametrize(
+    "spec_kw",
+    [
+        dict(g_mode="global"),
+        dict(g_mode="local"),
+        dict(g_mode="global", prune=True, merge=True, consequent_inputs=("e", "edot", "rdot")),
+    ],
+    ids=["global", "local", "prune_merge_ff"],
+)
 def test_a_run_that_did_not_overflow_is_the_run_at_the_configured_capacity(spec_kw):
     run = _runner(spec_kw)
     (small, u_small), _, _ = run(8)
@@ -70,7 +77,7 @@ def test_an_overflowed_bucket_is_left_and_the_next_one_equals_a_direct_run():
     (st, u), used, left = capacity.run_bucketed(run_at, (2, 4, 8, 16))
     assert int(results[2].n_overflow) > 0 and left[0] == 2
     assert used == left[-1] * 2 and used <= 8 and int(st.n_overflow) == 0
-    (again, u_again), _, _ = run(used)           # started at the bucket it ended in
+    (again, u_again), _, _ = run(used)  # started at the bucket it ended in
     np.testing.assert_array_equal(np.asarray(u), np.asarray(u_again))
     _assert_same_state(st, again)
     (direct, u_direct), spec16, p16 = run(16)
@@ -89,7 +96,7 @@ def test_the_last_bucket_keeps_its_own_overflow():
 
     st, used, left = capacity.run_bucketed(run_at, (1, 2))
     assert calls == [1, 2] and used == 2 and left == [1]
-    assert int(st.n_overflow) > 0          # the configured capacity's overflow, counted
+    assert int(st.n_overflow) > 0  # the configured capacity's overflow, counted
 
 
 def test_pad_state_vmaps_over_a_batch():

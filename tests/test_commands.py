@@ -3,6 +3,7 @@
 phases (flags, open, execute, report), a study of a config states its `SCHEMA` and a
 `prepare` that makes every check and host-side input before anything is written or
 compiled, and `open` raises bad input before a file is written."""
+
 import argparse
 import importlib
 import inspect
@@ -28,7 +29,7 @@ def test_each_command_is_one_module_with_one_study(name):
     parser = argparse.ArgumentParser()
     study.add_arguments(parser)
     assert parser.format_help()
-    assert not hasattr(_module(name), "run")      # the CLI drives the phases, nothing else
+    assert not hasattr(_module(name), "run")  # the CLI drives the phases, nothing else
 
 
 @pytest.mark.parametrize("name", STUDIES + ("tune-pid", "tune-gamma"))
@@ -42,12 +43,19 @@ def test_each_study_of_a_config_states_its_schema(name):
 BAD = ["--set", "experiment.dt=-1.0"]
 
 
-@pytest.mark.parametrize("name, argv", [
-    ("paper", ["--plant", "fwmav"]), ("ablation", ["--plant", "fwmav"]),
-    ("tune-pid", ["--plant", "fwmav"]), ("tune-gamma", ["--plant", "fwmav"]),
-    ("grid", ["--config", "configs/grid_rho_b_k_e.toml"]),
-    ("montecarlo", ["--config", "configs/montecarlo_fwmav.toml"]),
-    ("scenarios", ["--plant", "fwmav"]), ("grad", ["--config", "configs/grad_fwmav.toml"])])
+@pytest.mark.parametrize(
+    "name, argv",
+    [
+        ("paper", ["--plant", "fwmav"]),
+        ("ablation", ["--plant", "fwmav"]),
+        ("tune-pid", ["--plant", "fwmav"]),
+        ("tune-gamma", ["--plant", "fwmav"]),
+        ("grid", ["--config", "configs/grid_rho_b_k_e.toml"]),
+        ("montecarlo", ["--config", "configs/montecarlo_fwmav.toml"]),
+        ("scenarios", ["--plant", "fwmav"]),
+        ("grad", ["--config", "configs/grad_fwmav.toml"]),
+    ],
+)
 def test_open_raises_bad_input_before_any_file_is_written(name, argv, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     study = _module(name).STUDY

@@ -4,6 +4,7 @@ anti-windup.
 One jitted scan runner per spec (fixed horizon T) serves every test, so the module
 compiles a handful of programs only.
 """
+
 import functools
 
 import chex
@@ -22,8 +23,9 @@ from gcjax._state import canonical_G
 T = 200
 R = 6
 #: Params that make every structural event happen within a few hundred steps.
-BUSY = dict(k_e=0.05, prune_min_count=20.0, merge_threshold=0.6, rho_b=0.05, g=0.3,
-            gamma=(50.0, 5.0, 1.0))
+BUSY = dict(
+    k_e=0.05, prune_min_count=20.0, merge_threshold=0.6, rho_b=0.05, g=0.3, gamma=(50.0, 5.0, 1.0)
+)
 SPECS = {mode: gcjax.GSpec(R, g_mode=mode, prune=True, merge=True) for mode in ("global", "local")}
 EVENTS = ("grew", "pruned", "merged")
 
@@ -67,8 +69,13 @@ def obs_seq(seed, n=T, sat=False, scale=1.0):
 def iid_obs(seed, n=T):
     rng = np.random.default_rng(seed)
     zeros = jnp.zeros(n)
-    return gcjax.Obs(jnp.asarray(rng.normal(size=n)), jnp.asarray(3 * rng.normal(size=n)),
-                     zeros, zeros, jnp.zeros(n, bool))
+    return gcjax.Obs(
+        jnp.asarray(rng.normal(size=n)),
+        jnp.asarray(3 * rng.normal(size=n)),
+        zeros,
+        zeros,
+        jnp.zeros(n, bool),
+    )
 
 
 def at(tree, t):
@@ -105,9 +112,17 @@ def active_part(spec, s, act):
         G = s.G[np.ix_(rows, rows)]
     else:
         G = s.G[act]
-    return dict(center=s.center[act], prec=s.prec[act], count=s.count[act], omega=s.omega[act],
-                G=G, alpha=s.alpha, int_e=s.int_e, err=(s.err_n, s.err_mean, s.err_m2, s.err_prev),
-                counters=(s.n_grown, s.n_pruned, s.n_merged, s.n_overflow, s.n_repairs, s.step))
+    return dict(
+        center=s.center[act],
+        prec=s.prec[act],
+        count=s.count[act],
+        omega=s.omega[act],
+        G=G,
+        alpha=s.alpha,
+        int_e=s.int_e,
+        err=(s.err_n, s.err_mean, s.err_m2, s.err_prev),
+        counters=(s.n_grown, s.n_pruned, s.n_merged, s.n_overflow, s.n_repairs, s.step),
+    )
 
 
 def assert_trees_close(a, b):
@@ -130,8 +145,13 @@ def assert_same_run(spec, out_a, out_b):
         np.testing.assert_array_equal(a.active, b.active)
         pa, pb = active_part(spec, a, a.active), active_part(spec, b, b.active)
         for key in pa:
-            np.testing.assert_allclose(np.asarray(pa[key], float), np.asarray(pb[key], float),
-                                       rtol=1e-12, atol=0, err_msg=f"step {t}: {key}")
+            np.testing.assert_allclose(
+                np.asarray(pa[key], float),
+                np.asarray(pb[key], float),
+                rtol=1e-12,
+                atol=0,
+                err_msg=f"step {t}: {key}",
+            )
 
 
 def plant_garbage(spec, s, seed):
@@ -148,7 +168,7 @@ def plant_garbage(spec, s, seed):
     for j in np.flatnonzero(free):
         block = 1e3 * rng.normal(size=(n, n))
         if spec.g_mode == "global":
-            G[j * n:(j + 1) * n, j * n:(j + 1) * n] = block
+            G[j * n : (j + 1) * n, j * n : (j + 1) * n] = block
         else:
             G[j] = block
     assert k == center.shape[1]
@@ -215,7 +235,9 @@ def test_freed_slot_is_reset_and_reused_like_fresh(busy_run, event):
             center=np.where(f1, fresh.center, after.center),
             prec=np.where(f2, fresh.prec, after.prec),
             count=np.where(freed, fresh.count, after.count),
-            omega=np.where(f1, fresh.omega, after.omega), G=G)
+            omega=np.where(f1, fresh.omega, after.omega),
+            G=G,
+        )
         for name, a, b in zip(after._fields, after, built):
             np.testing.assert_array_equal(a, b, err_msg=f"freed slot, field {name}")
         # Continue with the busy run's own inputs until a freed slot is grown into
@@ -224,7 +246,7 @@ def test_freed_slot_is_reset_and_reused_like_fresh(busy_run, event):
         if not window.active[:, freed].any():
             continue
         ref = jax.tree_util.tree_map(jnp.asarray, after)
-        inputs = jax.tree_util.tree_map(lambda x: jnp.asarray(x[t + 1:t + 1 + T]), obs)
+        inputs = jax.tree_util.tree_map(lambda x: jnp.asarray(x[t + 1 : t + 1 + T]), obs)
         out_a = host(run(ref, inputs, p)[1])
         out_b = host(run(like(built, ref), inputs, p)[1])
         assert_same_run(spec, out_a, out_b)
@@ -237,11 +259,11 @@ def test_freed_slot_is_reset_and_reused_like_fresh(busy_run, event):
 @pytest.mark.parametrize("mode", list(SPECS))
 def test_prec_and_G_stay_spd_over_a_long_run(mode):
     spec = SPECS[mode]
-    p = gcjax.make_params(spec, **{**BUSY, "k_e": 3.0})   # ω grows open-loop: prune harder
+    p = gcjax.make_params(spec, **{**BUSY, "k_e": 3.0})  # ω grows open-loop: prune harder
     run = runner(spec)
     s = gcjax.g_controller(spec).init(p)
     events = np.zeros(3, int)
-    for chunk in range(15):          # 3,000 steps of random e, ė: iid and smooth in turn
+    for chunk in range(15):  # 3,000 steps of random e, ė: iid and smooth in turn
         obs = iid_obs(100 + chunk) if chunk % 3 == 0 else obs_seq(100 + chunk, scale=2.0)
         s, (u, info, states) = run(s, obs, p)
         st, info = host(states), host(info)
@@ -249,7 +271,7 @@ def test_prec_and_G_stay_spd_over_a_long_run(mode):
         for leaf in st:
             assert np.all(np.isfinite(leaf))
         assert np.all(np.isfinite(np.asarray(u)))
-        prec = st.prec[st.active]                   # every active rule at every step
+        prec = st.prec[st.active]  # every active rule at every step
         np.testing.assert_array_equal(prec, np.swapaxes(prec, -1, -2))
         assert np.linalg.eigvalsh(prec).min() > 0
         G = st.G[::10]
@@ -271,7 +293,7 @@ def _planted(spec, p):
     omega[act[1], 0] = np.nan
     n = spec.n
     if spec.g_mode == "global":
-        G[act[1] * n + 1, act[0] * n + 2] = np.nan      # a cross block of two rules
+        G[act[1] * n + 1, act[0] * n + 2] = np.nan  # a cross block of two rules
     else:
         G[act[1], 1, 2] = np.nan
     return s, s._replace(prec=prec, omega=omega, G=G), act
@@ -290,7 +312,7 @@ def test_normalised_firing_is_the_quotient_bit_for_bit():
     value differs in the last bits): checked where the two forms do differ."""
     spec = SPECS["global"]
     p = gcjax.make_params(spec, **BUSY)
-    s = _two_rules(spec, p)                      # two rules: ΣR is the same in any order
+    s = _two_rules(spec, p)  # two rules: ΣR is the same in any order
     infer = jax.jit(functools.partial(_rules.infer, spec))
     stable = jax.jit(_rules._normalised_firing)
     differs = 0
@@ -308,11 +330,16 @@ def _two_rules(spec, p):
     rng = np.random.default_rng(3)
     R, n = spec.capacity, spec.n
     a = rng.normal(size=(R, 2, 2))
-    return gcjax.g_controller(spec).init(p)._replace(
-        active=jnp.asarray(np.isin(np.arange(R), (1, 3))),
-        center=jnp.asarray(rng.uniform(-0.5, 0.5, (R, 2))),
-        prec=jnp.asarray(a @ np.swapaxes(a, 1, 2) + 0.5 * np.eye(2)),
-        omega=jnp.asarray(rng.normal(size=(R, n))))
+    return (
+        gcjax.g_controller(spec)
+        .init(p)
+        ._replace(
+            active=jnp.asarray(np.isin(np.arange(R), (1, 3))),
+            center=jnp.asarray(rng.uniform(-0.5, 0.5, (R, 2))),
+            prec=jnp.asarray(a @ np.swapaxes(a, 1, 2) + 0.5 * np.eye(2)),
+            omega=jnp.asarray(rng.normal(size=(R, n))),
+        )
+    )
 
 
 @pytest.mark.parametrize("mode", list(SPECS))
@@ -323,14 +350,17 @@ def test_safe_rules_gives_inactive_slots_the_canonical_empty_values(mode):
     p = gcjax.make_params(spec, **BUSY)
     s = _two_rules(spec, p)
     act = np.asarray(s.active)
-    junk = s._replace(center=jnp.where(s.active[:, None], s.center, jnp.nan),
-                      prec=jnp.where(s.active[:, None, None], s.prec, jnp.nan),
-                      omega=jnp.where(s.active[:, None], s.omega, jnp.nan))
+    junk = s._replace(
+        center=jnp.where(s.active[:, None], s.center, jnp.nan),
+        prec=jnp.where(s.active[:, None, None], s.prec, jnp.nan),
+        omega=jnp.where(s.active[:, None], s.omega, jnp.nan),
+    )
     center, prec, omega = _rules.safe_rules(spec, junk, p)
     np.testing.assert_array_equal(center[~act], 0.0)
     np.testing.assert_array_equal(omega[~act], 0.0)
-    np.testing.assert_array_equal(prec[~act], np.broadcast_to(float(p.k_fs) * np.eye(2),
-                                                              prec[~act].shape))
+    np.testing.assert_array_equal(
+        prec[~act], np.broadcast_to(float(p.k_fs) * np.eye(2), prec[~act].shape)
+    )
     for got, want in ((center, s.center), (prec, s.prec), (omega, s.omega)):
         np.testing.assert_array_equal(got[act], np.asarray(want)[act])
 
@@ -342,10 +372,12 @@ def test_firing_derivative_is_softmaxs_where_the_quotient_rule_underflows():
     p = gcjax.make_params(spec, **BUSY)
     s = gcjax.g_controller(spec).init(p)
     R = spec.capacity
-    centers = jnp.zeros((R, 2)).at[0].set(jnp.asarray([0.5, 0.5])).at[1].set(
-        jnp.asarray([0.501, 0.5]))
-    s = s._replace(active=jnp.arange(R) < 2, center=centers,
-                   prec=jnp.broadcast_to(1e3 * jnp.eye(2), (R, 2, 2)))
+    centers = (
+        jnp.zeros((R, 2)).at[0].set(jnp.asarray([0.5, 0.5])).at[1].set(jnp.asarray([0.501, 0.5]))
+    )
+    s = s._replace(
+        active=jnp.arange(R) < 2, center=centers, prec=jnp.broadcast_to(1e3 * jnp.eye(2), (R, 2, 2))
+    )
     weights = jnp.arange(1.0, R + 1.0)
 
     def ours(z):
@@ -356,6 +388,7 @@ def test_firing_derivative_is_softmaxs_where_the_quotient_rule_underflows():
         m = jnp.einsum("ri,rij,rj->r", d, s.prec, d)
         lam = jax.nn.softmax(jnp.where(s.active, -m, -jnp.inf))
         return jnp.sum(jnp.where(s.active, lam, 0.0) * weights)
+
     z = jnp.asarray([-0.2, 0.5])
     fire = jax.jit(functools.partial(_rules.infer, spec))(s, z, z, p)[1]
     assert 0 < float(jnp.sum(fire)) < 1e-200 and float(jnp.sum(fire) ** 2) == 0.0
@@ -407,12 +440,22 @@ def test_planted_non_finite_is_repaired_and_counted(mode):
 
 def _param_batch(spec, n):
     rng = np.random.default_rng(5)
-    ps = [gcjax.make_params(spec, **{**BUSY, "rho_a": rng.uniform(0.5, 0.99),
-                                     "rho_b": rng.uniform(0.01, 0.2), "g": rng.uniform(0.1, 0.6),
-                                     "g0": rng.uniform(1.0, 50.0), "k_fs": rng.uniform(2.0, 20.0),
-                                     "gamma": rng.uniform(0.0, 50.0, 3),
-                                     "u_arc_max": rng.uniform(1.0, 10.0)})
-          for _ in range(n)]
+    ps = [
+        gcjax.make_params(
+            spec,
+            **{
+                **BUSY,
+                "rho_a": rng.uniform(0.5, 0.99),
+                "rho_b": rng.uniform(0.01, 0.2),
+                "g": rng.uniform(0.1, 0.6),
+                "g0": rng.uniform(1.0, 50.0),
+                "k_fs": rng.uniform(2.0, 20.0),
+                "gamma": rng.uniform(0.0, 50.0, 3),
+                "u_arc_max": rng.uniform(1.0, 10.0),
+            },
+        )
+        for _ in range(n)
+    ]
     return ps, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *ps)
 
 
@@ -430,7 +473,7 @@ def test_vmap_over_states_and_params_equals_separate_calls(busy_run):
     vb = host(jax.jit(jax.vmap(_scan_fn(spec)))(sb, ob, pb))
     for i in range(0, B, 3):
         assert_trees_close(at(vb, i), host(run(at(sb, i), obs[i], ps[i])))
-    assert len({int(vb[0].n_grown[i]) for i in range(B)}) > 1     # the batch really differs
+    assert len({int(vb[0].n_grown[i]) for i in range(B)}) > 1  # the batch really differs
     # init over a batch of params, too.
     init = gcjax.g_controller(spec).init
     ib = host(jax.vmap(init)(pb))
@@ -440,11 +483,21 @@ def test_vmap_over_states_and_params_equals_separate_calls(busy_run):
 
 def test_changing_float_params_does_not_retrace():
     spec = SPECS["global"]
-    run = runner(spec)                   # wrapped in chex.assert_max_traces(n=1)
+    run = runner(spec)  # wrapped in chex.assert_max_traces(n=1)
     s = gcjax.g_controller(spec).init(gcjax.make_params(spec))
     outs = []
-    for kw in (dict(BUSY), dict(BUSY, rho_a=0.7, g0=3.0, prune_min_count=5.0, k_win=1.3,
-                                z_scale=(2.0, 4.0), alpha_init=(0.5, 0.1, 0.01))):
+    for kw in (
+        dict(BUSY),
+        dict(
+            BUSY,
+            rho_a=0.7,
+            g0=3.0,
+            prune_min_count=5.0,
+            k_win=1.3,
+            z_scale=(2.0, 4.0),
+            alpha_init=(0.5, 0.1, 0.01),
+        ),
+    ):
         outs.append(host(run(s, obs_seq(9), gcjax.make_params(spec, **kw))))
     assert not np.allclose(outs[0][1][0], outs[1][1][0])
     assert run._cache_size() == 1
@@ -463,11 +516,14 @@ def test_anti_windup_freezes_learning_while_saturated(mode):
         _, (u, info, states) = run(s0, obs_seq(8, sat=sat), q)
         st = host(states)
         was = h0.active
-        same = [np.array_equal(st.int_e, np.full(T, h0.int_e)),
-                np.array_equal(st.alpha, np.broadcast_to(h0.alpha, st.alpha.shape)),
-                np.array_equal(st.omega[:, was],
-                               np.broadcast_to(h0.omega[was], st.omega[:, was].shape)),
-                np.array_equal(st.G, np.broadcast_to(h0.G, st.G.shape))]
+        same = [
+            np.array_equal(st.int_e, np.full(T, h0.int_e)),
+            np.array_equal(st.alpha, np.broadcast_to(h0.alpha, st.alpha.shape)),
+            np.array_equal(
+                st.omega[:, was], np.broadcast_to(h0.omega[was], st.omega[:, was].shape)
+            ),
+            np.array_equal(st.G, np.broadcast_to(h0.G, st.G.shape)),
+        ]
         assert all(same) if frozen else not any(same), same
         # Structure learning goes on while saturated.
         assert st.count.sum(axis=1)[-1] > h0.count.sum()
@@ -478,8 +534,13 @@ def test_gradients_wrt_sliding_gains_match_differences():
     """d(Σ e²)/d(alpha_init, gamma) through a closed loop on a double integrator."""
     spec = gcjax.GSpec(4)
     ctrl = gcjax.g_controller(spec)
-    p0 = gcjax.make_params(spec, alpha_init=(1.0, 0.5, 0.0), gamma=(5.0, 1.0, 0.0),
-                           alpha_max=(50.0, 20.0, 1.0), dt=0.01)
+    p0 = gcjax.make_params(
+        spec,
+        alpha_init=(1.0, 0.5, 0.0),
+        gamma=(5.0, 1.0, 0.0),
+        alpha_max=(50.0, 20.0, 1.0),
+        dt=0.01,
+    )
 
     def loss(alpha_init, gamma):
         p = p0._replace(alpha_init=alpha_init, gamma=gamma)
@@ -499,7 +560,15 @@ def test_gradients_wrt_sliding_gains_match_differences():
     g_a, g_g = jax.jit(jax.grad(loss, argnums=(0, 1)))(p0.alpha_init, p0.gamma)
     f = jax.jit(loss)
     for j in (0, 1):
-        assert_matches_fd(g_a[j], lambda v: f(p0.alpha_init.at[j].set(v), p0.gamma),
-                          p0.alpha_init[j], label=f"alpha_init[{j}]")
-        assert_matches_fd(g_g[j], lambda v: f(p0.alpha_init, p0.gamma.at[j].set(v)),
-                          p0.gamma[j], label=f"gamma[{j}]")
+        assert_matches_fd(
+            g_a[j],
+            lambda v: f(p0.alpha_init.at[j].set(v), p0.gamma),
+            p0.alpha_init[j],
+            label=f"alpha_init[{j}]",
+        )
+        assert_matches_fd(
+            g_g[j],
+            lambda v: f(p0.alpha_init, p0.gamma.at[j].set(v)),
+            p0.gamma[j],
+            label=f"gamma[{j}]",
+        )

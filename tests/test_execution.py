@@ -1,5 +1,6 @@
 """Execution machinery of the studies: atomic chunks, one compile, sharding, kill + resume,
 bounded gradient memory. Small PID studies on the vertical-mass plant (cheap compiles)."""
+
 import json
 import os
 import signal
@@ -37,7 +38,7 @@ def _same_study(a, b, chunks=True):
     """results.csv, points.csv, the summary's results (and every chunk) identical."""
     same_tables(a, b, ("results.csv", "points.csv"))
     assert summary(a)["results"] == summary(b)["results"]
-    if chunks:      # another device count cuts other chunks
+    if chunks:  # another device count cuts other chunks
         same_chunks(a, b)
 
 
@@ -53,7 +54,7 @@ def test_one_compile_and_every_row_once(reference_study):
     s = summary(reference_study)
     assert s["run"]["traces"] == {"start": 1, "advance": 1, "finish": 1}
     chunks = s["run"]["chunks"]
-    assert chunks["n_chunks"] == 5 and chunks["chunks_run"] == 5     # 24 rows, 5 per chunk
+    assert chunks["n_chunks"] == 5 and chunks["chunks_run"] == 5  # 24 rows, 5 per chunk
     rows = open(os.path.join(reference_study, "results.csv")).read().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == list(range(24))
     for key in ("versions", "git", "devices", "timings_s", "config"):
@@ -64,20 +65,42 @@ def test_one_compile_and_every_row_once(reference_study):
 def test_run_chunks_pads_last_chunk_and_traces_once(tmp_path):
     def fn(batch, shared):
         return {"y": batch["x"] * shared + 1.0}
+
     batch = {"x": np.arange(7.0)}
-    res, info = execution.run_chunks(fn, batch, out_dir=str(tmp_path), chunk_size=3,
-                                     study_id="t", shared=np.asarray(2.0), quiet=True)
+    res, info = execution.run_chunks(
+        fn,
+        batch,
+        out_dir=str(tmp_path),
+        chunk_size=3,
+        study_id="t",
+        shared=np.asarray(2.0),
+        quiet=True,
+    )
     np.testing.assert_array_equal(res["y"], 2.0 * np.arange(7.0) + 1.0)
     assert info["traces"] == 1 and info["n_chunks"] == 3 and info["chunk_rows"] == 3
     # a finished study resumes without running (or compiling) anything
-    res2, info2 = execution.run_chunks(fn, batch, out_dir=str(tmp_path), chunk_size=3,
-                                       study_id="t", shared=np.asarray(2.0), quiet=True)
+    res2, info2 = execution.run_chunks(
+        fn,
+        batch,
+        out_dir=str(tmp_path),
+        chunk_size=3,
+        study_id="t",
+        shared=np.asarray(2.0),
+        quiet=True,
+    )
     assert info2["chunks_run"] == 0 and info2["traces"] == 0
     assert info2["chunks_done_before"] == 3 and info2["compile_s"] == info2["run_s"] == 0.0
     np.testing.assert_array_equal(res2["y"], res["y"])
     with pytest.raises(execution.ConfigError, match="study_id"):
-        execution.run_chunks(fn, batch, out_dir=str(tmp_path), chunk_size=3, study_id="other",
-                             shared=np.asarray(2.0), quiet=True)
+        execution.run_chunks(
+            fn,
+            batch,
+            out_dir=str(tmp_path),
+            chunk_size=3,
+            study_id="other",
+            shared=np.asarray(2.0),
+            quiet=True,
+        )
 
 
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
@@ -87,6 +110,7 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     def boom(f):
         f.write("partial")
         raise RuntimeError("killed")
+
     with pytest.raises(RuntimeError):
         execution.atomic_write(path, boom, mode="w")
     assert open(path).read() == "old"
@@ -96,8 +120,14 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path):
 
 def test_sharded_study_identical_to_single_device(reference_study, tmp_path):
     out = str(tmp_path / "sharded")
-    r = subprocess.run(_cmd("grid", "--config", PID_GRID, "--out", out, "--quiet"),
-                       cwd=ROOT, env=_env(4), capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        _cmd("grid", "--config", PID_GRID, "--out", out, "--quiet"),
+        cwd=ROOT,
+        env=_env(4),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     s = summary(out)
     assert len(s["run"]["devices"]) == 4
@@ -108,6 +138,7 @@ def test_sharded_study_identical_to_single_device(reference_study, tmp_path):
 
 def _free_port():
     import socket
+
     with socket.socket() as sock:
         sock.bind(("localhost", 0))
         return sock.getsockname()[1]
@@ -117,11 +148,31 @@ def test_two_processes_distributed_identical(reference_study, tmp_path):
     """--distributed: two processes (one CPU device each) form one mesh; process 0 writes."""
     out = str(tmp_path / "dist")
     port = _free_port()
-    procs = [subprocess.Popen(_cmd("grid", "--config", PID_GRID, "--out", out, "--quiet",
-                                   "--distributed", "--coordinator", f"localhost:{port}",
-                                   "--num-processes", "2", "--process-id", str(i)),
-                              cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            _cmd(
+                "grid",
+                "--config",
+                PID_GRID,
+                "--out",
+                out,
+                "--quiet",
+                "--distributed",
+                "--coordinator",
+                f"localhost:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+            ),
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     errs = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs
     s = summary(out)
@@ -132,10 +183,13 @@ def test_two_processes_distributed_identical(reference_study, tmp_path):
 def test_killed_study_resumes_to_identical_files(reference_study, tmp_path):
     out = str(tmp_path / "killed")
     index = os.path.join(out, "chunks", "index.json")
-    proc = subprocess.Popen(_cmd("grid", "--config", PID_GRID, "--out", out, "--quiet",
-                                 "--chunk-delay", "0.5"),
-                            cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        _cmd("grid", "--config", PID_GRID, "--out", out, "--quiet", "--chunk-delay", "0.5"),
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     done = []
     t0 = time.time()
     try:
@@ -165,8 +219,18 @@ def test_killed_study_resumes_to_identical_files(reference_study, tmp_path):
 
 
 def test_resume_with_other_config_is_refused(reference_study, capsys):
-    rc = cli.main(["grid", "--config", PID_GRID, "--resume", reference_study, "--quiet",
-                   "--set", "grid.seeds=3"])
+    rc = cli.main(
+        [
+            "grid",
+            "--config",
+            PID_GRID,
+            "--resume",
+            reference_study,
+            "--quiet",
+            "--set",
+            "grid.seeds=3",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "different config" in err[0]
@@ -177,9 +241,20 @@ def test_resume_with_other_config_is_refused(reference_study, capsys):
 
 def _grad_study(tmp_path, name, horizon, mode="reverse"):
     out = str(tmp_path / name)
-    rc = cli.main(["grad", "--config", os.path.join(DATA, "grad_pid_small.toml"), "--out", out,
-                   "--quiet", "--set", f"experiment.horizon={horizon}",
-                   "--set", f'grad.mode="{mode}"'])
+    rc = cli.main(
+        [
+            "grad",
+            "--config",
+            os.path.join(DATA, "grad_pid_small.toml"),
+            "--out",
+            out,
+            "--quiet",
+            "--set",
+            f"experiment.horizon={horizon}",
+            "--set",
+            f'grad.mode="{mode}"',
+        ]
+    )
     assert rc == 0
     return summary(out)["results"]
 
@@ -187,29 +262,34 @@ def _grad_study(tmp_path, name, horizon, mode="reverse"):
 def _plain_grad(horizon_steps):
     """The same gradient without checkpointing (every step stored): (grad, temp bytes)."""
     from sweeps import config, grad, studies
-    cfg = studies.load_config(grad.SCHEMA, config.load(config.FREE,
-                                                       os.path.join(DATA, "grad_pid_small.toml")),
-                              [f"experiment.horizon={horizon_steps * 0.01}"])
+
+    cfg = studies.load_config(
+        grad.SCHEMA,
+        config.load(config.FREE, os.path.join(DATA, "grad_pid_small.toml")),
+        [f"experiment.horizon={horizon_steps * 0.01}"],
+    )
     setup, ents, theta0, _ = grad.plan(cfg)
     sim = studies.simulator(setup, checkpoint=False, record_every=1)
     ref = studies.reference_params(setup, "sine1", "test")
-    sc = grad.loop.Scenario(ref, studies.scenario_wind(cfg),
-                            jnp.asarray(studies.keys(0, 1)[0]), jnp.zeros((1,)))
+    sc = grad.loop.Scenario(
+        ref, studies.scenario_wind(cfg), jnp.asarray(studies.keys(0, 1)[0]), jnp.zeros((1,))
+    )
 
     def cost(theta):
         pp, cp, s2 = studies.apply_paths(ents, theta, setup.plant_params, setup.ctrl_params, sc)
         return grad.cost_of(sim(pp, cp, s2), setup.dt, "ise", 0.0)
+
     compiled = jax.jit(jax.grad(cost)).lower(jnp.asarray(theta0)).compile()
     return np.asarray(compiled(jnp.asarray(theta0))), compiled.memory_analysis().temp_size_in_bytes
 
 
 def test_gradient_memory_grows_far_slower_than_horizon(tmp_path):
-    short = _grad_study(tmp_path, "short", 4.0)        # 400 steps, blocks of 20
-    long = _grad_study(tmp_path, "long", 16.0)         # 1600 steps, blocks of 40
+    short = _grad_study(tmp_path, "short", 4.0)  # 400 steps, blocks of 20
+    long = _grad_study(tmp_path, "long", 16.0)  # 1600 steps, blocks of 40
     assert (short["horizon_steps"], short["block"]) == (400, 20)
     assert (long["horizon_steps"], long["block"]) == (1600, 40)
     ratio = long["memory_bytes"]["grad_temp"] / short["memory_bytes"]["grad_temp"]
-    assert ratio < 2.5, ratio                                 # ~sqrt(4) = 2 at most, not 4
+    assert ratio < 2.5, ratio  # ~sqrt(4) = 2 at most, not 4
     g_plain, temp_plain = _plain_grad(1600)
     assert temp_plain > 4 * long["memory_bytes"]["grad_temp"]
     # rematerialisation changes the memory, not the gradient
@@ -233,8 +313,9 @@ def test_forward_mode_memory_does_not_grow_with_the_horizon(tmp_path):
 def test_batch_mesh_spans_every_device():
     mesh = execution.batch_mesh()
     assert mesh.devices.size == jax.device_count() and mesh.axis_names == ("batch",)
-    x = execution.to_global(np.arange(4.0), jax.sharding.NamedSharding(
-        mesh, jax.sharding.PartitionSpec("batch")))
+    x = execution.to_global(
+        np.arange(4.0), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    )
     np.testing.assert_array_equal(execution.to_host(jnp.sum(x)), 6.0)
 
 
@@ -242,6 +323,7 @@ def test_distributed_settings_from_the_environment(monkeypatch):
     """An unset or empty variable is left to JAX's auto-detection (None); a non-integer is
     one line naming the variable."""
     from sweeps.config import ConfigError
+
     monkeypatch.delenv("JAX_NUM_PROCESSES", raising=False)
     assert devices._env_int("JAX_NUM_PROCESSES") is None
     monkeypatch.setenv("JAX_NUM_PROCESSES", "")
@@ -256,7 +338,8 @@ def test_distributed_settings_from_the_environment(monkeypatch):
 def test_compile_once_times_the_compile_and_counts_one_trace():
     t0 = time.perf_counter()
     compiled, counter, seconds = execution.compile_once(
-        lambda x: x * 2.0, (jnp.ones(3),), None, None, name="double")
+        lambda x: x * 2.0, (jnp.ones(3),), None, None, name="double"
+    )
     elapsed = time.perf_counter() - t0
     assert counter.count == 1 and 0.0 <= seconds <= elapsed
     np.testing.assert_array_equal(compiled(jnp.ones(3)), 2.0 * np.ones(3))
@@ -266,6 +349,7 @@ def test_time_segments_and_chunk_size_bounds():
     """Segments: a whole divisor of the recorded blocks (not a bool, not 0, not 3 of 8);
     chunk size: at least 1 (1 itself allowed)."""
     from sweeps.config import ConfigError
+
     split = execution.TimeSplit(None, None, None, 8)
     for good in (1, 2, 8):
         assert execution.check_segments(split, good) == good
@@ -305,8 +389,9 @@ def test_git_revision_of_a_checkout(tmp_path):
         f.write("a")
     subprocess.run(git + ["add", "f"], check=True)
     subprocess.run(git + ["commit", "-q", "-m", "c"], check=True)
-    head = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True,
-                          check=True).stdout.strip()
+    head = subprocess.run(
+        git + ["rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
     assert files._git_revision(repo) == {"commit": head, "dirty": False}
     with open(os.path.join(repo, "f"), "w") as f:
         f.write("b")
@@ -320,8 +405,13 @@ def test_lock_owner_and_a_lock_being_written(tmp_path):
     """A lock's owner is a dict with an integer pid, else None (unreadable). An unreadable
     lock younger than 5 s is taken as one being written (held); an older one is stale."""
     path = str(tmp_path / "x.lock")
-    for text, want in (("[1]", None), ('{"host": "h"}', None), ('{"pid": "7"}', None),
-                       ("garbage", None), ('{"pid": 7, "host": "h"}', {"pid": 7, "host": "h"})):
+    for text, want in (
+        ("[1]", None),
+        ('{"host": "h"}', None),
+        ('{"pid": "7"}', None),
+        ("garbage", None),
+        ('{"pid": 7, "host": "h"}', {"pid": 7, "host": "h"}),
+    ):
         with open(path, "w") as f:
             f.write(text)
         assert folders._owner(path) == want, text
@@ -365,8 +455,9 @@ def test_a_parent_without_write_or_search_permission_is_refused(tmp_path, monkey
     permission; lacking either is one line. os.access is faked: root is granted both."""
     real = os.access
     for missing in (os.W_OK, os.X_OK):
-        monkeypatch.setattr(folders.os, "access",
-                            lambda p, mode, m=missing: not mode & m and real(p, mode))
+        monkeypatch.setattr(
+            folders.os, "access", lambda p, mode, m=missing: not mode & m and real(p, mode)
+        )
         with pytest.raises(execution.ConfigError, match="is not writable"):
             folders.check_out_dir(tmp_path / "new" / "out")
     monkeypatch.setattr(folders.os, "access", real)
@@ -378,11 +469,14 @@ def test_the_multi_process_paths_are_taken_with_several_processes_only(monkeypat
     assembly of several processes' parts (make_array_from_callback, process_allgather)
     is taken when there are several (their count faked; the calls recorded)."""
     from jax.experimental import multihost_utils
+
     calls = []
-    monkeypatch.setattr(jax, "make_array_from_callback",
-                        lambda *a, **kw: calls.append("callback") or "assembled")
-    monkeypatch.setattr(multihost_utils, "process_allgather",
-                        lambda tree, tiled: calls.append("allgather") or tree)
+    monkeypatch.setattr(
+        jax, "make_array_from_callback", lambda *a, **kw: calls.append("callback") or "assembled"
+    )
+    monkeypatch.setattr(
+        multihost_utils, "process_allgather", lambda tree, tiled: calls.append("allgather") or tree
+    )
     sharding = jax.sharding.NamedSharding(execution.batch_mesh(), jax.sharding.PartitionSpec())
     x = np.arange(4.0)
     np.testing.assert_array_equal(np.asarray(devices.to_global(x, sharding)), x)
@@ -399,18 +493,20 @@ def test_padding_a_full_chunk_returns_its_rows_unchanged():
     its last row."""
     x = np.arange(6.0).reshape(3, 2)
     assert devices.pad_rows({"x": x}, 3)["x"] is x
-    np.testing.assert_array_equal(devices.pad_rows({"x": x}, 5)["x"],
-                                  [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
+    np.testing.assert_array_equal(
+        devices.pad_rows({"x": x}, 5)["x"], [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]]
+    )
 
 
 def test_an_index_from_before_time_segments_resumes(tmp_path):
     """An index without `n_segments` was written by whole-horizon runs: it resumes as
     n_segments = 1 (nothing recomputed)."""
+
     def fn(batch, shared):
         return {"y": batch["x"] + shared}
+
     batch = {"x": np.arange(4.0)}
-    kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(1.0),
-              quiet=True)
+    kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(1.0), quiet=True)
     t0 = time.perf_counter()
     _, info = execution.run_chunks(fn, batch, **kw)
     elapsed = time.perf_counter() - t0
@@ -426,17 +522,18 @@ def test_an_index_from_before_time_segments_resumes(tmp_path):
     np.testing.assert_array_equal(res["y"], np.arange(4.0) + 1.0)
 
 
-def test_a_stale_lock_is_replaced_with_a_note_naming_its_process(tmp_path, capsys,
-                                                                 monkeypatch):
+def test_a_stale_lock_is_replaced_with_a_note_naming_its_process(tmp_path, capsys, monkeypatch):
     import platform
+
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     with open(tmp_path / folders.LOCK, "w") as f:
         json.dump({"pid": dead.pid, "host": platform.node(), "start": 1.0}, f)
     monkeypatch.setattr(folders, "_held_locks", [])
     path = execution.acquire_lock(str(tmp_path))
-    assert f"stale lock of process {dead.pid} (no longer running) replaced" in \
-        capsys.readouterr().err
+    assert (
+        f"stale lock of process {dead.pid} (no longer running) replaced" in capsys.readouterr().err
+    )
     assert folders._owner(path)["pid"] == os.getpid()
     execution.release_locks()
     assert not os.path.exists(path)
@@ -445,10 +542,19 @@ def test_a_stale_lock_is_replaced_with_a_note_naming_its_process(tmp_path, capsy
 def test_progress_bar_only_when_not_quiet(tmp_path, capsys):
     def fn(batch, shared):
         return {"y": batch["x"] * shared}
+
     batch = {"x": np.arange(4.0)}
     for quiet, out in ((True, "q"), (False, "loud")):
-        execution.run_chunks(fn, batch, out_dir=str(tmp_path / out), chunk_size=2,
-                             study_id="t", shared=np.asarray(1.0), quiet=quiet, desc="bar")
+        execution.run_chunks(
+            fn,
+            batch,
+            out_dir=str(tmp_path / out),
+            chunk_size=2,
+            study_id="t",
+            shared=np.asarray(1.0),
+            quiet=quiet,
+            desc="bar",
+        )
         err = capsys.readouterr().err
         assert ("bar" in err and "chunk" in err) == (not quiet), (quiet, err)
 
@@ -456,6 +562,7 @@ def test_progress_bar_only_when_not_quiet(tmp_path, capsys):
 def test_stop_on_exists(tmp_path):
     """--resume needs an existing folder; --out refuses a folder that holds a study."""
     from sweeps.config import ConfigError
+
     missing, afile, study = tmp_path / "missing", tmp_path / "afile", tmp_path / "study"
     afile.write_text("x")
     os.makedirs(study)
@@ -464,7 +571,7 @@ def test_stop_on_exists(tmp_path):
     with pytest.raises(ConfigError, match="not a folder"):
         execution.stop_on_exists(str(afile), resume=True)
     execution.stop_on_exists(str(study), resume=True)
-    execution.stop_on_exists(str(study), resume=False)        # empty: nothing to overwrite
+    execution.stop_on_exists(str(study), resume=False)  # empty: nothing to overwrite
     for marker in ("summary.json", "study.json"):
         (study / marker).write_text("{}")
         with pytest.raises(ConfigError, match="already holds a study"):
@@ -476,16 +583,19 @@ def test_stop_on_exists(tmp_path):
 def test_a_resume_keeps_the_checksums_of_the_chunks_done_before(tmp_path):
     """Chunk 1's file lost: the resume recomputes it, and the index it writes still holds
     every chunk's SHA-256 (those done before included), equal to the files'."""
+
     def fn(batch, shared):
         return {"y": batch["x"] * shared}
+
     batch = {"x": np.arange(6.0)}
-    kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(3.0),
-              quiet=True)
+    kw = dict(out_dir=str(tmp_path), chunk_size=2, study_id="t", shared=np.asarray(3.0), quiet=True)
     execution.run_chunks(fn, batch, **kw)
     os.remove(ledger.chunk_path(str(tmp_path), 1))
     _, info = execution.run_chunks(fn, batch, **kw)
     assert info["chunks_run"] == 1 and info["chunks_done_before"] == 2
     with open(os.path.join(str(tmp_path), execution.CHUNK_DIR, execution.INDEX)) as f:
         sums = json.load(f)["sha256"]
-    assert sums == {ledger.chunk_name(i): execution.sha256_file(
-        ledger.chunk_path(str(tmp_path), i)) for i in range(3)}
+    assert sums == {
+        ledger.chunk_name(i): execution.sha256_file(ledger.chunk_path(str(tmp_path), i))
+        for i in range(3)
+    }

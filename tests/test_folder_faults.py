@@ -4,6 +4,7 @@ leftover temporary files, a lock against a second writer, Ctrl-C's one line.
 Most faults are injected into `execution.run_chunks` on a trivial chunk function (cheap
 compiles); the end-to-end ones run the small PID grid through the command line.
 """
+
 import json
 import os
 import shutil
@@ -20,7 +21,7 @@ from study_files import same_chunks, same_tables, summary
 from sweeps import cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PID_GRID = os.path.join(ROOT, "tests", "data", "grid_pid_small.toml")   # 24 rows, 5 chunks
+PID_GRID = os.path.join(ROOT, "tests", "data", "grid_pid_small.toml")  # 24 rows, 5 chunks
 
 
 def _fn(batch, shared):
@@ -32,8 +33,16 @@ EXPECTED = 2.0 * np.arange(7.0) + 1.0
 
 
 def _run(out, **kw):
-    return execution.run_chunks(_fn, BATCH, out_dir=str(out), chunk_size=3, study_id="t",
-                                shared=np.asarray(2.0), quiet=True, **kw)
+    return execution.run_chunks(
+        _fn,
+        BATCH,
+        out_dir=str(out),
+        chunk_size=3,
+        study_id="t",
+        shared=np.asarray(2.0),
+        quiet=True,
+        **kw,
+    )
 
 
 def _chunk(out, i, seg=None):
@@ -59,11 +68,14 @@ def _flip(path):
         f.write(data)
 
 
-@pytest.mark.parametrize("damage, why", [
-    (_truncate, "damaged (checksum mismatch)"),
-    (_flip, "damaged (checksum mismatch)"),
-    (os.remove, "missing"),
-])
+@pytest.mark.parametrize(
+    "damage, why",
+    [
+        (_truncate, "damaged (checksum mismatch)"),
+        (_flip, "damaged (checksum mismatch)"),
+        (os.remove, "missing"),
+    ],
+)
 def test_damaged_chunk_is_named_and_recomputed(tmp_path, capsys, damage, why):
     _run(tmp_path)
     index = json.load(open(os.path.join(tmp_path, "chunks", "index.json")))
@@ -84,7 +96,7 @@ def test_index_without_checksums_still_detects_an_unreadable_chunk(tmp_path, cap
     _run(tmp_path)
     path = os.path.join(tmp_path, "chunks", "index.json")
     index = json.load(open(path))
-    del index["sha256"]                          # an index of an older version
+    del index["sha256"]  # an index of an older version
     json.dump(index, open(path, "w"))
     _truncate(_chunk(tmp_path, 2))
     capsys.readouterr()
@@ -95,8 +107,9 @@ def test_index_without_checksums_still_detects_an_unreadable_chunk(tmp_path, cap
     np.testing.assert_array_equal(res["y"], EXPECTED)
 
 
-@pytest.mark.parametrize("garbage", ['{"done": [0, 1', "\x00\xff garbage", '["not", "a dict"]',
-                                     '{"done": "all"}'])
+@pytest.mark.parametrize(
+    "garbage", ['{"done": [0, 1', "\x00\xff garbage", '["not", "a dict"]', '{"done": "all"}']
+)
 def test_garbled_index_recomputes_every_chunk(tmp_path, capsys, garbage):
     _run(tmp_path)
     with open(os.path.join(tmp_path, "chunks", "index.json"), "w", errors="replace") as f:
@@ -119,6 +132,7 @@ def _interrupt_after(monkeypatch, n):
         if len(calls) == n:
             raise KeyboardInterrupt
         return real(tree)
+
     monkeypatch.setattr(execution, "to_host", to_host)
 
 
@@ -128,7 +142,8 @@ def test_interrupt_line_counts_the_kept_chunks(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path)
     assert execution.progress.interrupted_line() == (
-        f"interrupted; 1 of 3 chunks kept; resume with --resume {tmp_path}")
+        f"interrupted; 1 of 3 chunks kept; resume with --resume {tmp_path}"
+    )
     monkeypatch.undo()
     res, info = _run(tmp_path)
     assert info["chunks_done_before"] == 1
@@ -137,6 +152,7 @@ def test_interrupt_line_counts_the_kept_chunks(tmp_path, monkeypatch):
 
 def _split():
     """A trivial loop cut in time: the carry accumulates x, each block records it."""
+
     def start(batch, shared):
         return {"c": batch["x"] * 0.0}
 
@@ -146,13 +162,21 @@ def _split():
 
     def finish(carry, records, batch, shared):
         return {"sum": carry["c"] * shared, "rec": records["r"]}
+
     return execution.TimeSplit(start, advance, finish, 4)
 
 
 def _run_split(out):
-    return execution.run_chunks(_split(), BATCH, out_dir=str(out), chunk_size=3,
-                                study_id="s", shared=np.asarray(1.0), quiet=True,
-                                time_segments=2)
+    return execution.run_chunks(
+        _split(),
+        BATCH,
+        out_dir=str(out),
+        chunk_size=3,
+        study_id="s",
+        shared=np.asarray(1.0),
+        quiet=True,
+        time_segments=2,
+    )
 
 
 def test_truncated_segment_is_named_and_recomputed(tmp_path, capsys, monkeypatch):
@@ -170,7 +194,7 @@ def test_truncated_segment_is_named_and_recomputed(tmp_path, capsys, monkeypatch
     res, info = _run_split(tmp_path / "cut")
     lines = _notes(capsys)
     assert len(lines) == 1 and "chunk_00001.seg_0000.npz" in lines[0] and "checksum" in lines[0]
-    assert info["segments_done_before"] == 2        # chunk 0's two; the damaged one is redone
+    assert info["segments_done_before"] == 2  # chunk 0's two; the damaged one is redone
     for k in whole:
         np.testing.assert_array_equal(res[k], whole[k])
     np.testing.assert_array_equal(res["rec"][:, -1], 4 * BATCH["x"])
@@ -203,8 +227,10 @@ def test_lock_refuses_a_live_writer_and_replaces_a_stale_one(tmp_path, capsys):
         execution.release_locks()
     assert not os.path.exists(path)
     host = os.uname().nodename
-    for stale in ({"pid": _dead_pid(), "host": host, "start": None},
-                  {"pid": os.getpid(), "host": host, "start": "0"}):    # a reused pid
+    for stale in (
+        {"pid": _dead_pid(), "host": host, "start": None},
+        {"pid": os.getpid(), "host": host, "start": "0"},
+    ):  # a reused pid
         with open(path, "w") as f:
             json.dump(stale, f)
         capsys.readouterr()
@@ -222,7 +248,7 @@ def test_lock_refuses_a_live_writer_and_replaces_a_stale_one(tmp_path, capsys):
 def reference(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("faults") / "ref")
     assert cli.main(["grid", "--config", PID_GRID, "--out", out, "--quiet"]) == 0
-    assert not os.path.exists(os.path.join(out, folders.LOCK))     # released
+    assert not os.path.exists(os.path.join(out, folders.LOCK))  # released
     return out
 
 
@@ -267,19 +293,37 @@ def test_resume_with_a_garbled_index(reference, tmp_path, capsys):
 
 #: `python -m sweeps` with Python's SIGINT handler installed: a shell's background job
 #: inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
-SWEEPS_WITH_SIGINT = ("import runpy, signal, sys; "
-                      "signal.signal(signal.SIGINT, signal.default_int_handler); "
-                      "sys.argv[0] = 'sweeps'; runpy.run_module('sweeps', run_name='__main__')")
+SWEEPS_WITH_SIGINT = (
+    "import runpy, signal, sys; "
+    "signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "sys.argv[0] = 'sweeps'; runpy.run_module('sweeps', run_name='__main__')"
+)
 
 
 def test_sigint_one_line_and_a_live_second_writer(reference, tmp_path, capsys):
     out = str(tmp_path / "int")
     index = os.path.join(out, "chunks", "index.json")
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-    proc = subprocess.Popen([sys.executable, "-c", SWEEPS_WITH_SIGINT, "grid", "--config",
-                             PID_GRID, "--out", out, "--quiet", "--chunk-delay", "5.0"],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            SWEEPS_WITH_SIGINT,
+            "grid",
+            "--config",
+            PID_GRID,
+            "--out",
+            out,
+            "--quiet",
+            "--chunk-delay",
+            "5.0",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     t0 = time.time()
     try:
         while time.time() - t0 < 240 and proc.poll() is None:
@@ -288,8 +332,10 @@ def test_sigint_one_line_and_a_live_second_writer(reference, tmp_path, capsys):
             time.sleep(0.05)
         # a second writer while the first lives: refused with one line
         capsys.readouterr()
-        for argv in (["grid", "--resume", out, "--quiet"],
-                     ["grid", "--config", PID_GRID, "--out", out, "--quiet"]):
+        for argv in (
+            ["grid", "--resume", out, "--quiet"],
+            ["grid", "--config", PID_GRID, "--out", out, "--quiet"],
+        ):
             assert cli.main(argv) == 2
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and f"in use by process {proc.pid}" in err[0], err
@@ -302,7 +348,8 @@ def test_sigint_one_line_and_a_live_second_writer(reference, tmp_path, capsys):
     assert proc.returncode == 130, err
     done = json.load(open(index))["done"]
     assert err.strip().splitlines() == [
-        f"interrupted; {len(done)} of 5 chunks kept; resume with --resume {out}"]
+        f"interrupted; {len(done)} of 5 chunks kept; resume with --resume {out}"
+    ]
     assert 1 <= len(done) < 5
     assert not os.path.exists(os.path.join(out, folders.LOCK))
     assert cli.main(["grid", "--resume", out, "--quiet"]) == 0

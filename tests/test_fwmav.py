@@ -1,5 +1,6 @@
 """Four-wing flapping MAV: trim, Table I signs, fidelity agreement, closed-form span integral,
 transformability (jit/vmap/grad) and parameter validation."""
+
 import importlib
 import math
 
@@ -11,8 +12,7 @@ from fd import assert_matches_fd
 
 from plants_jax import step
 from plants_jax._fwmav_aero import span_mean_square, stroke_shape, wing_force
-from plants_jax.rigid_body import (euler_to_quat, quat_to_dcm, rigid_body_derivative,
-                                   rigid_state)
+from plants_jax.rigid_body import euler_to_quat, quat_to_dcm, rigid_body_derivative, rigid_state
 
 # the module, even once plants_jax/__init__ exports the factory function under the same name
 F = importlib.import_module("plants_jax.fwmav")
@@ -37,11 +37,14 @@ def _simulator(plant, n_steps, dt=None):
     def sim(act, p, wind=ZERO_WIND):
         def body(s, _):
             return step(plant, s, act, wind, p, dt), None
+
         return jax.lax.scan(body, plant.init_state(p), None, length=n_steps)[0]
+
     return jax.jit(sim)
 
 
 # --------------------------------------------------------------------------- trim, take-off
+
 
 def test_hover_trim_between_60_and_90_deg_and_balances_weight(params, trim):
     assert D(60) < trim < D(90)
@@ -61,8 +64,9 @@ def test_resolved_and_averaged_mean_vertical_force_agree(params, trim):
 
 def test_hover_is_balanced(params, trim):
     state = F._hover_state(params)
-    force, moment = F.forces_and_moments(state, F.actuator_from_wings(trim, 0.0, params),
-                                         ZERO_WIND, params)
+    force, moment = F.forces_and_moments(
+        state, F.actuator_from_wings(trim, 0.0, params), ZERO_WIND, params
+    )
     np.testing.assert_allclose(force[:2], 0.0, atol=1e-12)
     np.testing.assert_allclose(moment, 0.0, atol=1e-12)
 
@@ -84,9 +88,14 @@ TABLE_I = {
 
 def _rotation_signs(dcm):
     """(roll right, nose up, nose right) indicators from the body->world DCM."""
-    return {"roll_right": dcm[2, 1], "roll_left": -dcm[2, 1],   # left wing tip rises
-            "pitch_up": dcm[2, 0], "pitch_down": -dcm[2, 0],    # nose rises
-            "yaw_right": -dcm[1, 0], "yaw_left": dcm[1, 0]}     # nose swings to -y
+    return {
+        "roll_right": dcm[2, 1],
+        "roll_left": -dcm[2, 1],  # left wing tip rises
+        "pitch_up": dcm[2, 0],
+        "pitch_down": -dcm[2, 0],  # nose rises
+        "yaw_right": -dcm[1, 0],
+        "yaw_left": dcm[1, 0],
+    }  # nose swings to -y
 
 
 @pytest.mark.parametrize("fidelity,n_steps,dt", [("averaged", 8, 5e-3), ("resolved", 50, 8e-4)])
@@ -94,8 +103,7 @@ def test_table_I_rows_rotate_the_stated_way(params, trim, fidelity, n_steps, dt)
     plant = F.fwmav(fidelity, "free")
     sim = _simulator(plant, n_steps, dt)
     names = list(TABLE_I)
-    amps = np.array([[D(a) for a in (TABLE_I[n][0] or (math.degrees(trim),) * 4)]
-                     for n in names])
+    amps = np.array([[D(a) for a in (TABLE_I[n][0] or (math.degrees(trim),) * 4)] for n in names])
     phases = np.array([[D(x) for x in TABLE_I[n][1]] for n in names])
     acts = jax.vmap(lambda a, ph: F.actuator_from_wings(a, ph, params))(amps, phases)
     final = jax.vmap(lambda act: sim(act, params))(acts)
@@ -122,12 +130,14 @@ def test_attitude_hold_recovers_from_an_offset(params, trim):
 
     def body(s, _):
         return step(plant, s, act, ZERO_WIND, params, plant.dt), None
+
     s1 = jax.jit(lambda s: jax.lax.scan(body, s, None, length=50)[0])(s0)
     dcm = np.asarray(quat_to_dcm(s1.quat))
     np.testing.assert_allclose(dcm, np.eye(3), atol=2e-3)
 
 
 # --------------------------------------------------------------------------- aerodynamics
+
 
 def test_closed_form_span_integral_matches_quadrature():
     rng = np.random.default_rng(0)
@@ -142,8 +152,11 @@ def test_closed_form_span_integral_matches_quadrature():
 
 def test_pure_flapping_force_equals_blade_element_sum(params):
     # With no body motion the velocity is proportional to r, so the closed form is exact.
-    p = params._replace(r1_hat=jnp.asarray(0.5), r2_hat=jnp.asarray(math.sqrt(1 / 3)),
-                        r3_hat=jnp.asarray(0.25 ** (1 / 3)))
+    p = params._replace(
+        r1_hat=jnp.asarray(0.5),
+        r2_hat=jnp.asarray(math.sqrt(1 / 3)),
+        r3_hat=jnp.asarray(0.25 ** (1 / 3)),
+    )
     theta, amp, side = 1.1, D(70), 1.0
     root = (0.08, 0.0, 0.0)
     z3 = (0.0, 0.0, 0.0)
@@ -151,11 +164,27 @@ def test_pure_flapping_force_equals_blade_element_sum(params):
     n = 4000
     radii = (np.arange(n) + 0.5) / n * float(p.wing_length)
     # element force: same direction as the closed form, |U|^2 scales with r^2
-    elem = jnp.stack(wing_force(theta, amp, 0.3, side, root, z3, z3, z3,
-                                p._replace(wing_length=jnp.asarray(1.0), r1_hat=jnp.asarray(1.0),
-                                           r2_hat=jnp.asarray(1.0), r3_hat=jnp.asarray(1.0),
-                                           chord=jnp.asarray(1.0)), "wang"))
-    total = np.asarray(elem) * float(p.chord) * np.sum(radii ** 2) * (float(p.wing_length) / n)
+    elem = jnp.stack(
+        wing_force(
+            theta,
+            amp,
+            0.3,
+            side,
+            root,
+            z3,
+            z3,
+            z3,
+            p._replace(
+                wing_length=jnp.asarray(1.0),
+                r1_hat=jnp.asarray(1.0),
+                r2_hat=jnp.asarray(1.0),
+                r3_hat=jnp.asarray(1.0),
+                chord=jnp.asarray(1.0),
+            ),
+            "wang",
+        )
+    )
+    total = np.asarray(elem) * float(p.chord) * np.sum(radii**2) * (float(p.wing_length) / n)
     np.testing.assert_allclose(closed, total, rtol=1e-6)
 
 
@@ -182,8 +211,11 @@ def test_gust_of_40_m_s_dominates_the_mean_force(params, trim):
 
 
 def test_newton_euler_matches_shared_rigid_body(params):
-    s = rigid_state(vel=(0.3, -0.2, 0.1), quat=tuple(np.asarray(euler_to_quat(0.2, -0.1, 0.4))),
-                    omega=(1.0, -2.0, 0.5))
+    s = rigid_state(
+        vel=(0.3, -0.2, 0.1),
+        quat=tuple(np.asarray(euler_to_quat(0.2, -0.1, 0.4))),
+        omega=(1.0, -2.0, 0.5),
+    )
     f, m = jnp.array([0.1, 0.2, 0.5]), jnp.array([1e-3, -2e-3, 5e-4])
     inertia = jnp.diag(jnp.stack([params.inertia_xx, params.inertia_yy, params.inertia_zz]))
     ref = rigid_body_derivative(s, f, m, params.mass, inertia, params.gravity)
@@ -193,6 +225,7 @@ def test_newton_euler_matches_shared_rigid_body(params):
 
 
 # --------------------------------------------------------------------------- interface
+
 
 def test_altitude_actuator_saturates(params):
     plant = F.fwmav()
@@ -224,7 +257,9 @@ def _final_z(plant, n_steps, wind):
 
         def body(s, _):
             return step(plant, s, act, wind, p, plant.dt), None
+
         return jax.lax.scan(body, plant.init_state(p), None, length=n_steps)[0].pos[2]
+
     return final_z
 
 
@@ -232,10 +267,11 @@ def test_jit_vmap_grad_through_one_second_averaged(params):
     plant = F.fwmav("averaged", "hold")
     final_z = _final_z(plant, int(round(1.0 / plant.dt)), jnp.array([1.0, 0.0, 0.0]))
     z = jax.jit(jax.vmap(final_z, in_axes=(0, 0, None)))(
-        jnp.array([0.0, 0.1, 0.2]), jnp.array([0.04, 0.04, 0.035]), params)
+        jnp.array([0.0, 0.1, 0.2]), jnp.array([0.04, 0.04, 0.035]), params
+    )
     assert np.all(np.isfinite(z)) and z[0] < z[1] and z[2] > 0  # more amplitude, higher
     g_u, g_m = jax.jit(jax.grad(final_z, argnums=(0, 1)))(0.1, 0.04, params)
-    assert g_u > 0 and g_m < 0                                    # heavier, lower
+    assert g_u > 0 and g_m < 0  # heavier, lower
     f = jax.jit(final_z)
     assert_matches_fd(g_u, lambda v: f(v, 0.04, params), 0.1, label="u")
     assert_matches_fd(g_m, lambda v: f(0.1, v, params), 0.04, label="mass")
@@ -261,18 +297,21 @@ def test_float32_stays_float32():
     assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(ds))
 
 
-@pytest.mark.parametrize("overrides,field", [
-    (dict(mass=-1.0), "fwmav.mass"),
-    (dict(mass=float("nan")), "fwmav.mass"),
-    (dict(frequency=0.0), "fwmav.frequency"),
-    (dict(time_step=0.0), "fwmav.time_step"),
-    (dict(amp_min=D(80), amp_max=D(70), amp0=D(75)), "fwmav.amp_min"),
-    (dict(amp0=D(95)), "fwmav.amp0"),
-    (dict(kappa=1.0), "fwmav.kappa"),
-    (dict(r2_hat=0.7), "fwmav.r2_hat"),
-    (dict(chord=(0.03, 0.03)), "fwmav.chord"),
-    (dict(wingspan=0.2), "fwmav.wingspan"),
-])
+@pytest.mark.parametrize(
+    "overrides,field",
+    [
+        (dict(mass=-1.0), "fwmav.mass"),
+        (dict(mass=float("nan")), "fwmav.mass"),
+        (dict(frequency=0.0), "fwmav.frequency"),
+        (dict(time_step=0.0), "fwmav.time_step"),
+        (dict(amp_min=D(80), amp_max=D(70), amp0=D(75)), "fwmav.amp_min"),
+        (dict(amp0=D(95)), "fwmav.amp0"),
+        (dict(kappa=1.0), "fwmav.kappa"),
+        (dict(r2_hat=0.7), "fwmav.r2_hat"),
+        (dict(chord=(0.03, 0.03)), "fwmav.chord"),
+        (dict(wingspan=0.2), "fwmav.wingspan"),
+    ],
+)
 def test_bad_params_raise_one_line(overrides, field):
     with pytest.raises(ValueError) as err:
         F.make_params(**overrides)
@@ -280,12 +319,15 @@ def test_bad_params_raise_one_line(overrides, field):
     assert "\n" not in msg and msg.startswith(field), msg
 
 
-@pytest.mark.parametrize("kwargs,field", [
-    (dict(fidelity="exact"), "fwmav.fidelity"),
-    (dict(attitude="loose"), "fwmav.attitude"),
-    (dict(coefficients="flat"), "fwmav.coefficients"),
-    (dict(n_phase=2), "fwmav.n_phase"),
-])
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        (dict(fidelity="exact"), "fwmav.fidelity"),
+        (dict(attitude="loose"), "fwmav.attitude"),
+        (dict(coefficients="flat"), "fwmav.coefficients"),
+        (dict(n_phase=2), "fwmav.n_phase"),
+    ],
+)
 def test_bad_factory_options_raise_one_line(kwargs, field):
     with pytest.raises(ValueError) as err:
         F.fwmav(**kwargs)

@@ -3,6 +3,7 @@
 Each check is exact to rounding, so a changed tableau entry, weight, step size or
 sub-step count shows at 1e-3 or more while the tolerances are 1e-13.
 """
+
 import math
 
 import jax
@@ -49,8 +50,12 @@ def test_nonlinear_step_equals_the_textbook_step():
 
     x = np.array([0.9, -0.4, 0.6])
     for h in (0.01, 0.2):
-        np.testing.assert_allclose(integrate.rk4_step(f_jax, jnp.asarray(x), h),
-                                   _textbook_rk4(f_np, x, h), rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(
+            integrate.rk4_step(f_jax, jnp.asarray(x), h),
+            _textbook_rk4(f_np, x, h),
+            rtol=1e-14,
+            atol=1e-15,
+        )
 
 
 def test_fourth_order_convergence():
@@ -71,7 +76,7 @@ def test_substeps_are_n_steps_of_dt_over_n(n_sub):
     expected = np.linalg.matrix_power(_taylor4(A, dt / n_sub), n_sub) @ x0
     np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-15)
     one = integrate.rk4_step(lambda x: jnp.asarray(A) @ x, jnp.asarray(x0), dt)
-    assert np.max(np.abs(np.asarray(got) - np.asarray(one))) > 1e-4   # sub-steps matter here
+    assert np.max(np.abs(np.asarray(got) - np.asarray(one))) > 1e-4  # sub-steps matter here
 
 
 def test_pytree_leaves_step_independently_and_keep_dtypes():
@@ -81,10 +86,10 @@ def test_pytree_leaves_step_independently_and_keep_dtypes():
     s0 = {"a": jnp.asarray(1.5), "b": (jnp.asarray([1.0, 2.0], jnp.float32),)}
     out = integrate.rk4_step(f, s0, 0.1)
     assert out["a"].dtype == jnp.float64 and out["b"][0].dtype == jnp.float32
-    np.testing.assert_allclose(out["a"], 1.5 * _taylor4(np.array([[-2.0]]), 0.1)[0, 0],
-                               rtol=1e-14)
-    exp32 = [float(_taylor4(np.array([[lam]]), 0.1)[0, 0]) * x for lam, x in ((1.0, 1.0),
-                                                                               (-3.0, 2.0))]
+    np.testing.assert_allclose(out["a"], 1.5 * _taylor4(np.array([[-2.0]]), 0.1)[0, 0], rtol=1e-14)
+    exp32 = [
+        float(_taylor4(np.array([[lam]]), 0.1)[0, 0]) * x for lam, x in ((1.0, 1.0), (-3.0, 2.0))
+    ]
     np.testing.assert_allclose(out["b"][0], exp32, rtol=1e-6)
 
 
@@ -101,24 +106,32 @@ def _toy_plant(log):
         log.append(np.shape(wind))
         return -p * s + act + wind[2]
 
-    return Plant(name="toy", channels=("x",), make_params=lambda: jnp.asarray(0.5),
-                 init_state=lambda p: jnp.asarray(1.0), dynamics=dynamics,
-                 actuator=lambda u, p: (u, jnp.zeros(1, bool)), outputs=lambda s, p: (s, s),
-                 normalize=lambda s: 0.5 * s, dt=0.1)
+    return Plant(
+        name="toy",
+        channels=("x",),
+        make_params=lambda: jnp.asarray(0.5),
+        init_state=lambda p: jnp.asarray(1.0),
+        dynamics=dynamics,
+        actuator=lambda u, p: (u, jnp.zeros(1, bool)),
+        outputs=lambda s, p: (s, s),
+        normalize=lambda s: 0.5 * s,
+        dt=0.1,
+    )
 
 
 def test_step_holds_input_and_wind_then_normalizes_once():
     log = []
     plant = _toy_plant(log)
     k, u, w, dt = 0.5, 0.2, 0.3, 0.4
-    got = integrate.step(plant, jnp.asarray(1.0), jnp.asarray(u), [0.0, 0.0, w], jnp.asarray(k),
-                         dt)
-    assert log and all(s == (3,) for s in log)      # the wind reaches f as a (3,) array
+    got = integrate.step(plant, jnp.asarray(1.0), jnp.asarray(u), [0.0, 0.0, w], jnp.asarray(k), dt)
+    assert log and all(s == (3,) for s in log)  # the wind reaches f as a (3,) array
     expected = _textbook_rk4(lambda x: -k * x + u + w, 1.0, dt)
     np.testing.assert_allclose(got, 0.5 * expected, rtol=1e-14)
     log.clear()
-    sub = integrate.step(plant, jnp.asarray(1.0), jnp.asarray(u), [0.0, 0.0, w], jnp.asarray(k),
-                         dt, n_sub=2)
+    sub = integrate.step(
+        plant, jnp.asarray(1.0), jnp.asarray(u), [0.0, 0.0, w], jnp.asarray(k), dt, n_sub=2
+    )
     half = _textbook_rk4(lambda x: -k * x + u + w, 1.0, dt / 2)
-    np.testing.assert_allclose(sub, 0.5 * _textbook_rk4(lambda x: -k * x + u + w, half, dt / 2),
-                               rtol=1e-14)
+    np.testing.assert_allclose(
+        sub, 0.5 * _textbook_rk4(lambda x: -k * x + u + w, half, dt / 2), rtol=1e-14
+    )

@@ -1,5 +1,6 @@
 """Small modules: no file over 400 lines, no function over 60, in gcjax/, plants_jax/
 and sweeps/ (docs/architecture.md), each exception named with its reason."""
+
 import ast
 from pathlib import Path
 
@@ -9,11 +10,15 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("gcjax", "plants_jax", "sweeps")
 MAX_FILE, MAX_FUNCTION = 400, 60
 #: (package/file, function) allowed to be longer, and why
-LONG = {("sweeps/numba_step.py", "step"): "the Numba peer's step: split into inlined stages "
-                                          "it ran 5-25 % slower, which would flatter our ratio"}
+LONG = {
+    ("sweeps/numba_step.py", "step"): "the Numba peer's step: split into inlined stages "
+    "it ran 5-25 % slower, which would flatter our ratio"
+}
 #: files allowed to be longer, and why
-LONG_FILES = {"gcjax/numpy_reference.py": "the list-based reference is one class, read "
-                                          "against docs/controller.md step by step"}
+LONG_FILES = {
+    "gcjax/numpy_reference.py": "the list-based reference is one class, read "
+    "against docs/controller.md step by step"
+}
 
 
 def _name(path):
@@ -27,12 +32,16 @@ def _functions(tree):
 
 
 def long_functions(path):
-    return [(name, n) for name, n in _functions(ast.parse(path.read_text()))
-            if n > MAX_FUNCTION and (_name(path), name) not in LONG]
+    return [
+        (name, n)
+        for name, n in _functions(ast.parse(path.read_text()))
+        if n > MAX_FUNCTION and (_name(path), name) not in LONG
+    ]
 
 
-@pytest.mark.parametrize("path", sorted(p for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")),
-                         ids=_name)
+@pytest.mark.parametrize(
+    "path", sorted(p for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")), ids=_name
+)
 def test_module_size(path):
     n = len(path.read_text().splitlines())
     if _name(path) not in LONG_FILES:

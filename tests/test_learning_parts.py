@@ -1,5 +1,6 @@
 """The learning parts freeze exactly what they say, and the fixed law is the G-controller
 with nothing learning; every learning option stays finite on long random inputs."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,16 +13,30 @@ from plants_jax import altitude_references
 from plants_jax.altitude_references import REFERENCES as ALT_REFS
 
 T = 3000
-P = dict(rho_a=0.9, rho_b=0.05, g=0.3, k_fs=20.0, g0=10.0, z_scale=(1.0, 0.5),
-         gamma=(2.0, 0.5, 0.3), nu=(0.1, 0.1, 0.1), alpha_max=(5.0, 3.0, 3.0), u_arc_max=2.0,
-         alpha_init=(0.5, 0.2, 0.1), dt=1e-3, x_scale=(2.0, 4.0))
+P = dict(
+    rho_a=0.9,
+    rho_b=0.05,
+    g=0.3,
+    k_fs=20.0,
+    g0=10.0,
+    z_scale=(1.0, 0.5),
+    gamma=(2.0, 0.5, 0.3),
+    nu=(0.1, 0.1, 0.1),
+    alpha_max=(5.0, 3.0, 3.0),
+    u_arc_max=2.0,
+    alpha_init=(0.5, 0.2, 0.1),
+    dt=1e-3,
+    x_scale=(2.0, 4.0),
+)
 
 
 def _inputs(T=T, seed=0, scale=1.0):
     rng = np.random.default_rng(seed)
-    x = {k: scale * (np.repeat(rng.uniform(-1, 1, T // 50 + 1), 50)[:T]
-                     + 0.05 * rng.standard_normal(T))
-         for k in ("e", "edot", "rdot", "rddot")}
+    x = {
+        k: scale
+        * (np.repeat(rng.uniform(-1, 1, T // 50 + 1), 50)[:T] + 0.05 * rng.standard_normal(T))
+        for k in ("e", "edot", "rdot", "rddot")
+    }
     x["sat"] = rng.uniform(size=T) < 0.05
     return {k: jnp.asarray(v) for k, v in x.items()}
 
@@ -31,24 +46,36 @@ def _run(ctrl, params, x):
         obs = gcjax.make_obs(xs["e"], xs["edot"], 0.0, 0.0, xs["sat"], xs["rdot"], xs["rddot"])
         s, u, info = ctrl.update(s, obs, params)
         return s, (s, u, info)
+
     return jax.jit(lambda s: jax.lax.scan(body, s, x))(ctrl.init(params))
 
 
-FROZEN = {"consequents": ("omega", "G"), "alpha": ("alpha",),
-          "structure": ("center", "active", "prec", "count")}
+FROZEN = {
+    "consequents": ("omega", "G"),
+    "alpha": ("alpha",),
+    "structure": ("center", "active", "prec", "count"),
+}
 
 
 @pytest.mark.parametrize("frozen", LEARN_PARTS)
 def test_a_frozen_part_is_bit_identical(frozen):
-    spec = gcjax.GSpec(capacity=6, consequent_inputs=("rdot", "rddot"), g_law="leak",
-                       prune=True, learn=tuple(p for p in LEARN_PARTS if p != frozen))
+    spec = gcjax.GSpec(
+        capacity=6,
+        consequent_inputs=("rdot", "rddot"),
+        g_law="leak",
+        prune=True,
+        learn=tuple(p for p in LEARN_PARTS if p != frozen),
+    )
     params = gcjax.make_params(spec, g_leak=5.0, **P)
     _, (states, _, info) = _run(gcjax.g_controller(spec), params, _inputs())
     for field in FROZEN[frozen]:
         a = np.asarray(getattr(states, field))
-        np.testing.assert_array_equal(a[1:], np.broadcast_to(a[:1], a[1:].shape),
-                                      err_msg=f"{field} moved with {frozen} frozen")
-    for part, fields in FROZEN.items():   # and the others do learn
+        np.testing.assert_array_equal(
+            a[1:],
+            np.broadcast_to(a[:1], a[1:].shape),
+            err_msg=f"{field} moved with {frozen} frozen",
+        )
+    for part, fields in FROZEN.items():  # and the others do learn
         if part != frozen:
             a = np.asarray(getattr(states, fields[0]))
             assert np.any(a[-1] != a[1]), f"{part} did not learn with only {frozen} frozen"
@@ -60,21 +87,24 @@ def test_a_frozen_part_is_bit_identical(frozen):
 def test_fixed_law_is_the_g_controller_with_nothing_learning():
     spec = gcjax.GSpec(capacity=4, learn=())
     gp = gcjax.make_params(spec, **{k: v for k, v in P.items() if k != "x_scale"})
-    sp = sliding_law.make_sliding_params(alpha=P["alpha_init"], u_arc_max=P["u_arc_max"],
-                                         dt=P["dt"])
+    sp = sliding_law.make_sliding_params(
+        alpha=P["alpha_init"], u_arc_max=P["u_arc_max"], dt=P["dt"]
+    )
     x = _inputs()
     _, (_, u_g, info_g) = _run(gcjax.g_controller(spec), gp, x)
     _, (_, u_s, info_s) = _run(sliding_law.sliding_controller(), sp, x)
     # the same arithmetic; XLA may fuse it differently (an ulp)
     np.testing.assert_allclose(np.asarray(u_g), np.asarray(u_s), rtol=1e-14, atol=1e-15)
-    np.testing.assert_allclose(np.asarray(info_g["u_arc"]), np.asarray(info_s["u_arc"]),
-                               rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(info_g["u_arc"]), np.asarray(info_s["u_arc"]), rtol=1e-14, atol=1e-15
+    )
     assert np.abs(np.asarray(u_s)).max() > 0.5
 
 
 def test_sliding_law_feedforward_and_hold():
-    sp = sliding_law.make_sliding_params(alpha=(1.0, 0.0, 0.0), k_ff=(0.5, 2.0),
-                                         x_scale=(1.0, 4.0), dt=0.01)
+    sp = sliding_law.make_sliding_params(
+        alpha=(1.0, 0.0, 0.0), k_ff=(0.5, 2.0), x_scale=(1.0, 4.0), dt=0.01
+    )
     ctrl = sliding_law.sliding_controller()
     s = ctrl.init(sp)
     s, u, _ = ctrl.update(s, gcjax.make_obs(0.2, 0.0, rdot=3.0, rddot=2.0), sp)
@@ -90,12 +120,21 @@ OPTIONS = {
     "feedforward_leak": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak"), {}),
     "e_rdot_local": (dict(consequent_inputs=("e", "rdot"), g_mode="local", g_law="leak"), {}),
     "gradient_alpha": (dict(alpha_law="gradient"), {}),
-    "emod_alpha": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak", alpha_leak="emod"),
-                   {}),
-    "omega_leak": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak", prune=True),
-                   dict(omega_leak=5.0, omega_sat_leak=0.5)),
-    "everything_pruned": (dict(consequent_inputs=("edot", "rddot"), g_law="leak",
-                               alpha_law="gradient", prune=True, merge=True), {}),
+    "emod_alpha": (dict(consequent_inputs=("rdot", "rddot"), g_law="leak", alpha_leak="emod"), {}),
+    "omega_leak": (
+        dict(consequent_inputs=("rdot", "rddot"), g_law="leak", prune=True),
+        dict(omega_leak=5.0, omega_sat_leak=0.5),
+    ),
+    "everything_pruned": (
+        dict(
+            consequent_inputs=("edot", "rddot"),
+            g_law="leak",
+            alpha_law="gradient",
+            prune=True,
+            merge=True,
+        ),
+        {},
+    ),
 }
 
 
@@ -117,12 +156,18 @@ def test_long_random_run_stays_finite(name):
         assert np.linalg.eigvalsh(b).min() > 0
 
 
-@pytest.mark.parametrize("train, held", [
-    (altitude_references.TRAIN_REFERENCES, altitude_references.HELDOUT_REFERENCES),
-    (altitude_references.TRAIN_SAT_REFERENCES, altitude_references.HELDOUT_V2_REFERENCES),
-    # the second held-out set is fresh: nothing of the first pair's references
-    (altitude_references.TRAIN_REFERENCES + altitude_references.HELDOUT_REFERENCES,
-     altitude_references.HELDOUT_V2_REFERENCES)])
+@pytest.mark.parametrize(
+    "train, held",
+    [
+        (altitude_references.TRAIN_REFERENCES, altitude_references.HELDOUT_REFERENCES),
+        (altitude_references.TRAIN_SAT_REFERENCES, altitude_references.HELDOUT_V2_REFERENCES),
+        # the second held-out set is fresh: nothing of the first pair's references
+        (
+            altitude_references.TRAIN_REFERENCES + altitude_references.HELDOUT_REFERENCES,
+            altitude_references.HELDOUT_V2_REFERENCES,
+        ),
+    ],
+)
 def test_heldout_references_are_disjoint_from_training(train, held):
     train, held = set(train), set(held)
     assert train and held and not train & held
@@ -130,8 +175,9 @@ def test_heldout_references_are_disjoint_from_training(train, held):
     params = {n: references.make_reference(n, ALT_REFS) for n in train | held}
     for a in train:
         for b in held:
-            assert any(np.any(np.asarray(x) != np.asarray(y))
-                       for x, y in zip(params[a], params[b])), (a, b)
+            assert any(
+                np.any(np.asarray(x) != np.asarray(y)) for x, y in zip(params[a], params[b])
+            ), (a, b)
 
 
 def test_the_second_training_set_adds_one_saturating_chirp():

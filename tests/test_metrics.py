@@ -1,4 +1,5 @@
 """Metrics: closed-form rise/settling times, RMSE, NaN rules, summarize under jit/vmap."""
+
 import math
 from typing import NamedTuple
 
@@ -16,7 +17,7 @@ SUMMARIZE = jax.jit(M.summarize)
 REF = jax.jit(R.reference)
 VREF = jax.jit(jax.vmap(R.reference, in_axes=(None, 0)))
 TAU = 0.5
-T_GRID = jnp.linspace(0.0, 100.0, 20_001)   # shared so the jitted summarize compiles once
+T_GRID = jnp.linspace(0.0, 100.0, 20_001)  # shared so the jitted summarize compiles once
 NO_RULES = jnp.zeros(T_GRID.shape, jnp.int32)
 
 
@@ -26,7 +27,7 @@ def lag_response(name, t, tau=TAU):
     r = np.asarray(r)
     y = np.zeros_like(r)
     dt = np.diff(t)
-    for i in range(1, len(t)):   # exact for r constant over [t_{i-1}, t_i)
+    for i in range(1, len(t)):  # exact for r constant over [t_{i-1}, t_i)
         y[i] = r[i - 1] + (y[i - 1] - r[i - 1]) * math.exp(-dt[i - 1] / tau)
     return jnp.asarray(r), jnp.asarray(y)
 
@@ -51,23 +52,24 @@ def test_falling_delayed_step_measured_from_t0():
 
 def test_nan_cases_and_zero_settling():
     t = T_GRID
-    slow = 0.5 * (1.0 - jnp.exp(-t))          # never reaches 90 % of 1
+    slow = 0.5 * (1.0 - jnp.exp(-t))  # never reaches 90 % of 1
     si = STEP_INFO(t, slow, 0.0, 1.0)
     assert np.isnan(si["rise_time"]) and np.isnan(si["settling_time"]) and np.isnan(si["t90"])
-    osc = 1.0 + 0.5 * jnp.sin(3 * t)          # rises at once, never settles
+    osc = 1.0 + 0.5 * jnp.sin(3 * t)  # rises at once, never settles
     si = STEP_INFO(t, osc, 0.0, 1.0)
     assert np.isfinite(si["rise_time"]) and np.isnan(si["settling_time"])
-    flat = jnp.ones_like(t)                   # Δ = 0: undefined
+    flat = jnp.ones_like(t)  # Δ = 0: undefined
     si = STEP_INFO(t, flat, 1.0, 1.0)
     assert all(np.isnan(v) for v in si.values())
-    inside = 1.0 + 0.001 * jnp.sin(t)         # inside the band from t[0]
+    inside = 1.0 + 0.001 * jnp.sin(t)  # inside the band from t[0]
     assert float(STEP_INFO(t, inside, 0.0, 1.0)["settling_time"]) == 0.0
 
 
 def test_rmse_known_signals():
     t = jnp.linspace(0.0, 10.0, 100_000, endpoint=False)
-    assert float(M.rmse(jnp.sin(2 * jnp.pi * t), 0.0 * t)) == pytest.approx(1 / math.sqrt(2),
-                                                                             rel=1e-9)
+    assert float(M.rmse(jnp.sin(2 * jnp.pi * t), 0.0 * t)) == pytest.approx(
+        1 / math.sqrt(2), rel=1e-9
+    )
     assert float(M.rmse(t * 0 + 3.0, t * 0 + 1.0)) == pytest.approx(2.0)
     mask = t >= 5.0
     e = jnp.where(mask, 1.0, 100.0)
@@ -84,8 +86,10 @@ def test_rules_at():
 @pytest.fixture(scope="module")
 def step_runs():
     t = T_GRID
-    return t, {n: lag_response(n, np.asarray(t)) for n in ("step_5_10", "step_0_10", "step_m5_5",
-                                                              "const10")}
+    return t, {
+        n: lag_response(n, np.asarray(t))
+        for n in ("step_5_10", "step_0_10", "step_m5_5", "const10")
+    }
 
 
 def test_step_5_10_rise_is_about_21s(step_runs):
@@ -99,8 +103,9 @@ def test_step_5_10_rise_is_about_21s(step_runs):
     t90 = 20 + TAU * math.log((10 - y20) / 1.0)
     assert float(s["rise_time"]) == pytest.approx(t90 - t10, abs=1e-3)
     assert 20.0 < float(s["rise_time"]) < 22.0
-    assert float(s["settling_time"]) == pytest.approx(20 + TAU * math.log((10 - y20) / 0.2),
-                                                      abs=1e-3)
+    assert float(s["settling_time"]) == pytest.approx(
+        20 + TAU * math.log((10 - y20) / 0.2), abs=1e-3
+    )
     # MATLAB's |y - y_final| band and the tracking band |y - r| agree on step references
     si = STEP_INFO(t, y, 0.0, 10.0, r)
     assert float(si["settling_time"]) == pytest.approx(float(s["settling_time"]), abs=1e-9)
@@ -108,8 +113,10 @@ def test_step_5_10_rise_is_about_21s(step_runs):
 
 def test_single_step_references(step_runs):
     t, runs = step_runs
-    for name, rise, settle in (("step_0_10", TAU * math.log(9), 20 + TAU * math.log(50)),
-                               ("const10", TAU * math.log(9), TAU * math.log(50))):
+    for name, rise, settle in (
+        ("step_0_10", TAU * math.log(9), 20 + TAU * math.log(50)),
+        ("const10", TAU * math.log(9), TAU * math.log(50)),
+    ):
         r, y = runs[name]
         s = SUMMARIZE(t, y, r, 0 * y, NO_RULES, R.make_reference(name, ALT_REFS))
         assert float(s["rise_time"]) == pytest.approx(rise, abs=2e-3), name
@@ -139,17 +146,20 @@ def test_summarize_fields_and_nonfinite():
     y = 1 - jnp.exp(-t)
     u = jnp.sin(t) * 3.0
     nr = jnp.minimum(jnp.arange(n) // 1000, 4).astype(jnp.int32)
-    info = {"grew": jnp.diff(nr, prepend=0) > 0, "pruned": jnp.zeros(n, bool),
-            "merged": jnp.arange(n) == 50}
-    s = jax.jit(M.summarize)(t, y, jnp.ones_like(t), u, nr, R.make_reference("step", a1=1.0),
-                             info)
+    info = {
+        "grew": jnp.diff(nr, prepend=0) > 0,
+        "pruned": jnp.zeros(n, bool),
+        "merged": jnp.arange(n) == 50,
+    }
+    s = jax.jit(M.summarize)(t, y, jnp.ones_like(t), u, nr, R.make_reference("step", a1=1.0), info)
     assert int(s["final_rules"]) == 4 and int(s["max_rules"]) == 4
     assert float(s["mean_rules"]) == pytest.approx(float(jnp.mean(nr)))
     assert float(s["max_abs_u"]) == pytest.approx(float(jnp.max(jnp.abs(u))))
     assert int(s["n_grown"]) == 4 and int(s["n_pruned"]) == 0 and int(s["n_merged"]) == 1
     assert not bool(s["nonfinite"])
-    s_bad = SUMMARIZE(t, y.at[30].set(jnp.nan), jnp.ones_like(t), u, nr,
-                      R.make_reference("step", a1=1.0))
+    s_bad = SUMMARIZE(
+        t, y.at[30].set(jnp.nan), jnp.ones_like(t), u, nr, R.make_reference("step", a1=1.0)
+    )
     assert bool(s_bad["nonfinite"]) and np.isnan(s_bad["rise_time"])
     assert np.isnan(s_bad["settling_time"])
 
@@ -158,17 +168,17 @@ def test_rmse_late_is_after_late_after_or_the_whole_of_a_shorter_run():
     """An error of 1 before `LATE_AFTER` = 20 s and 0 from it: rmse_late 0 on a 40 s run
     (rmse sqrt(1/2)); a 10 s run's rmse_late is its whole-run RMSE (the docstring's rule)."""
     assert M.LATE_AFTER == 20.0
-    t = jnp.arange(2000) * 0.02                       # 0 .. 39.98 s
+    t = jnp.arange(2000) * 0.02  # 0 .. 39.98 s
     r = jnp.where(t < 20.0, 1.0, 0.0)
     y, u, nr = jnp.zeros_like(t), jnp.zeros_like(t), jnp.ones(t.shape, jnp.int32)
     step = R.make_reference("step", a1=0.0)
     s = SUMMARIZE(t, y, r, u, nr, step)
     assert float(s["rmse_late"]) == 0.0
     assert float(s["rmse"]) == pytest.approx(math.sqrt(0.5))
-    short = t[:500]                                     # 0 .. 9.98 s
+    short = t[:500]  # 0 .. 9.98 s
     e = jnp.sin(short)
     s = SUMMARIZE(short, jnp.zeros_like(short), e, jnp.zeros_like(short), nr[:500], step)
-    assert float(s["rmse_late"]) == pytest.approx(float(jnp.sqrt(jnp.mean(e ** 2))), rel=1e-12)
+    assert float(s["rmse_late"]) == pytest.approx(float(jnp.sqrt(jnp.mean(e**2))), rel=1e-12)
 
 
 def test_summarize_vmaps_over_mixed_references():
@@ -203,11 +213,20 @@ def test_summarize_trace_per_channel():
     tracks sine1 exactly. Every value against the closed form or the reference below."""
     t = jnp.linspace(0.0, 10.0, 201)
     stacked = R.stack_references(["const10", "sine1"], ALT_REFS)
-    r = VREF(t, stacked)[0].T         # [T, 2]
+    r = VREF(t, stacked)[0].T  # [T, 2]
     ramp = 10.0 * jnp.clip(t / 2.0, 0.0, 1.0)
     y = jnp.stack([ramp, r[:, 1]], axis=1)
-    tr = FakeTrace(t, r, y, 0 * y, jnp.zeros(r.shape, jnp.int32), jnp.asarray([4.0, 9.0]),
-                   jnp.asarray(100), jnp.asarray([1.0, 2.0]), jnp.asarray(False))
+    tr = FakeTrace(
+        t,
+        r,
+        y,
+        0 * y,
+        jnp.zeros(r.shape, jnp.int32),
+        jnp.asarray([4.0, 9.0]),
+        jnp.asarray(100),
+        jnp.asarray([1.0, 2.0]),
+        jnp.asarray(False),
+    )
     out = jax.jit(M.summarize_trace)(tr, stacked)
     np.testing.assert_allclose(out["rmse"], [0.2, 0.3])
     np.testing.assert_allclose(out["max_abs_u"], [1.0, 2.0])
@@ -231,6 +250,7 @@ def test_summarize_trace_per_channel():
 # a level is reached at the first sample at or past it (in the direction of Δ), the
 # crossing interpolated linearly with the previous sample; settled after the last
 # sample outside the band, the entry interpolated with the next one; times from t[0].
+
 
 def ref_crossing(t, y, level, direction):
     for i in range(len(y)):
@@ -259,9 +279,12 @@ def ref_step_info(t, y, y_init, y_final, settle_ref=None, frac=0.02):
     t10 = ref_crossing(t, y, y_init + 0.1 * delta, d)
     t90 = ref_crossing(t, y, y_init + 0.9 * delta, d)
     target = y_final if settle_ref is None else np.asarray(settle_ref)
-    return {"rise_time": t90 - t10 if not math.isnan(t90) else math.nan,
-            "settling_time": ref_settling(t, np.abs(np.asarray(y) - target), frac * abs(delta)),
-            "t10": t10 - t[0], "t90": t90 - t[0]}
+    return {
+        "rise_time": t90 - t10 if not math.isnan(t90) else math.nan,
+        "settling_time": ref_settling(t, np.abs(np.asarray(y) - target), frac * abs(delta)),
+        "t10": t10 - t[0],
+        "t90": t90 - t[0],
+    }
 
 
 def _check(si, expected):
@@ -275,26 +298,61 @@ def _check(si, expected):
 
 HAND = {
     # rising, overshoot to 1.2, last outside the 2 % band at t = 5 (|e| = 0.05), 0.01 at 6
-    "overshoot": ([0, 1, 2, 3, 4, 5, 6, 7, 8], [0, 0.2, 0.6, 1.0, 1.2, 1.05, 0.99, 1.0, 1.0],
-                  0.0, 1.0, dict(t10=0.5, t90=2.75, rise_time=2.25, settling_time=5.75)),
+    "overshoot": (
+        [0, 1, 2, 3, 4, 5, 6, 7, 8],
+        [0, 0.2, 0.6, 1.0, 1.2, 1.05, 0.99, 1.0, 1.0],
+        0.0,
+        1.0,
+        dict(t10=0.5, t90=2.75, rise_time=2.25, settling_time=5.75),
+    ),
     # falling 3 -> 1 from t0 = 10: levels 2.8 and 1.2, band 0.04, times from t[0]
-    "falling": ([10, 11, 12, 13, 14, 15, 16], [3, 3, 2.6, 1.8, 1.0, 0.9, 1.0], 3.0, 1.0,
-                dict(t10=1.5, t90=3.75, rise_time=2.25, settling_time=5.6)),
+    "falling": (
+        [10, 11, 12, 13, 14, 15, 16],
+        [3, 3, 2.6, 1.8, 1.0, 0.9, 1.0],
+        3.0,
+        1.0,
+        dict(t10=1.5, t90=3.75, rise_time=2.25, settling_time=5.6),
+    ),
     # uneven sampling: the interpolation is in t, not in the sample index
-    "uneven": ([0, 0.5, 2.0, 2.5, 6.0], [0, 0, 1.0, 2.0, 2.0], 0.0, 2.0,
-               dict(t10=0.8, t90=2.4, rise_time=1.6, settling_time=2.48)),
+    "uneven": (
+        [0, 0.5, 2.0, 2.5, 6.0],
+        [0, 0, 1.0, 2.0, 2.0],
+        0.0,
+        2.0,
+        dict(t10=0.8, t90=2.4, rise_time=1.6, settling_time=2.48),
+    ),
     # reaches 90 % on a sample exactly; y(0) above the 10 % level: t10 = 0
-    "on_sample": ([0, 1, 2, 3], [0.5, 0.7, 0.9, 1.0], 0.0, 1.0,
-                  dict(t10=0.0, t90=2.0, rise_time=2.0, settling_time=2.8)),
+    "on_sample": (
+        [0, 1, 2, 3],
+        [0.5, 0.7, 0.9, 1.0],
+        0.0,
+        1.0,
+        dict(t10=0.0, t90=2.0, rise_time=2.0, settling_time=2.8),
+    ),
     # leaves the band again after entering it: only the last entry counts
-    "re_exit": ([0, 1, 2, 3, 4, 5], [0, 1.0, 1.0, 1.1, 1.0, 1.0], 0.0, 1.0,
-                dict(t10=0.1, t90=0.9, rise_time=0.8, settling_time=3.8)),
+    "re_exit": (
+        [0, 1, 2, 3, 4, 5],
+        [0, 1.0, 1.0, 1.1, 1.0, 1.0],
+        0.0,
+        1.0,
+        dict(t10=0.1, t90=0.9, rise_time=0.8, settling_time=3.8),
+    ),
     # negative levels, rising: y_init = -4, y_final = -2 (Δ = 2)
-    "negative": ([0, 1, 2, 3], [-4.0, -3.0, -2.0, -2.0], -4.0, -2.0,
-                 dict(t10=0.2, t90=1.8, rise_time=1.6, settling_time=1.96)),
+    "negative": (
+        [0, 1, 2, 3],
+        [-4.0, -3.0, -2.0, -2.0],
+        -4.0,
+        -2.0,
+        dict(t10=0.2, t90=1.8, rise_time=1.6, settling_time=1.96),
+    ),
     # never reaches 90 %: rise NaN, t10 defined; ends outside the band: settling NaN
-    "short": ([0, 1, 2], [0.0, 0.5, 0.8], 0.0, 1.0,
-              dict(t10=0.2, t90=math.nan, rise_time=math.nan, settling_time=math.nan)),
+    "short": (
+        [0, 1, 2],
+        [0.0, 0.5, 0.8],
+        0.0,
+        1.0,
+        dict(t10=0.2, t90=math.nan, rise_time=math.nan, settling_time=math.nan),
+    ),
 }
 
 
@@ -304,7 +362,7 @@ def test_step_info_hand_built(case):
     t, y = np.asarray(t, float), np.asarray(y, float)
     si = jax.jit(M.step_info)(jnp.asarray(t), jnp.asarray(y), y0, yf)
     _check(si, expected)
-    _check(si, ref_step_info(t, y, y0, yf))      # the hand values are the semantics'
+    _check(si, ref_step_info(t, y, y0, yf))  # the hand values are the semantics'
 
 
 def test_step_info_settles_on_a_trace_and_custom_levels():
@@ -314,11 +372,13 @@ def test_step_info_settles_on_a_trace_and_custom_levels():
     si = jax.jit(M.step_info)(jnp.asarray(t), jnp.asarray(y), 0.0, 3.0, jnp.asarray(ref))
     # band 0.06 around the trace: |r - y| = 0, .5, .5, .4, .05, 0 -> entry between 3 and 4
     np.testing.assert_allclose(si["settling_time"], 3 + (0.4 - 0.06) / 0.35, rtol=1e-12)
-    np.testing.assert_allclose(si["settling_time"], ref_settling(t, np.abs(y - ref), 0.06),
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        si["settling_time"], ref_settling(t, np.abs(y - ref), 0.06), rtol=1e-12
+    )
     # 5 % band, 20-80 % rise levels
     si = jax.jit(M.step_info, static_argnames=("settle_frac", "rise_limits"))(
-        jnp.asarray(t), jnp.asarray(y), 0.0, 3.0, settle_frac=0.05, rise_limits=(0.2, 0.8))
+        jnp.asarray(t), jnp.asarray(y), 0.0, 3.0, settle_frac=0.05, rise_limits=(0.2, 0.8)
+    )
     np.testing.assert_allclose([si["t10"], si["t90"]], [1.1, 2.0 + 0.9 / 1.1], rtol=1e-12)
     np.testing.assert_allclose(si["settling_time"], 3 + (0.4 - 0.15) / 0.35, rtol=1e-12)
 
@@ -331,8 +391,11 @@ def test_step_info_matches_the_reference_on_random_signals():
         t = np.cumsum(rng.uniform(0.1, 1.0, n)) + rng.normal()
         y0, yf = rng.normal(), rng.normal() * 3
         # a noisy approach to y_final, ending inside the band half of the time
-        y = yf + (y0 - yf) * np.exp(-np.linspace(0, rng.uniform(2, 8), n)) \
+        y = (
+            yf
+            + (y0 - yf) * np.exp(-np.linspace(0, rng.uniform(2, 8), n))
             + rng.normal(size=n) * 0.05 * abs(yf - y0) * np.linspace(1, 0, n) ** 3
+        )
         y[0] = y0
         if rng.random() < 0.3:
             y[-1] = yf + 0.1 * (yf - y0)
@@ -343,14 +406,16 @@ def test_settling_time_edges():
     t = jnp.asarray([1.0, 2.0, 3.0, 4.0])
     st = jax.jit(M.settling_time)
     assert float(st(t, jnp.asarray([0.5, 0.3, 0.1, 0.0]), 0.2)) == pytest.approx(1.5, abs=1e-12)
-    assert float(st(t, jnp.asarray([0.1, 0.1, 0.1, 0.1]), 0.2)) == 0.0       # never outside
-    assert float(st(t, jnp.asarray([0.2, 0.2, 0.2, 0.2]), 0.2)) == 0.0       # on the edge: in
-    assert np.isnan(st(t, jnp.asarray([0.0, 0.0, 0.0, 0.3]), 0.2))          # outside at the end
-    assert np.isnan(st(t, jnp.asarray([0.0, 0.0, 0.0, 0.0]), 0.0))          # band not positive
+    assert float(st(t, jnp.asarray([0.1, 0.1, 0.1, 0.1]), 0.2)) == 0.0  # never outside
+    assert float(st(t, jnp.asarray([0.2, 0.2, 0.2, 0.2]), 0.2)) == 0.0  # on the edge: in
+    assert np.isnan(st(t, jnp.asarray([0.0, 0.0, 0.0, 0.3]), 0.2))  # outside at the end
+    assert np.isnan(st(t, jnp.asarray([0.0, 0.0, 0.0, 0.0]), 0.0))  # band not positive
     assert float(st(t, jnp.asarray([np.nan, 0.5, 0.1, 0.0]), 0.2)) == pytest.approx(
-        1.75, abs=1e-12)                                                     # NaN is outside
+        1.75, abs=1e-12
+    )  # NaN is outside
     assert float(st(t, jnp.asarray([0.3, np.nan, 0.1, 0.0]), 0.2)) == pytest.approx(
-        2.0, abs=1e-12)                 # entry after a NaN sample: at the next sample
+        2.0, abs=1e-12
+    )  # entry after a NaN sample: at the next sample
 
 
 def test_summarize_uses_the_reference_rule_on_a_coarse_step():
@@ -362,8 +427,9 @@ def test_summarize_uses_the_reference_rule_on_a_coarse_step():
     y = jnp.asarray([0.0, 0.0, 1.0, 2.0, 2.1, 2.05, 2.0, 2.0])
     s = jax.jit(M.summarize)(t, y, r, y - r, jnp.zeros(8, jnp.int32), p)
     _check(s, dict(t10=1.2, t90=2.8, rise_time=1.6, settling_time=5.0 + 0.01 / 0.05))
-    np.testing.assert_allclose(s["rmse"], np.sqrt(np.mean(np.square(np.asarray(y - r)))),
-                               rtol=1e-14)
+    np.testing.assert_allclose(
+        s["rmse"], np.sqrt(np.mean(np.square(np.asarray(y - r)))), rtol=1e-14
+    )
     np.testing.assert_allclose(s["max_abs_u"], 2.0)
 
 
@@ -385,9 +451,9 @@ def test_frozen_since_is_the_first_sample_of_the_final_value_on_every_channel():
     y = jnp.stack([jnp.ones(8), jnp.asarray([0.0, 1, 2, 3, 4, 5, 5, 5])], axis=1)
     fs = jax.jit(M.frozen_since)
     assert float(fs(t, y)) == 3.5
-    assert float(fs(t, y[:, :1])) == 1.0                 # never changed: the first sample
+    assert float(fs(t, y[:, :1])) == 1.0  # never changed: the first sample
     last_moves = y.at[-1, 1].set(9.0)
-    assert float(fs(t, last_moves)) == 4.5               # changed at the last sample
+    assert float(fs(t, last_moves)) == 4.5  # changed at the last sample
     first_only = jnp.ones((8, 2)).at[0, 0].set(0.0)
     assert float(fs(t, first_only)) == 1.5
 
@@ -449,12 +515,12 @@ def test_rmse_late_window_starts_at_late_after_inclusive():
     """Samples every 0.5 s: the sample at exactly 20 s is late. A 20 s run (its last
     sample at 20 s) is not shorter than LATE_AFTER: its late window is that one sample."""
     step = R.make_reference("step", a1=0.0)
-    t = jnp.arange(81) * 0.5                                  # 0 .. 40 s
+    t = jnp.arange(81) * 0.5  # 0 .. 40 s
     r = jnp.where(t == 20.0, 1.0, 0.0)
     z, nr = jnp.zeros_like(t), jnp.zeros(t.shape, jnp.int32)
     s = SUMMARIZE(t, z, r, z, nr, step)
     assert float(s["rmse_late"]) == pytest.approx(math.sqrt(1 / 41), rel=1e-12)
-    t20 = t[:41]                                              # 0 .. 20 s
+    t20 = t[:41]  # 0 .. 20 s
     r20 = jnp.where(t20 == 20.0, 1.0, 0.0)
     s = SUMMARIZE(t20, z[:41], r20, z[:41], nr[:41], step)
     assert float(s["rmse_late"]) == 1.0

@@ -1,4 +1,5 @@
 """The Numba peer (sweeps/numba_peer.py) agrees step by step with the NumPy reference."""
+
 import numpy as np
 import pytest
 
@@ -16,8 +17,9 @@ def _variants():
     """(scenario, mode, extra options) of every scripted scenario in both G modes, plus the
     learning options (G leak, gradient α law, consequent inputs) on two of them."""
     out = [(name, mode, {}) for name in SCENARIOS for mode in ("global", "local")]
-    opts = dict(g_law="leak", alpha_law="gradient",
-                consequent_inputs=("e", "edot", "rdot", "rddot"))
+    opts = dict(
+        g_law="leak", alpha_law="gradient", consequent_inputs=("e", "edot", "rdot", "rddot")
+    )
     extra = dict(g_leak=2.0, x_scale=(1.0, 0.5, 2.0, 4.0))
     out += [("levels", "global", {**opts, **extra}), ("merge", "local", {**opts, **extra})]
     return out
@@ -35,14 +37,24 @@ def _run_both(name, mode, extra):
     rdot, rddot = np.cos(3 * t), -3 * np.sin(3 * t)
     rows = []
     for i in range(T):
-        args = (inp["e"][i], inp["edot"][i], inp["y"][i], inp["r"][i], inp["saturated"][i],
-                rdot[i], rddot[i])
+        args = (
+            inp["e"][i],
+            inp["edot"][i],
+            inp["y"][i],
+            inp["r"][i],
+            inp["saturated"][i],
+            rdot[i],
+            rddot[i],
+        )
         rows.append((ref.step(*args), nb.step(*args)))
     return ref, nb, rows
 
 
-@pytest.mark.parametrize("name,mode,extra", _variants(),
-                         ids=[f"{n}-{m}{'-options' if e else ''}" for n, m, e in _variants()])
+@pytest.mark.parametrize(
+    "name,mode,extra",
+    _variants(),
+    ids=[f"{n}-{m}{'-options' if e else ''}" for n, m, e in _variants()],
+)
 def test_numba_peer_agrees_step_by_step(name, mode, extra):
     ref, nb, rows = _run_both(name, mode, extra)
     u_ref = np.array([r[0][0] for r in rows])
@@ -97,9 +109,11 @@ def test_batch_with_prange_equals_one_trajectory_at_a_time():
     acc = batch.run(inp["e"], inp["edot"], inp["saturated"], scale, parallel=True)
     for b, s in enumerate(scale):
         one = NumbaController(**scn.spec, **scn.params)
-        us = [one.step(inp["e"][t] * s, inp["edot"][t] * s, 0.0, 0.0, inp["saturated"][t])[0]
-              for t in range(T)]
-        assert acc[b] == sum(us)       # the kernel sums u in step order too
+        us = [
+            one.step(inp["e"][t] * s, inp["edot"][t] * s, 0.0, 0.0, inp["saturated"][t])[0]
+            for t in range(T)
+        ]
+        assert acc[b] == sum(us)  # the kernel sums u in step order too
         assert one.counters() == batch.counters(b)
         np.testing.assert_array_equal(one.rules()[0], batch.rules(b)[0])
 

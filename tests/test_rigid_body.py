@@ -1,13 +1,22 @@
 """Shared rigid-body and integrator pieces: free fall, torque-free rotation, attitude maths."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from plants_jax.integrate import rk4_step
-from plants_jax.rigid_body import (RigidState, euler_rates, euler_to_quat, normalize_quat,
-                                   quat_derivative, quat_to_dcm, quat_to_euler,
-                                   rigid_body_derivative, rigid_state)
+from plants_jax.rigid_body import (
+    RigidState,
+    euler_rates,
+    euler_to_quat,
+    normalize_quat,
+    quat_derivative,
+    quat_to_dcm,
+    quat_to_euler,
+    rigid_body_derivative,
+    rigid_state,
+)
 
 G = 9.81
 # asymmetric, not diagonal: principal axes rotated away from the body axes
@@ -37,10 +46,11 @@ def test_free_fall_accelerates_at_g():
 
 
 def test_body_force_is_rotated_to_world():
-    q = euler_to_quat(0.0, jnp.pi / 2, 0.0)      # +90° about +y: body x points down (-z world)
+    q = euler_to_quat(0.0, jnp.pi / 2, 0.0)  # +90° about +y: body x points down (-z world)
     s0 = rigid_state(quat=q)
-    d = rigid_body_derivative(s0, jnp.asarray([2.0, 0.0, 0.0]), jnp.zeros(3), 2.0,
-                              jnp.eye(3), gravity=0.0)
+    d = rigid_body_derivative(
+        s0, jnp.asarray([2.0, 0.0, 0.0]), jnp.zeros(3), 2.0, jnp.eye(3), gravity=0.0
+    )
     np.testing.assert_allclose(d.vel, [0.0, 0.0, -1.0], atol=1e-12)
 
 
@@ -66,7 +76,7 @@ def _energy_momentum(quat, omega):
 def test_torque_free_rotation_conserves_energy_and_momentum(tumbling):
     s0, traj = tumbling
     omega, quat = np.asarray(traj.omega), np.asarray(traj.quat)
-    assert np.ptp(omega[:, 0]) > 0.1                       # the rate really changes
+    assert np.ptp(omega[:, 0]) > 0.1  # the rate really changes
     e, h = _energy_momentum(quat, omega)
     e0, h0 = _energy_momentum(np.asarray(s0.quat)[None], np.asarray(s0.omega)[None])
     assert np.max(np.abs(e / e0[0] - 1.0)) <= 1e-6
@@ -79,7 +89,7 @@ def test_torque_free_rotation_conserves_energy_and_momentum(tumbling):
 def test_quaternion_stays_unit(tumbling):
     _, traj = tumbling
     norms = np.linalg.norm(np.asarray(traj.quat), axis=1)
-    assert np.max(np.abs(norms - 1.0)) < 1e-8               # RK4 alone, no renormalisation
+    assert np.max(np.abs(norms - 1.0)) < 1e-8  # RK4 alone, no renormalisation
     s = normalize_quat(RigidState(*[jnp.asarray(x[-1]) for x in traj]))
     assert abs(float(jnp.linalg.norm(s.quat)) - 1.0) < 1e-15
 
@@ -93,8 +103,14 @@ def test_euler_quaternion_round_trip_and_dcm_orthonormal():
         np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
         # ZYX: R = Rz(yaw) Ry(pitch) Rx(roll)
-        cr, sr, cp, sp, cy, sy = (np.cos(a[0]), np.sin(a[0]), np.cos(a[1]), np.sin(a[1]),
-                                  np.cos(a[2]), np.sin(a[2]))
+        cr, sr, cp, sp, cy, sy = (
+            np.cos(a[0]),
+            np.sin(a[0]),
+            np.cos(a[1]),
+            np.sin(a[1]),
+            np.cos(a[2]),
+            np.sin(a[2]),
+        )
         rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
         ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
         rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])

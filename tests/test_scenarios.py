@@ -7,6 +7,7 @@ a program differently when the plant params are shared by the rows, which change
 last bits (docs/scenarios.md). Comparisons inside one program (an event row against a
 neutral row) need no such care.
 """
+
 import os
 import subprocess
 import sys
@@ -23,35 +24,45 @@ from plants_jax.altitude_references import REFERENCES as ALT_REFS
 from sweeps.execution import TraceCounter
 
 DT = jnp.float64
-STEPS = {"fwmav": 60, "hexacopter": 80}        # 1.2 s and 0.4 s
-K_EVENT = {"fwmav": 30, "hexacopter": 40}      # the event's control step (mid-run)
-HEXA_GAINS = [(30.0, 9.54, 9.54), (20.5, 0.046, 0.97), (16.9, 0.54, 0.54),
-              (16.9, 0.54, 0.54), (20.5, 0.046, 0.97)]
+STEPS = {"fwmav": 60, "hexacopter": 80}  # 1.2 s and 0.4 s
+K_EVENT = {"fwmav": 30, "hexacopter": 40}  # the event's control step (mid-run)
+HEXA_GAINS = [
+    (30.0, 9.54, 9.54),
+    (20.5, 0.046, 0.97),
+    (16.9, 0.54, 0.54),
+    (16.9, 0.54, 0.54),
+    (20.5, 0.046, 0.97),
+]
 
 
 def _cast(tree):
     return jax.tree_util.tree_map(
-        lambda x: jnp.asarray(x, DT) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
-        else jnp.asarray(x), tree)
+        lambda x: (
+            jnp.asarray(x, DT)
+            if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+            else jnp.asarray(x)
+        ),
+        tree,
+    )
 
 
 def _case(name):
     """(plant, params, PID params, base scenario), float32."""
     if name == "fwmav":
         plant = fwmav.fwmav()
-        cp = loop.stack([pid.make_pid_params(kp=0.85866, ki=6.35479, kd=0.668592,
-                                             dt=plant.dt)])
+        cp = loop.stack([pid.make_pid_params(kp=0.85866, ki=6.35479, kd=0.668592, dt=plant.dt)])
         ref = loop.stack([references.make_reference("const10", ALT_REFS)])
     else:
         plant = hexacopter.hexacopter()
-        cp = loop.stack([pid.make_pid_params(kp=a, ki=b, kd=c, dt=plant.dt)
-                         for a, b, c in HEXA_GAINS])
+        cp = loop.stack(
+            [pid.make_pid_params(kp=a, ki=b, kd=c, dt=plant.dt) for a, b, c in HEXA_GAINS]
+        )
         zero = references.make_reference("step", a1=0.0, a2=0.0)
-        ref = loop.stack([references.make_reference("hexa_alt_step2", hexacopter.REFERENCES)]
-                         + [zero] * 4)
+        ref = loop.stack(
+            [references.make_reference("hexa_alt_step2", hexacopter.REFERENCES)] + [zero] * 4
+        )
     n_ch = len(plant.channels)
-    sc = loop.Scenario(ref, wind.dryden("light"), jax.random.PRNGKey(3),
-                       jnp.full((n_ch,), 0.01))
+    sc = loop.Scenario(ref, wind.dryden("light"), jax.random.PRNGKey(3), jnp.full((n_ch,), 0.01))
     return plant, _cast(plant.make_params()), _cast(cp), _cast(sc)
 
 
@@ -67,18 +78,27 @@ def _events(plant, pp, t_event, **kind):
         pe = pe._replace(fault_t=np.float64(t_event), fault_gain=gain)
     if "payload" in kind:
         m, pos = kind["payload"]
-        pe = pe._replace(payload_t=np.float64(t_event), payload_mass=np.float64(m),
-                         payload_pos=np.asarray(pos, np.float64))
+        pe = pe._replace(
+            payload_t=np.float64(t_event),
+            payload_mass=np.float64(m),
+            payload_pos=np.asarray(pos, np.float64),
+        )
     if "scale" in kind:
-        pe = pe._replace(scale=pe.scale._replace(
-            **{f: np.full(np.shape(getattr(pe.scale, f)), v, np.float64)
-               for f, v in kind["scale"].items()}))
+        pe = pe._replace(
+            scale=pe.scale._replace(
+                **{
+                    f: np.full(np.shape(getattr(pe.scale, f)), v, np.float64)
+                    for f, v in kind["scale"].items()
+                }
+            )
+        )
     se = sensing.neutral(n_ch, DT)
     if "latency" in kind:
         se = se._replace(latency=jnp.asarray(kind["latency"], jnp.int32))
     if "drop" in kind:
-        se = se._replace(drop_start=jnp.asarray(kind["drop"][0], DT),
-                         drop_stop=jnp.asarray(kind["drop"][1], DT))
+        se = se._replace(
+            drop_start=jnp.asarray(kind["drop"][0], DT), drop_stop=jnp.asarray(kind["drop"][1], DT)
+        )
     if "rate" in kind:
         se = se._replace(rate_limit=jnp.full((n_ch,), kind["rate"], DT))
     if "noise" in kind:
@@ -100,8 +120,17 @@ def _classes(plant, pp, t_event):
         "latency": _events(plant, pp, t_event, latency=2),
         "dropout": _events(plant, pp, t_event, drop=(0.2, 0.5)),
         "rate": _events(plant, pp, t_event, rate=0.5),
-        "combined": _events(plant, pp, t_event, fault=(1, 0.7), payload=payload, latency=1,
-                            drop=(0.05, 0.5), rate=2.0, noise=0.01),
+        "combined": _events(
+            plant,
+            pp,
+            t_event,
+            fault=(1, 0.7),
+            payload=payload,
+            latency=1,
+            drop=(0.05, 0.5),
+            rate=2.0,
+            noise=0.01,
+        ),
     }
 
 
@@ -109,9 +138,14 @@ def _mixed(name):
     """One vmapped run of every class, and the nominal program's run, for one plant."""
     plant, pp, cp, sc = _case(name)
     steps = STEPS[name]
-    sim = loop.build_simulate(plant, pid.pid_controller(), physics=plants_jax.physics,
-                              horizon_steps=steps, dt=plant.dt,
-                              max_latency=3)
+    sim = loop.build_simulate(
+        plant,
+        pid.pid_controller(),
+        physics=plants_jax.physics,
+        horizon_steps=steps,
+        dt=plant.dt,
+        max_latency=3,
+    )
     t_event = K_EVENT[name] * plant.dt
     classes = _classes(plant, pp, t_event)
     n = len(classes)
@@ -121,9 +155,21 @@ def _mixed(name):
     # the nominal program in the batch's layout: plant params per row (randomisation makes
     # them so; XLA vectorises shared and per-row params differently)
     nominal = jax.jit(jax.vmap(sim, in_axes=(0, None, 0)))(
-        loop.stack([pp] * n), cp, loop.stack([sc] * n))
-    return dict(plant=plant, pp=pp, cp=cp, sc=sc, sim=sim, names=list(classes), rows=rows,
-                batched=batched, nominal=nominal, counter=counter, k_event=K_EVENT[name])
+        loop.stack([pp] * n), cp, loop.stack([sc] * n)
+    )
+    return dict(
+        plant=plant,
+        pp=pp,
+        cp=cp,
+        sc=sc,
+        sim=sim,
+        names=list(classes),
+        rows=rows,
+        batched=batched,
+        nominal=nominal,
+        counter=counter,
+        k_event=K_EVENT[name],
+    )
 
 
 @pytest.fixture(scope="module", params=["fwmav", "hexacopter"])
@@ -137,8 +183,9 @@ def _row(tree, i):
 
 def _same(a, b, fields=loop.Records._fields + ("sum_e2", "max_abs_u", "sum_u2", "diverged")):
     for f in fields:
-        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)),
-                                      err_msg=f)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), err_msg=f
+        )
 
 
 def check_neutral_rows(name):
@@ -170,8 +217,9 @@ def test_neutral_values_reproduce_the_nominal_run_bit_for_bit(name):
     flags are per process."""
     env = dict(os.environ, XLA_FLAGS=xla_flags.with_recommended(""))
     child = CHILD.format(tests=os.path.dirname(os.path.abspath(__file__)), name=name)
-    proc = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
 
 
@@ -183,9 +231,12 @@ def test_an_event_changes_nothing_before_its_time(mixed):
     for name in ("fault", "payload"):
         run = _row(b, mixed["names"].index(name))
         for f in ("y", "u", "e"):
-            np.testing.assert_array_equal(np.asarray(getattr(run, f))[:k + 1],
-                                          np.asarray(getattr(base, f))[:k + 1], err_msg=f)
-        assert np.any(np.asarray(run.y)[k + 1:] != np.asarray(base.y)[k + 1:]), name
+            np.testing.assert_array_equal(
+                np.asarray(getattr(run, f))[: k + 1],
+                np.asarray(getattr(base, f))[: k + 1],
+                err_msg=f,
+            )
+        assert np.any(np.asarray(run.y)[k + 1 :] != np.asarray(base.y)[k + 1 :]), name
 
 
 def test_mixed_batch_equals_the_runs_one_by_one_and_traces_once(mixed):
@@ -195,11 +246,16 @@ def test_mixed_batch_equals_the_runs_one_by_one_and_traces_once(mixed):
     for i, name in enumerate(mixed["names"]):
         one = single(mixed["pp"], mixed["cp"], _row(mixed["rows"], i))
         for f in ("y", "u", "sum_e2"):
-            np.testing.assert_allclose(np.asarray(getattr(one, f)),
-                                       np.asarray(getattr(_row(mixed["batched"], i), f)),
-                                       rtol=1e-9, atol=1e-10, err_msg=f"{name}.{f}")
-        np.testing.assert_array_equal(np.asarray(one.sense.n_dropped),
-                                      np.asarray(_row(mixed["batched"], i).sense.n_dropped))
+            np.testing.assert_allclose(
+                np.asarray(getattr(one, f)),
+                np.asarray(getattr(_row(mixed["batched"], i), f)),
+                rtol=1e-9,
+                atol=1e-10,
+                err_msg=f"{name}.{f}",
+            )
+        np.testing.assert_array_equal(
+            np.asarray(one.sense.n_dropped), np.asarray(_row(mixed["batched"], i).sense.n_dropped)
+        )
 
 
 def test_sensing_is_counted_and_dropouts_are_held_samples(mixed):
@@ -207,7 +263,7 @@ def test_sensing_is_counted_and_dropouts_are_held_samples(mixed):
     drop = _row(b, names.index("dropout"))
     n_bad = np.asarray(drop.ctrl_state.n_bad_obs)
     assert int(drop.sense.n_dropped) > 0
-    np.testing.assert_array_equal(n_bad, int(drop.sense.n_dropped))   # every channel held
+    np.testing.assert_array_equal(n_bad, int(drop.sense.n_dropped))  # every channel held
     assert int(np.isnan(np.asarray(drop.e)[:, 0]).sum()) == int(drop.sense.n_dropped)
     rate = _row(b, names.index("rate"))
     assert np.asarray(rate.sense.n_limited).sum() > 0
@@ -223,7 +279,7 @@ def test_latency_delays_the_measurement_by_n_steps(mixed):
     tr = jax.jit(mixed["sim"])(pp, cp, sc)
     r, y, e = (np.asarray(x)[:, 0] for x in (tr.r, tr.y, tr.e))
     np.testing.assert_array_equal(e[2:], r[2:] - y[:-2])
-    np.testing.assert_array_equal(e[:2], r[:2] - y[0])      # buffer filled with y(0)
+    np.testing.assert_array_equal(e[:2], r[:2] - y[0])  # buffer filled with y(0)
 
 
 def test_rate_limit_bounds_each_step():
@@ -236,10 +292,11 @@ def test_rate_limit_bounds_each_step():
         k, u = ku
         s, ua, _ = sensing.rate_limit(s, sp, k, k * 0.1, u, 0.1)
         return s, ua
+
     ss, ua = jax.lax.scan(body, ss, (jnp.arange(50), us))
     d = np.abs(np.diff(np.asarray(ua), axis=0))
     assert np.all(d[:, 0] <= 0.1 + 1e-6) and np.all(d[:, 1] <= 1.0 + 1e-6)
-    np.testing.assert_array_equal(np.asarray(ua)[:, 2], np.asarray(us)[:, 2])   # inf: none
+    np.testing.assert_array_equal(np.asarray(ua)[:, 2], np.asarray(us)[:, 2])  # inf: none
     assert int(ss.n_limited[0]) > 0 and int(ss.n_limited[2]) == 0
 
 
@@ -250,8 +307,9 @@ def test_rotor_fault_scales_that_rotors_thrust_by_exactly_k():
     pp = plant.make_params()
     s = plant.init_state(pp)
     cmd, _ = plant.actuator(hexacopter.hover_trim(pp), pp)
-    ev = events.neutral(plant, pp)._replace(fault_t=np.asarray(1.0),
-                                            fault_gain=np.asarray([1, 1, 0.6, 1, 1, 1.0]))
+    ev = events.neutral(plant, pp)._replace(
+        fault_t=np.asarray(1.0), fault_gain=np.asarray([1, 1, 0.6, 1, 1, 1.0])
+    )
     before = events.at(0.99, ev)
     after = events.at(1.0, ev)
     np.testing.assert_array_equal(np.asarray(before.gain), np.ones(6))
@@ -259,16 +317,20 @@ def test_rotor_fault_scales_that_rotors_thrust_by_exactly_k():
     w = jnp.zeros(3)
     d0 = plant.dynamics(s, cmd, w, pp)
     d1 = plant.dynamics_ev(s, cmd, w, pp, after)
-    np.testing.assert_array_equal(np.asarray(plant.dynamics_ev(s, cmd, w, pp, before).vel),
-                                  np.asarray(d0.vel))
+    np.testing.assert_array_equal(
+        np.asarray(plant.dynamics_ev(s, cmd, w, pp, before).vel), np.asarray(d0.vel)
+    )
     m = float(_hexa_model.total_mass(pp))
     thrust_i = float(pp.k_f) * float(s.rotor[2]) ** 2
     np.testing.assert_allclose(float(d0.vel[2] - d1.vel[2]), 0.4 * thrust_i / m, rtol=1e-12)
     alloc = _hexa_model.allocation(pp)
     np.testing.assert_allclose(
         np.asarray(_hexa_model.rotor_wrench(s.rotor, alloc, after.gain)),
-        np.asarray(_hexa_model.rotor_wrench(s.rotor, alloc)) - 0.4 * np.asarray(alloc[:, 2])
-        * float(s.rotor[2]) ** 2, rtol=1e-12, atol=1e-15)
+        np.asarray(_hexa_model.rotor_wrench(s.rotor, alloc))
+        - 0.4 * np.asarray(alloc[:, 2]) * float(s.rotor[2]) ** 2,
+        rtol=1e-12,
+        atol=1e-15,
+    )
     np.testing.assert_array_equal(np.asarray(d1.rotor), np.asarray(d0.rotor))  # mixer not told
 
 
@@ -286,8 +348,9 @@ def test_wing_fault_scales_that_wings_amplitude_by_exactly_k():
     for a, b in zip(d1, d_ref):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-13)
     f0, _ = fwmav.forces_and_moments(s, act, jnp.zeros(3), pp)
-    f1, _ = fwmav.forces_and_moments(s, act._replace(amplitude=act.amplitude * gain),
-                                     jnp.zeros(3), pp)
+    f1, _ = fwmav.forces_and_moments(
+        s, act._replace(amplitude=act.amplitude * gain), jnp.zeros(3), pp
+    )
     assert abs(float(f1[2])) < abs(float(f0[2]))
 
 
@@ -302,10 +365,15 @@ def test_payload_updates_mass_cg_and_inertia_by_the_parallel_axis_theorem():
 
     def point(mass, d):
         return mass * (d @ d * np.eye(3) - np.outer(d, d))
-    tensor = (np.diag([pp.inertia_xx, pp.inertia_yy, pp.inertia_zz]) + point(M, c - c_new)
-              + point(m, r - c_new))
-    np.testing.assert_allclose([p.inertia_xx, p.inertia_yy, p.inertia_zz], np.diag(tensor),
-                               rtol=1e-12)
+
+    tensor = (
+        np.diag([pp.inertia_xx, pp.inertia_yy, pp.inertia_zz])
+        + point(M, c - c_new)
+        + point(m, r - c_new)
+    )
+    np.testing.assert_allclose(
+        [p.inertia_xx, p.inertia_yy, p.inertia_zz], np.diag(tensor), rtol=1e-12
+    )
     assert float(p.mass) == M + m
     assert np.all(np.linalg.eigvalsh(tensor) > 0)
     same = fwmav.payload_params(pp, jnp.asarray(0.0), jnp.asarray(r))
@@ -316,7 +384,7 @@ def test_payload_updates_mass_cg_and_inertia_by_the_parallel_axis_theorem():
     hp = plant.make_params()
     s = plant.init_state(hp)
     cmd, _ = plant.actuator(hexacopter.hover_trim(hp), hp)
-    thrust = float(jnp.sum(hp.k_f * s.rotor ** 2))
+    thrust = float(jnp.sum(hp.k_f * s.rotor**2))
     ex = events.EventInputs(jnp.ones(6), jnp.asarray(0.4), jnp.asarray([0.0, 0.0, 0.0]))
     d = plant.dynamics_ev(s, cmd, jnp.zeros(3), hp, ex)
     mt = float(_hexa_model.total_mass(hp)) + 0.4
@@ -327,15 +395,25 @@ def test_one_trace_per_controller_kind_for_a_batch_of_every_class(mixed):
     """The G-controller's loop over the same mixed batch traces once too (traced by
     `jax.eval_shape`: a trace is what a compile costs; nothing is compiled here)."""
     import gcjax
+
     plant, pp = mixed["plant"], mixed["pp"]
     spec = gcjax.GSpec(capacity=4)
     n_ch = len(plant.channels)
-    gp = _cast(loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 10.0))
-                           for _ in range(n_ch)]))
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
-                              horizon_steps=STEPS[plant.name],
-                              dt=plant.dt, max_latency=3)
+    gp = _cast(
+        loop.stack(
+            [gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 10.0)) for _ in range(n_ch)]
+        )
+    )
+    sim = loop.build_simulate(
+        plant,
+        gcjax.g_controller(spec),
+        physics=plants_jax.physics,
+        horizon_steps=STEPS[plant.name],
+        dt=plant.dt,
+        max_latency=3,
+    )
     counter = TraceCounter()
-    out = jax.eval_shape(jax.vmap(counter.wrap(sim), in_axes=(None, None, 0)), pp, gp,
-                         mixed["rows"])
+    out = jax.eval_shape(
+        jax.vmap(counter.wrap(sim), in_axes=(None, None, 0)), pp, gp, mixed["rows"]
+    )
     assert counter.count == 1 and out.y.shape[0] == len(mixed["names"])

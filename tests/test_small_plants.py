@@ -1,4 +1,5 @@
 """Small SISO plants: closed-form trims, limits, the Plant interface, validation."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,8 +7,7 @@ import pytest
 from fd import assert_matches_fd
 
 from plants_jax import Plant, step
-from plants_jax.small import (pendulum, pendulum_trim, vertical_mass,
-                              vertical_mass_hover_trim)
+from plants_jax.small import pendulum, pendulum_trim, vertical_mass, vertical_mass_hover_trim
 
 WIND0 = jnp.zeros(3)
 
@@ -54,7 +54,7 @@ def test_vertical_mass_hover_trim_closed_form():
     p = plant.make_params(z0=2.0)
     a_h, u_h = vertical_mass_hover_trim(p)
     np.testing.assert_allclose(a_h, np.sqrt(p.mass * p.gravity / p.k_thrust), rtol=1e-15)
-    assert abs(float(u_h)) > 0.1                     # u = 0 is not the trim
+    assert abs(float(u_h)) > 0.1  # u = 0 is not the trim
     act, sat = plant.actuator(jnp.reshape(u_h, (1,)), p)
     assert not bool(sat[0])
     d = plant.dynamics(plant.init_state(p), act, WIND0, p)
@@ -69,13 +69,13 @@ def test_vertical_mass_hover_trim_closed_form():
 def test_vertical_mass_limits_drag_and_wind():
     plant = vertical_mass()
     p = plant.make_params()
-    act, sat = plant.actuator(jnp.asarray([-5.0]), p)      # throttle clipped at a_min = 0
+    act, sat = plant.actuator(jnp.asarray([-5.0]), p)  # throttle clipped at a_min = 0
     assert bool(sat[0]) and float(act) == float(p.a_min)
     act_hi, sat_hi = plant.actuator(jnp.asarray([5.0]), p)
     assert bool(sat_hi[0]) and float(act_hi) == float(p.a_max)
     v_term = float(jnp.sqrt(p.mass * p.gravity / p.drag))
     s = plant.init_state(p)._replace(zdot=jnp.asarray(-v_term))
-    assert abs(float(plant.dynamics(s, act, WIND0, p).zdot)) < 1e-12   # terminal speed
+    assert abs(float(plant.dynamics(s, act, WIND0, p).zdot)) < 1e-12  # terminal speed
     # drag acts on the airflow: falling with a downdraft of the same speed, no drag
     wind = jnp.asarray([0.0, 0.0, -v_term])
     np.testing.assert_allclose(plant.dynamics(s, act, wind, p).zdot, -p.gravity, rtol=1e-14)
@@ -128,35 +128,41 @@ def test_jit_vmap_grad(plant):
     g_p, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, u0)
     f = jax.jit(loss)
     assert_matches_fd(g_u[0], lambda v: f(p, jnp.reshape(v, (1,))), u0[0], label="u")
-    assert float(g_u[0]) > 0.0                                   # more input, higher z
+    assert float(g_u[0]) > 0.0  # more input, higher z
     # every float parameter: AD along a random direction == the difference along it
     leaves, tree = jax.tree_util.tree_flatten(p)
-    floats = [i for i, x in enumerate(leaves) if jnp.issubdtype(jnp.asarray(x).dtype,
-                                                                 jnp.floating)]
+    floats = [i for i, x in enumerate(leaves) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
     rng = np.random.default_rng(0)
-    d = [rng.normal(size=np.shape(leaves[i])) * np.maximum(np.abs(leaves[i]), 1e-3)
-         for i in floats]
+    d = [rng.normal(size=np.shape(leaves[i])) * np.maximum(np.abs(leaves[i]), 1e-3) for i in floats]
 
     def along(s):
         moved = list(leaves)
         for i, di in zip(floats, d):
             moved[i] = leaves[i] + s * di
         return f(jax.tree_util.tree_unflatten(tree, moved), u0)
+
     g_leaves = jax.tree_util.tree_leaves(g_p)
-    assert_matches_fd(sum(float(jnp.sum(g_leaves[i] * di)) for i, di in zip(floats, d)),
-                      along, 0.0, label="params along a direction")
+    assert_matches_fd(
+        sum(float(jnp.sum(g_leaves[i] * di)) for i, di in zip(floats, d)),
+        along,
+        0.0,
+        label="params along a direction",
+    )
 
 
-@pytest.mark.parametrize("factory,field,value,needle", [
-    (vertical_mass, "mass", -1.0, "vertical_mass.mass = -1.0: must be in (0, inf]"),
-    (vertical_mass, "k_thrust", float("nan"), "vertical_mass.k_thrust = nan: must be finite"),
-    (vertical_mass, "drag", float("inf"), "vertical_mass.drag = inf: must be finite"),
-    (vertical_mass, "a0", 1.5, "vertical_mass.a0 = 1.5: must be in [0, 1]"),
-    (vertical_mass, "mass", [1.0, 2.0], "vertical_mass.mass = [1., 2.]: must be of shape ()"),
-    (pendulum, "length", 0.0, "pendulum.length = 0.0: must be in (0, inf]"),
-    (pendulum, "tau_motor", -0.1, "pendulum.tau_motor = -0.1: must be in (0, inf]"),
-    (pendulum, "mass", float("nan"), "pendulum.mass = nan: must be finite"),
-])
+@pytest.mark.parametrize(
+    "factory,field,value,needle",
+    [
+        (vertical_mass, "mass", -1.0, "vertical_mass.mass = -1.0: must be in (0, inf]"),
+        (vertical_mass, "k_thrust", float("nan"), "vertical_mass.k_thrust = nan: must be finite"),
+        (vertical_mass, "drag", float("inf"), "vertical_mass.drag = inf: must be finite"),
+        (vertical_mass, "a0", 1.5, "vertical_mass.a0 = 1.5: must be in [0, 1]"),
+        (vertical_mass, "mass", [1.0, 2.0], "vertical_mass.mass = [1., 2.]: must be of shape ()"),
+        (pendulum, "length", 0.0, "pendulum.length = 0.0: must be in (0, inf]"),
+        (pendulum, "tau_motor", -0.1, "pendulum.tau_motor = -0.1: must be in (0, inf]"),
+        (pendulum, "mass", float("nan"), "pendulum.mass = nan: must be finite"),
+    ],
+)
 def test_bad_params_raise_one_line(factory, field, value, needle):
     with pytest.raises(ValueError) as err:
         factory().make_params(**{field: value})
@@ -165,14 +171,23 @@ def test_bad_params_raise_one_line(factory, field, value, needle):
 
 
 def test_reversed_limits_and_unknown_field_raise():
-    with pytest.raises(ValueError, match=r"^vertical_mass.a_min = 1.0, vertical_mass.a_max = "
-                       r"0.0: must satisfy vertical_mass.a_min < vertical_mass.a_max$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^vertical_mass.a_min = 1.0, vertical_mass.a_max = "
+        r"0.0: must satisfy vertical_mass.a_min < vertical_mass.a_max$",
+    ):
         vertical_mass().make_params(a_min=1.0, a_max=0.0, a0=0.5)
-    with pytest.raises(ValueError, match=r"^pendulum.torque_min = 1.0, pendulum.torque_max = "
-                       r"-1.0: must satisfy"):
+    with pytest.raises(
+        ValueError,
+        match=r"^pendulum.torque_min = 1.0, pendulum.torque_max = "
+        r"-1.0: must satisfy",
+    ):
         pendulum().make_params(torque_min=1.0, torque_max=-1.0)
-    with pytest.raises(ValueError, match=r"^pendulum.masss = 1.0: must be a field of pendulum "
-                                         r"\(unknown name; the fields are mass, length, "):
+    with pytest.raises(
+        ValueError,
+        match=r"^pendulum.masss = 1.0: must be a field of pendulum "
+        r"\(unknown name; the fields are mass, length, ",
+    ):
         pendulum().make_params(masss=1.0)
 
 

@@ -1,5 +1,6 @@
 """Time segments: the loop's start/advance/finish == simulate, a segmented study == the same
 study in one piece, and a study killed inside a chunk resumes to identical files."""
+
 import json
 import os
 import signal
@@ -22,8 +23,8 @@ from sweeps import cli, execution, ledger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
-PID_GRID = os.path.join(DATA, "grid_pid_small.toml")     # 2 s at dt = 0.01: 200 blocks
-SEG = "execution.time_chunk=0.5"                          # 4 segments of 50 blocks
+PID_GRID = os.path.join(DATA, "grid_pid_small.toml")  # 2 s at dt = 0.01: 200 blocks
+SEG = "execution.time_chunk=0.5"  # 4 segments of 50 blocks
 
 
 # --------------------------------------------------------------------------- the loop
@@ -31,34 +32,75 @@ SEG = "execution.time_chunk=0.5"                          # 4 segments of 50 blo
 
 def _scenarios(n_ch=1):
     refs = ["sq01_a1", "sine1", "step_5_10"]
-    winds = [wind.none(), wind.gust(amplitude=2.0, direction=(0, 0, 1), start=0.5),
-             wind.dryden("light")]
-    return loop.stack([loop.Scenario(loop.stack([references.make_reference(r, ALT_REFS)] * n_ch), w,
-                                     jax.random.PRNGKey(i), jnp.full((n_ch,), 0.01 * i))
-                       for i, (r, w) in enumerate(zip(refs, winds))])
+    winds = [
+        wind.none(),
+        wind.gust(amplitude=2.0, direction=(0, 0, 1), start=0.5),
+        wind.dryden("light"),
+    ]
+    return loop.stack(
+        [
+            loop.Scenario(
+                loop.stack([references.make_reference(r, ALT_REFS)] * n_ch),
+                w,
+                jax.random.PRNGKey(i),
+                jnp.full((n_ch,), 0.01 * i),
+            )
+            for i, (r, w) in enumerate(zip(refs, winds))
+        ]
+    )
 
 
 def _small_g():
     plant = small.vertical_mass()
     spec = gcjax.GSpec(capacity=4)
-    gp = loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 10.0), u_arc_max=2.0,
-                                       alpha_init=(0.3, 0.3, 0.1), alpha_max=(2.0, 2.0, 2.0),
-                                       gamma=(0.01, 0.01, 0.0))])
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
-                              horizon_steps=300, dt=plant.dt,
-                              record_every=3)
+    gp = loop.stack(
+        [
+            gcjax.make_params(
+                spec,
+                dt=plant.dt,
+                z_scale=(10.0, 10.0),
+                u_arc_max=2.0,
+                alpha_init=(0.3, 0.3, 0.1),
+                alpha_max=(2.0, 2.0, 2.0),
+                gamma=(0.01, 0.01, 0.0),
+            )
+        ]
+    )
+    sim = loop.build_simulate(
+        plant,
+        gcjax.g_controller(spec),
+        physics=plants_jax.physics,
+        horizon_steps=300,
+        dt=plant.dt,
+        record_every=3,
+    )
     return sim, plant.make_params(), gp
 
 
 def _fwmav_g():
-    plant = fwmav.fwmav("averaged", "hold", n_phase=4)     # coarse quadrature: a faster compile
+    plant = fwmav.fwmav("averaged", "hold", n_phase=4)  # coarse quadrature: a faster compile
     spec = gcjax.GSpec(capacity=4, features=("e", "edot"))
-    gp = loop.stack([gcjax.make_params(spec, dt=plant.dt, z_scale=(10.0, 5.0), u_arc_max=1.5,
-                                       alpha_init=(1.0, 0.7, 6.0), alpha_max=(10.0, 10.0, 10.0),
-                                       gamma=(0.01, 0.01, 0.01))])
-    sim = loop.build_simulate(plant, gcjax.g_controller(spec), physics=plants_jax.physics,
-                              horizon_steps=100, dt=plant.dt,
-                              record_every=5)
+    gp = loop.stack(
+        [
+            gcjax.make_params(
+                spec,
+                dt=plant.dt,
+                z_scale=(10.0, 5.0),
+                u_arc_max=1.5,
+                alpha_init=(1.0, 0.7, 6.0),
+                alpha_max=(10.0, 10.0, 10.0),
+                gamma=(0.01, 0.01, 0.01),
+            )
+        ]
+    )
+    sim = loop.build_simulate(
+        plant,
+        gcjax.g_controller(spec),
+        physics=plants_jax.physics,
+        horizon_steps=100,
+        dt=plant.dt,
+        record_every=5,
+    )
     return sim, plant.make_params(), gp
 
 
@@ -73,8 +115,13 @@ def _assert_same(a, b, exact=True):
         if exact:
             np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
         else:
-            np.testing.assert_allclose(x.astype(float), y.astype(float), rtol=1e-12, atol=1e-14,
-                                       err_msg=jax.tree_util.keystr(path))
+            np.testing.assert_allclose(
+                x.astype(float),
+                y.astype(float),
+                rtol=1e-12,
+                atol=1e-14,
+                err_msg=jax.tree_util.keystr(path),
+            )
 
 
 def _segmented(sim, pp, gp, sc, sizes, axis):
@@ -92,7 +139,7 @@ def _segmented(sim, pp, gp, sc, sizes, axis):
 
 def test_one_run_in_segments_equals_simulate_exactly():
     sim, pp, gp = _small_g()
-    sc = jax.tree_util.tree_map(lambda x: x[2], _scenarios())      # turbulence + noise
+    sc = jax.tree_util.tree_map(lambda x: x[2], _scenarios())  # turbulence + noise
     assert sim.n_blocks == 100
     _assert_same(jax.jit(sim)(pp, gp, sc), _segmented(sim, pp, gp, sc, [50, 50], axis=0))
 
@@ -113,6 +160,7 @@ def test_vmapped_segments_equal_the_batched_stages_exactly():
         c = jax.vmap(sim.start, in_axes=(None, None, 0))(p, q, s)
         c, r = jax.vmap(lambda c, s: sim.advance(c, p, q, s, n))(c, s)
         return jax.vmap(sim.finish)(c, r)
+
     _assert_same(jax.jit(stages)(pp, gp, sc), seg)
 
 
@@ -129,7 +177,7 @@ def test_vmapped_segments_on_the_fwmav_equal_simulate():
 def test_advance_needs_a_positive_block_count():
     sim, pp, gp = _small_g()
     for bad in (0, 2.0):
-        with pytest.raises(ValueError, match="n_blocks"):       # checked before tracing
+        with pytest.raises(ValueError, match="n_blocks"):  # checked before tracing
             sim.advance(None, pp, gp, None, bad)
 
 
@@ -138,6 +186,7 @@ def test_advance_needs_a_positive_block_count():
 
 def _toy_split():
     """A running sum over time as a TimeSplit: carry = the sum, one record per block."""
+
     def start(batch, shared):
         return {"s": jnp.zeros_like(batch["x"]), "k": jnp.zeros(batch["x"].shape, jnp.int32)}
 
@@ -146,12 +195,18 @@ def _toy_split():
             s = c["s"] + batch["x"] * shared + c["k"].astype(batch["x"].dtype)
             c = {"s": s, "k": c["k"] + 1}
             return c, s
+
         carry, rec = jax.lax.scan(body, carry, None, length=n_blocks)
         return carry, {"s": jnp.moveaxis(rec, 0, 1)}
 
     def finish(carry, records, batch, shared):
-        return {"final": carry["s"], "mean": records["s"].mean(axis=1),
-                "first": records["s"][:, 0], "n": carry["k"]}
+        return {
+            "final": carry["s"],
+            "mean": records["s"].mean(axis=1),
+            "first": records["s"][:, 0],
+            "n": carry["k"],
+        }
+
     return execution.TimeSplit(start, advance, finish, 12)
 
 
@@ -159,9 +214,17 @@ _BATCH = {"x": np.arange(7.0)}
 
 
 def _toy(out, segments, **kw):
-    return execution.run_chunks(_toy_split(), _BATCH, out_dir=str(out), chunk_size=3,
-                                study_id="toy", shared=np.asarray(2.0), quiet=True,
-                                time_segments=segments, **kw)
+    return execution.run_chunks(
+        _toy_split(),
+        _BATCH,
+        out_dir=str(out),
+        chunk_size=3,
+        study_id="toy",
+        shared=np.asarray(2.0),
+        quiet=True,
+        time_segments=segments,
+        **kw,
+    )
 
 
 def test_run_chunks_segments_equal_whole_and_trace_each_stage_once(tmp_path):
@@ -177,7 +240,11 @@ def test_run_chunks_segments_equal_whole_and_trace_each_stage_once(tmp_path):
     np.testing.assert_array_equal(seg["n"], 12)
     # the segment files are gone once their chunk is written
     assert sorted(os.listdir(tmp_path / "seg" / "chunks")) == [
-        "chunk_00000.npz", "chunk_00001.npz", "chunk_00002.npz", "index.json"]
+        "chunk_00000.npz",
+        "chunk_00001.npz",
+        "chunk_00002.npz",
+        "index.json",
+    ]
 
 
 @pytest.mark.parametrize("kept", (1, 2, 3))
@@ -190,10 +257,11 @@ def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch, kept):
     save = ledger.save_segment
 
     def crash(*args):
-        if calls["n"] == 4 + kept:                  # chunk 0's four, then chunk 1's
+        if calls["n"] == 4 + kept:  # chunk 0's four, then chunk 1's
             raise KeyboardInterrupt
         calls["n"] += 1
         save(*args)
+
     monkeypatch.setattr(ledger, "save_segment", crash)
     with pytest.raises(KeyboardInterrupt):
         _toy(out, 4)
@@ -207,8 +275,10 @@ def test_run_chunks_resumes_inside_a_chunk(tmp_path, monkeypatch, kept):
         np.testing.assert_array_equal(ref[k], res[k], err_msg=k)
     # the index keeps every chunk's checksum, the one done before the crash included
     sums = json.load(open(out / "chunks" / "index.json"))["sha256"]
-    assert sums == {ledger.chunk_name(i): execution.sha256_file(
-        ledger.chunk_path(str(out), i)) for i in range(3)}
+    assert sums == {
+        ledger.chunk_name(i): execution.sha256_file(ledger.chunk_path(str(out), i))
+        for i in range(3)
+    }
     # finished: a resume runs and compiles nothing
     _, info = _toy(out, 4)
     assert info["segments_run"] == 0 and info["compile_s"] == info["run_s"] == 0.0
@@ -236,7 +306,7 @@ def whole_grid(tmp_path_factory):
 
 
 def test_segmented_montecarlo_equals_whole(tmp_path):
-    mc = os.path.join(DATA, "mc_small.toml")     # 3 s, record_every 2: 150 blocks
+    mc = os.path.join(DATA, "mc_small.toml")  # 3 s, record_every 2: 150 blocks
     args = ["--config", mc, "--quiet", "--no-plots", "--set", 'montecarlo.controllers=["pid"]']
     a, b = str(tmp_path / "whole"), str(tmp_path / "seg")
     assert cli.main(["montecarlo", *args, "--out", a]) == 0
@@ -249,10 +319,27 @@ def test_killed_inside_a_chunk_resumes_to_identical_files(whole_grid, tmp_path):
     out = str(tmp_path / "killed")
     index = os.path.join(out, "chunks", "index.json")
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-    proc = subprocess.Popen([sys.executable, "-m", "sweeps", "grid", "--config", PID_GRID,
-                             "--out", out, "--quiet", "--set", SEG, "--segment-delay", "0.3"],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sweeps",
+            "grid",
+            "--config",
+            PID_GRID,
+            "--out",
+            out,
+            "--quiet",
+            "--set",
+            SEG,
+            "--segment-delay",
+            "0.3",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     t0 = time.time()
     try:
         while time.time() - t0 < 240 and proc.poll() is None:
@@ -284,16 +371,36 @@ def test_killed_inside_a_chunk_resumes_to_identical_files(whole_grid, tmp_path):
 
 @pytest.mark.parametrize("value", ["0.005", "0.375", "0.3", "-1.0", "3.0"])
 def test_bad_time_chunk_exits_2_with_one_line(tmp_path, capsys, value):
-    rc = cli.main(["grid", "--config", PID_GRID, "--out", str(tmp_path / "bad"), "--quiet",
-                   "--set", f"execution.time_chunk={value}"])
+    rc = cli.main(
+        [
+            "grid",
+            "--config",
+            PID_GRID,
+            "--out",
+            str(tmp_path / "bad"),
+            "--quiet",
+            "--set",
+            f"execution.time_chunk={value}",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "execution.time_chunk" in err[0], err
 
 
 def test_gradient_study_has_no_time_chunk(tmp_path, capsys):
-    rc = cli.main(["grad", "--config", os.path.join(DATA, "grad_pid_small.toml"), "--out",
-                   str(tmp_path / "g"), "--quiet", "--set", "execution.time_chunk=1.0"])
+    rc = cli.main(
+        [
+            "grad",
+            "--config",
+            os.path.join(DATA, "grad_pid_small.toml"),
+            "--out",
+            str(tmp_path / "g"),
+            "--quiet",
+            "--set",
+            "execution.time_chunk=1.0",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "time_chunk" in err[0], err
@@ -301,9 +408,17 @@ def test_gradient_study_has_no_time_chunk(tmp_path, capsys):
 
 def test_segmented_progress_bar_only_when_not_quiet(tmp_path, capsys):
     for quiet in (True, False):
-        execution.run_chunks(_toy_split(), _BATCH, out_dir=str(tmp_path / str(quiet)),
-                             chunk_size=3, study_id="toy", shared=np.asarray(2.0),
-                             quiet=quiet, time_segments=4, desc="segbar")
+        execution.run_chunks(
+            _toy_split(),
+            _BATCH,
+            out_dir=str(tmp_path / str(quiet)),
+            chunk_size=3,
+            study_id="toy",
+            shared=np.asarray(2.0),
+            quiet=quiet,
+            time_segments=4,
+            desc="segbar",
+        )
         err = capsys.readouterr().err
         assert ("segbar" in err and "seg" in err) == (not quiet), (quiet, err)
 
@@ -311,10 +426,18 @@ def test_segmented_progress_bar_only_when_not_quiet(tmp_path, capsys):
 def test_the_progress_bar_counts_segments_and_rates_whole_runs(tmp_path, capsys):
     """With 3 chunks of 4 segments the bar runs to 12/12 (resumed: from what was kept);
     its rate counts a run once, over all its segments."""
-    execution.run_chunks(_toy_split(), _BATCH, out_dir=str(tmp_path / "bar"), chunk_size=3,
-                         study_id="toy", shared=np.asarray(2.0), quiet=False,
-                         time_segments=4, desc="toybar")
+    execution.run_chunks(
+        _toy_split(),
+        _BATCH,
+        out_dir=str(tmp_path / "bar"),
+        chunk_size=3,
+        study_id="toy",
+        shared=np.asarray(2.0),
+        quiet=False,
+        time_segments=4,
+        desc="toybar",
+    )
     err = capsys.readouterr().err
     assert "12/12" in err and "runs_per_s=" in err
-    assert execution.runs_per_second(8, 3, 4, 2.0) == 3.0      # 2 chunks of 3 rows in 2 s
-    assert execution.runs_per_second(1, 3, 1, 0.0) == 3e9      # no time yet: bounded
+    assert execution.runs_per_second(8, 3, 4, 2.0) == 3.0  # 2 chunks of 3 rows in 2 s
+    assert execution.runs_per_second(1, 3, 1, 0.0) == 3e9  # no time yet: bounded

@@ -1,5 +1,6 @@
 """Wind: 1-cosine gust profile, exact Dryden discretisation and statistics, keys, batching,
 errors."""
+
 import functools
 import math
 import re
@@ -15,13 +16,15 @@ DTS = (1e-3, 1e-2, 0.1)
 N_KEYS = 1024
 N_STEPS = 1000
 N_SIM = 60
-TS = np.linspace(0.0, 8.0, 8001)   # gust sample times, 1 ms apart
+TS = np.linspace(0.0, 8.0, 8001)  # gust sample times, 1 ms apart
 
 
 def _run(ws, p, dt, n):
     """Wind over n steps from `ws`: (final state, v_air [n, 3])."""
+
     def body(s, k):
         return wind.step(s, k * dt, dt, p)
+
     return jax.lax.scan(body, ws, jnp.arange(n, dtype=jnp.float64))
 
 
@@ -54,16 +57,17 @@ def _jsbsim_profile(t, start, up, hold, down):
 
 
 def test_gust_profile_peak_timing_and_bounds():
-    p = wind.gust(amplitude=40.0, direction=(0.0, 0.0, 2.0), start=2.0, ramp_up=1.0, hold=2.0,
-                  ramp_down=0.5)
+    p = wind.gust(
+        amplitude=40.0, direction=(0.0, 0.0, 2.0), start=2.0, ramp_up=1.0, hold=2.0, ramp_down=0.5
+    )
     v_air = np.asarray(at_times(p))
     assert np.all(v_air[:, :2] == 0.0)
     z, ts = v_air[:, 2], TS
     assert np.all(z[ts <= 2.0] == 0.0)
     assert np.all(z[ts >= 5.5] == 0.0)
     assert z.max() <= 40.0 * (1 + 1e-12)
-    assert abs(z[np.argmin(abs(ts - 3.0))] - 40.0) < 1e-12       # peak reached at start + ramp_up
-    assert abs(z[np.argmin(abs(ts - 2.5))] - 20.0) < 1e-9        # half way up
+    assert abs(z[np.argmin(abs(ts - 3.0))] - 40.0) < 1e-12  # peak reached at start + ramp_up
+    assert abs(z[np.argmin(abs(ts - 2.5))] - 20.0) < 1e-9  # half way up
     hold = (ts >= 3.0) & (ts <= 5.0)
     np.testing.assert_allclose(z[hold], 40.0, rtol=0, atol=1e-12)
     rise = z[(ts >= 2.0) & (ts <= 3.0)]
@@ -110,6 +114,7 @@ def _so_matrices(eps):
         phi = jax.vmap(lambda x: wind._so_step(x, e, zero))(eye).T
         chol = jax.vmap(lambda n: wind._so_step(zero, e, n))(eye).T
         return phi, chol
+
     return jax.vmap(one)(eps)
 
 
@@ -119,7 +124,7 @@ def test_second_order_step_keeps_the_stationary_covariance(dtype, tol):
     assert abs(_C @ _P @ _C - 1.0) < 1e-15
     chol_p = np.asarray(wind._P_CHOL)
     np.testing.assert_allclose(chol_p @ chol_p.T, _P, atol=1e-15)
-    assert np.all(np.diag(chol_p) > 0)     # the Cholesky factor, not another square root
+    assert np.all(np.diag(chol_p) > 0)  # the Cholesky factor, not another square root
     phis, chols = (np.asarray(x, np.float64) for x in _so_matrices(jnp.asarray(_EPS, dtype)))
     for eps, phi, chol in zip(_EPS, phis, chols):
         np.testing.assert_allclose(phi @ _P @ phi.T + chol @ chol.T, _P, rtol=0, atol=tol)
@@ -135,31 +140,44 @@ def test_first_order_step_keeps_unit_variance():
         b = float(wind._ou_step(0.0, eps, 1.0))
         assert abs(a - math.exp(-eps)) < 1e-15
         assert abs(a * a + b * b - 1.0) < 1e-14
-        assert b > 0.0                     # the innovation enters with its own sign
+        assert b > 0.0  # the innovation enters with its own sign
 
 
 def test_defaults_are_documented():
     """make_params() is no wind; the documented defaults of every field."""
     p = wind.make_params()
-    want = dict(gust_amplitude=0.0, gust_start=2.0, gust_ramp_up=1.0, gust_hold=2.0,
-                gust_ramp_down=1.0, w20=0.0, altitude=10.0, airspeed=5.0, heading=0.0)
+    want = dict(
+        gust_amplitude=0.0,
+        gust_start=2.0,
+        gust_ramp_up=1.0,
+        gust_hold=2.0,
+        gust_ramp_down=1.0,
+        w20=0.0,
+        altitude=10.0,
+        airspeed=5.0,
+        heading=0.0,
+    )
     assert {k: float(getattr(p, k)) for k in want} == want
     np.testing.assert_array_equal(p.mean, [0.0, 0.0, 0.0])
     np.testing.assert_array_equal(p.gust_direction, [1.0, 0.0, 0.0])
     assert float(wind.dryden("light").heading) == 0.0
-    assert float(wind.gust(ramp_up=0.7).gust_ramp_down) == 0.7   # ramp_down = ramp_up
+    assert float(wind.gust(ramp_up=0.7).gust_ramp_down) == 0.7  # ramp_down = ramp_up
 
 
 def test_step_adds_mean_gust_and_turbulence():
     """The air velocity is mean + amplitude·factor(t)·direction + turbulence(state),
     term by term, at the state the step starts from."""
-    p = wind.make_params(mean=(1.0, -2.0, 0.5), gust_amplitude=5.0, gust_direction=(0, 1, 0),
-                         w20=15.0, heading=0.4)
+    p = wind.make_params(
+        mean=(1.0, -2.0, 0.5), gust_amplitude=5.0, gust_direction=(0, 1, 0), w20=15.0, heading=0.4
+    )
     ws = wind.init(jax.random.PRNGKey(3), p)
-    t = 3.5                                 # inside the gust's hold
+    t = 3.5  # inside the gust's hold
     _, air = wind.step(ws, t, 0.01, p)
-    want = (np.asarray(p.mean) + 5.0 * float(wind.gust_factor(t, p)) * np.array([0, 1, 0])
-            + np.asarray(wind.turbulence(ws, p)))
+    want = (
+        np.asarray(p.mean)
+        + 5.0 * float(wind.gust_factor(t, p)) * np.array([0, 1, 0])
+        + np.asarray(wind.turbulence(ws, p))
+    )
     assert float(wind.gust_factor(t, p)) == 1.0 and np.abs(wind.turbulence(ws, p)).min() > 0
     np.testing.assert_allclose(air, want, rtol=1e-14, atol=1e-14)
 
@@ -201,9 +219,11 @@ def sample_moments(p, dts=DTS, n_keys=N_KEYS, n_steps=N_STEPS, seed=42):
                 return (s, vk, s2 + vk * vk, lag + vk * prev), None
 
             zero = jnp.zeros(3)
-            (_, _, s2, lag), _ = jax.lax.scan(body, (ws, v0, v0 * v0, zero),
-                                               jnp.arange(1, n_steps, dtype=jnp.float64))
+            (_, _, s2, lag), _ = jax.lax.scan(
+                body, (ws, v0, v0 * v0, zero), jnp.arange(1, n_steps, dtype=jnp.float64)
+            )
             return s2, lag
+
         s2, lag = jax.vmap(one)(keys)
         return jnp.sum(s2, 0) / (n_steps * n_keys), jnp.sum(lag, 0) / ((n_steps - 1) * n_keys)
 
@@ -287,8 +307,12 @@ def test_vmap_over_256_keys():
 
 
 def test_mixed_batch_under_one_vmap():
-    kinds = [wind.none(), wind.gust(start=0.0), wind.dryden("severe"),
-             wind.dryden("severe", gust_amplitude=10.0, gust_start=0.0, mean=(1.0, 0.0, 0.0))]
+    kinds = [
+        wind.none(),
+        wind.gust(start=0.0),
+        wind.dryden("severe"),
+        wind.dryden("severe", gust_amplitude=10.0, gust_start=0.0, mean=(1.0, 0.0, 0.0)),
+    ]
     batch = wind.stack(kinds)
     assert batch.gust_direction.shape == (4, 3)
     k = jax.random.split(jax.random.PRNGKey(5), 3)
@@ -314,15 +338,22 @@ def test_batched_make_params():
 
 
 def test_gradients_are_finite_and_right():
-    base = wind.dryden("moderate", gust_amplitude=20.0, gust_direction=(0.0, 0.0, 1.0),
-                       gust_start=0.053, gust_ramp_up=0.151, gust_hold=0.047, gust_ramp_down=0.102)
+    base = wind.dryden(
+        "moderate",
+        gust_amplitude=20.0,
+        gust_direction=(0.0, 0.0, 1.0),
+        gust_start=0.053,
+        gust_ramp_up=0.151,
+        gust_hold=0.047,
+        gust_ramp_down=0.102,
+    )
     key = jax.random.PRNGKey(11)
     dt, n = 0.01, 40
 
     def cost(p):
         return jnp.sum(_run(wind.init(key, p), p, dt, n)[1] ** 2)
 
-    value_and_grad = jax.jit(jax.value_and_grad(cost))   # one compile serves the FDs too
+    value_and_grad = jax.jit(jax.value_and_grad(cost))  # one compile serves the FDs too
     _, g = value_and_grad(base)
     for name, val in g._asdict().items():
         assert np.all(np.isfinite(val)), name
@@ -338,8 +369,9 @@ def test_gradients_are_finite_and_right():
 
 
 def test_float32_params_give_float32_wind():
-    p = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32),
-                               wind.dryden("light", gust_amplitude=3.0))
+    p = jax.tree_util.tree_map(
+        lambda x: x.astype(jnp.float32), wind.dryden("light", gust_amplitude=3.0)
+    )
     ws = wind.init(jax.random.PRNGKey(0), p)
     ws, v_air = jax.jit(wind.step)(ws, 2.5, 0.01, p)
     assert v_air.dtype == jnp.float32 and ws.xv.dtype == jnp.float32
@@ -349,34 +381,62 @@ def test_float32_params_give_float32_wind():
 # --- validation -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("call,pattern", [
-    (lambda: wind.make_params(gust_amplitude=-1.0),
-     r"^gust_amplitude = -1\.0: must be in \[0, inf\]$"),
-    (lambda: wind.make_params(gust_ramp_up=0.0), r"^gust_ramp_up = 0\.0: must be in \(0, inf\]$"),
-    (lambda: wind.make_params(gust_ramp_down=-2.0),
-     r"^gust_ramp_down = -2\.0: must be in \(0, inf\]$"),
-    (lambda: wind.make_params(gust_hold=-0.5), r"^gust_hold = -0\.5: must be in \[0, inf\]$"),
-    (lambda: wind.make_params(gust_start=float("nan")), r"^gust_start = nan: must be finite$"),
-    (lambda: wind.make_params(w20=-3.0), r"^w20 = -3\.0: must be in \[0, inf\]$"),
-    (lambda: wind.make_params(w20=float("inf")), r"^w20 = inf: must be finite$"),
-    (lambda: wind.make_params(altitude=0.0), r"^altitude = 0\.0: must be in \(0, 304\.8\]$"),
-    (lambda: wind.make_params(altitude=500.0), r"^altitude = 500\.0: must be in \(0, 304\.8\]$"),
-    (lambda: wind.make_params(airspeed=0.0), r"^airspeed = 0\.0: must be in \(0, inf\]$"),
-    (lambda: wind.make_params(gust_direction=(0, 0, 0)),
-     r"^gust_direction = \[0, 0, 0\]: must be a non-zero vector$"),
-    (lambda: wind.make_params(mean=(1.0, 2.0)), r"^mean = \[1\., 2\.\]: must be of shape \(3,\)"),
-    (lambda: wind.make_params(heading="north"), r"^heading = 'north': must be a number$"),
-    (lambda: wind.make_params(gusts=1.0),
-     r"^WindParams.gusts = 1.0: must be a field of WindParams \(unknown name; the fields are "
-     r"mean, "),
-    (lambda: wind.make_params(gust_amplitude=[1.0, 2.0], w20=[1.0, 2.0, 3.0]),
-     r"^make_params batch shapes = gust_amplitude \(2,\), w20 \(3,\): must broadcast together$"),
-    (lambda: wind.dryden("extreme"),
-     r"^level = 'extreme': must be one of 'light', 'moderate', 'severe'$"),
-    (lambda: wind.dryden(w20=0.0), r"^airspeed = None: must be given \(> 0\) when w20 = 0$"),
-    (lambda: wind.gust(amplitude=-40.0), r"^gust_amplitude = -40\.0: must be in \[0, inf\]$"),
-    (lambda: wind.stack([]), r"^params_seq = \[\]: must be a non-empty sequence of WindParams$"),
-])
+@pytest.mark.parametrize(
+    "call,pattern",
+    [
+        (
+            lambda: wind.make_params(gust_amplitude=-1.0),
+            r"^gust_amplitude = -1\.0: must be in \[0, inf\]$",
+        ),
+        (
+            lambda: wind.make_params(gust_ramp_up=0.0),
+            r"^gust_ramp_up = 0\.0: must be in \(0, inf\]$",
+        ),
+        (
+            lambda: wind.make_params(gust_ramp_down=-2.0),
+            r"^gust_ramp_down = -2\.0: must be in \(0, inf\]$",
+        ),
+        (lambda: wind.make_params(gust_hold=-0.5), r"^gust_hold = -0\.5: must be in \[0, inf\]$"),
+        (lambda: wind.make_params(gust_start=float("nan")), r"^gust_start = nan: must be finite$"),
+        (lambda: wind.make_params(w20=-3.0), r"^w20 = -3\.0: must be in \[0, inf\]$"),
+        (lambda: wind.make_params(w20=float("inf")), r"^w20 = inf: must be finite$"),
+        (lambda: wind.make_params(altitude=0.0), r"^altitude = 0\.0: must be in \(0, 304\.8\]$"),
+        (
+            lambda: wind.make_params(altitude=500.0),
+            r"^altitude = 500\.0: must be in \(0, 304\.8\]$",
+        ),
+        (lambda: wind.make_params(airspeed=0.0), r"^airspeed = 0\.0: must be in \(0, inf\]$"),
+        (
+            lambda: wind.make_params(gust_direction=(0, 0, 0)),
+            r"^gust_direction = \[0, 0, 0\]: must be a non-zero vector$",
+        ),
+        (
+            lambda: wind.make_params(mean=(1.0, 2.0)),
+            r"^mean = \[1\., 2\.\]: must be of shape \(3,\)",
+        ),
+        (lambda: wind.make_params(heading="north"), r"^heading = 'north': must be a number$"),
+        (
+            lambda: wind.make_params(gusts=1.0),
+            r"^WindParams.gusts = 1.0: must be a field of WindParams "
+            r"\(unknown name; the fields are mean, ",
+        ),
+        (
+            lambda: wind.make_params(gust_amplitude=[1.0, 2.0], w20=[1.0, 2.0, 3.0]),
+            r"^make_params batch shapes = gust_amplitude \(2,\), w20 \(3,\): "
+            r"must broadcast together$",
+        ),
+        (
+            lambda: wind.dryden("extreme"),
+            r"^level = 'extreme': must be one of 'light', 'moderate', 'severe'$",
+        ),
+        (lambda: wind.dryden(w20=0.0), r"^airspeed = None: must be given \(> 0\) when w20 = 0$"),
+        (lambda: wind.gust(amplitude=-40.0), r"^gust_amplitude = -40\.0: must be in \[0, inf\]$"),
+        (
+            lambda: wind.stack([]),
+            r"^params_seq = \[\]: must be a non-empty sequence of WindParams$",
+        ),
+    ],
+)
 def test_bad_params_raise_one_line_value_errors(call, pattern):
     with pytest.raises(ValueError) as err:
         call()
