@@ -3,13 +3,20 @@
 Steps 8-11 of docs/controller.md, branch-free: every candidate is computed from
 safe values of the selected slots and written with one-hot masks.
 """
+
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from gcjax._linalg import (cholesky, logdet_chol, masked_logsumexp, spd_inverse_diag_from_chol,
-                           spd_inverse_from_chol, sym)
+from gcjax._linalg import (
+    cholesky,
+    logdet_chol,
+    masked_logsumexp,
+    spd_inverse_diag_from_chol,
+    spd_inverse_from_chol,
+    sym,
+)
 from gcjax._rules import LOG_2PI, safe_rules
 from gcjax._state import GState, reset_rules
 
@@ -17,13 +24,13 @@ from gcjax._state import GState, reset_rules
 class Step8(NamedTuple):
     """What step 8 did, for the later steps and for `info`."""
 
-    case: jax.Array       # int32: 0 first rule, 1..4 vigilance case
-    win: jax.Array        # int32 winner slot (0 with no rule)
-    grew: jax.Array       # bool: a rule was created (the first rule included)
-    new: jax.Array        # bool[R]: the created slot (its G rows/columns are to be reset)
-    overflow: jax.Array   # bool: growth wanted, no slot free
-    logv: jax.Array       # [R] log V after step 8 (winner updated)
-    L: jax.Array          # [R, k, k] Cholesky factors of Σ⁻¹ after step 8
+    case: jax.Array  # int32: 0 first rule, 1..4 vigilance case
+    win: jax.Array  # int32 winner slot (0 with no rule)
+    grew: jax.Array  # bool: a rule was created (the first rule included)
+    new: jax.Array  # bool[R]: the created slot (its G rows/columns are to be reset)
+    overflow: jax.Array  # bool: growth wanted, no slot free
+    logv: jax.Array  # [R] log V after step 8 (winner updated)
+    L: jax.Array  # [R, k, k] Cholesky factors of Σ⁻¹ after step 8
 
 
 def pick(x, onehot):
@@ -74,8 +81,9 @@ def _adapted(th, P, N, z):
     th_a = th + a * (z - th)
     d = z - th_a
     Pd = P @ d
-    P_a = sym(P / (1.0 - a) - (a / (1.0 - a)) * jnp.outer(Pd, Pd)
-              / ((1.0 - a) + a * jnp.dot(d, Pd)))
+    P_a = sym(
+        P / (1.0 - a) - (a / (1.0 - a)) * jnp.outer(Pd, Pd) / ((1.0 - a) + a * jnp.dot(d, Pd))
+    )
     return th_a, P_a
 
 
@@ -156,12 +164,30 @@ def prune(spec, state: GState, s8: Step8, params):
     E = jnp.where(act, size * share, -jnp.inf)
     age = state.step.astype(state.count.dtype) - state.born + 1.0
     utility = state.count / jnp.maximum(age, 1.0)
-    cand = act & (E <= params.k_e) & (state.count >= params.prune_min_count) & (
-        utility <= params.prune_utility)
+    cand = (
+        act
+        & (E <= params.k_e)
+        & (state.count >= params.prune_min_count)
+        & (utility <= params.prune_utility)
+    )
     all_cand = jnp.all(cand | ~act)
     keep = jnp.arange(spec.capacity) == jnp.argmax(E)
     freed = cand & ~(all_cand & keep) & ~s8.grew
     return reset_rules(spec, state, freed, params), freed
+
+
+def _merged_rule(na, nb, th_a, th_b, L_a, L_b, om_a, om_b):
+    """(N, Θ, Σ⁻¹, ω) of rules a and b merged: population-weighted Θ and ω and the
+    moment-matched Σ of the two Gaussians."""
+    tot = na + nb
+    diff = th_a - th_b
+    cov = (na * spd_inverse_from_chol(L_a) + nb * spd_inverse_from_chol(L_b)) / tot + (
+        na * nb / tot**2
+    ) * jnp.outer(diff, diff)
+    P_m = sym(spd_inverse_from_chol(cholesky(cov)))
+    th_m = (na * th_a + nb * th_b) / tot
+    om_m = (na * om_a + nb * om_b) / tot
+    return tot, th_m, P_m, om_m
 
 
 def merge(spec, state: GState, s8: Step8, params):
@@ -184,7 +210,7 @@ def merge(spec, state: GState, s8: Step8, params):
     center = jnp.where(act[:, None], state.center, 0.0)
     omega = jnp.where(act[:, None], state.omega, 0.0)
     count = jnp.where(act, state.count, 1.0)
-    sigma = jnp.sqrt(spd_inverse_diag_from_chol(L))                        # [R, k]
+    sigma = jnp.sqrt(spd_inverse_diag_from_chol(L))  # [R, k]
     th_a, sig_a, L_a = pick(center, oh_win), pick(sigma, oh_win), pick(L, oh_win)
     S_l = jnp.exp(-jnp.abs(th_a[None] - center) - jnp.abs(sig_a[None] - sigma))
     S = jnp.min(S_l, axis=-1)
@@ -192,18 +218,17 @@ def merge(spec, state: GState, s8: Step8, params):
     S = jnp.where(partners, S, -jnp.inf)
     b = jnp.argmax(S).astype(jnp.int32)
     oh_b = idx == b
-    do = (jnp.any(act & oh_win) & ~s8.grew & jnp.any(partners)
-          & (jnp.max(S) >= params.merge_threshold))
+    do = (
+        jnp.any(act & oh_win)
+        & ~s8.grew
+        & jnp.any(partners)
+        & (jnp.max(S) >= params.merge_threshold)
+    )
 
     na, nb = pick(count, oh_win), pick(count, oh_b)
-    th_b = pick(center, oh_b)
-    tot = na + nb
-    diff = th_a - th_b
-    cov = ((na * spd_inverse_from_chol(L_a) + nb * spd_inverse_from_chol(pick(L, oh_b))) / tot
-           + (na * nb / tot**2) * jnp.outer(diff, diff))
-    P_m = sym(spd_inverse_from_chol(cholesky(cov)))
-    th_m = (na * th_a + nb * th_b) / tot
-    om_m = (na * pick(omega, oh_win) + nb * pick(omega, oh_b)) / tot
+    tot, th_m, P_m, om_m = _merged_rule(
+        na, nb, th_a, pick(center, oh_b), L_a, pick(L, oh_b), pick(omega, oh_win), pick(omega, oh_b)
+    )
     keep_win = na >= nb
     keep = jnp.where(keep_win, win, b)
     gone = jnp.where(keep_win, b, win)
@@ -214,8 +239,9 @@ def merge(spec, state: GState, s8: Step8, params):
         center=jnp.where(k1, th_m[None], state.center),
         prec=jnp.where(k2, P_m[None], state.prec),
         count=jnp.where(oh_keep, tot, state.count),
-        born=jnp.where(oh_keep, jnp.minimum(pick(state.born, oh_win), pick(state.born, oh_b)),
-                       state.born),
+        born=jnp.where(
+            oh_keep, jnp.minimum(pick(state.born, oh_win), pick(state.born, oh_b)), state.born
+        ),
         omega=jnp.where(k1, om_m[None], state.omega),
     )
     return reset_rules(spec, merged, oh_gone, params), do, oh_gone

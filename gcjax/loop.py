@@ -24,6 +24,7 @@ The world around the plant is passed in (`physics`, a `Physics`: the disturbance
 the integrator, the event model), so this package needs nothing of `plants_jax`;
 `plants_jax.physics` is that package's world (its wind, RK4, its events).
 """
+
 import dataclasses
 from collections.abc import Sequence
 from typing import Any, Callable, NamedTuple
@@ -33,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gcjax import sensing
-from gcjax._types import Controller, Obs
+from gcjax._loop_world import LoopWorld, event_plant, scenario_parts
+from gcjax._types import Controller
 from gcjax.validate import fail, integer
 
 
@@ -58,39 +60,39 @@ class Physics(NamedTuple):
 class Scenario(NamedTuple):
     """What a run faces: references per channel, wind, the PRNG key, sensor noise σ per channel."""
 
-    ref: Any            # RefParams with leading [n_ch]
-    wind: Any           # WindParams
-    key: jax.Array      # PRNG key (sensor noise and turbulence)
+    ref: Any  # RefParams with leading [n_ch]
+    wind: Any  # WindParams
+    key: jax.Array  # PRNG key (sensor noise and turbulence)
     noise_std: jax.Array  # [n_ch], standard deviation of additive noise on y
-    events: Any = None    # ScenarioEvents or None (nothing beyond the above)
+    events: Any = None  # ScenarioEvents or None (nothing beyond the above)
 
 
 class ScenarioEvents(NamedTuple):
     """Per-run scenario params (docs/scenarios.md); either part may be None (static)."""
 
-    plant: Any = None     # plants_jax.events.PlantEvents
-    sensing: Any = None   # gcjax.sensing.SensingParams
+    plant: Any = None  # plants_jax.events.PlantEvents
+    sensing: Any = None  # gcjax.sensing.SensingParams
 
 
 class Trace(NamedTuple):
     """Recorded samples (every `record_every`-th step) and exact whole-run accumulators."""
 
-    t: jax.Array          # [n_rec]
-    r: jax.Array          # [n_rec, n_ch]
-    y: jax.Array          # [n_rec, n_ch] true (noise-free) output
-    e: jax.Array          # [n_rec, n_ch] error the controller saw (measured output)
-    edot: jax.Array       # [n_rec, n_ch]
-    u: jax.Array          # [n_rec, n_ch] controller output
-    n_rules: jax.Array    # [n_rec, n_ch]
+    t: jax.Array  # [n_rec]
+    r: jax.Array  # [n_rec, n_ch]
+    y: jax.Array  # [n_rec, n_ch] true (noise-free) output
+    e: jax.Array  # [n_rec, n_ch] error the controller saw (measured output)
+    edot: jax.Array  # [n_rec, n_ch]
+    u: jax.Array  # [n_rec, n_ch] controller output
+    n_rules: jax.Array  # [n_rec, n_ch]
     saturated: jax.Array  # [n_rec, n_ch]
-    sum_e2: jax.Array     # [n_ch] Σ e² over every step (exact RMSE at any stride)
-    n_steps: jax.Array    # number of steps accumulated
+    sum_e2: jax.Array  # [n_ch] Σ e² over every step (exact RMSE at any stride)
+    n_steps: jax.Array  # number of steps accumulated
     max_abs_u: jax.Array  # [n_ch]
-    diverged: jax.Array   # bool: plant state went non-finite or past `diverge_bound`
-    ctrl_state: Any       # final controller state (counters live here)
-    plant_state: Any      # final plant state
-    sum_u2: Any = None    # [n_ch] Σ u² over every step (control effort at any stride)
-    sense: Any = None     # final gcjax.sensing.SenseState (its counters), with sensing events
+    diverged: jax.Array  # bool: plant state went non-finite or past `diverge_bound`
+    ctrl_state: Any  # final controller state (counters live here)
+    plant_state: Any  # final plant state
+    sum_u2: Any = None  # [n_ch] Σ u² over every step (control effort at any stride)
+    sense: Any = None  # final gcjax.sensing.SenseState (its counters), with sensing events
 
 
 class Records(NamedTuple):
@@ -120,11 +122,12 @@ class Carry(NamedTuple):
     diverged: jax.Array
     k: jax.Array
     sum_u2: jax.Array
-    sense: Any = None     # gcjax.sensing.SenseState when the scenario has sensing events
+    sense: Any = None  # gcjax.sensing.SenseState when the scenario has sensing events
 
 
 def default_reference() -> Callable[..., tuple[jax.Array, jax.Array, jax.Array]]:
     from gcjax.references import reference_derivs
+
     return reference_derivs
 
 
@@ -135,14 +138,14 @@ class Simulator:
     call is exactly these three), with the static structure it was built with. A frozen
     dataclass, not a NamedTuple: `jax.jit` keeps weak references to what it compiles."""
 
-    start: Callable             # (pp, cp, scenario) -> Carry
-    advance: Callable           # (carry, pp, cp, scenario, n_blocks) -> (Carry, Records)
-    finish: Callable            # (carry, records) -> Trace
+    start: Callable  # (pp, cp, scenario) -> Carry
+    advance: Callable  # (carry, pp, cp, scenario, n_blocks) -> (Carry, Records)
+    finish: Callable  # (carry, records) -> Trace
     horizon_steps: int
     dt: float
     n_channels: int
     record_every: int
-    n_blocks: int               # horizon_steps // record_every
+    n_blocks: int  # horizon_steps // record_every
     max_latency: int
 
     def __call__(self, plant_params: Any, ctrl_params: Any, scenario: Scenario) -> "Trace":
@@ -151,11 +154,33 @@ class Simulator:
         return self.finish(cT, rec)
 
 
-def build_simulate(plant: Any, controller: Controller, *, physics: Physics,
-                   horizon_steps: int, dt: float,
-                   n_sub: int = 1, record_every: int = 1, checkpoint: bool = False,
-                   reference_fn: Callable | None = None,
-                   diverge_bound: float = 1e6, max_latency: int = 0) -> Simulator:
+def _checked_sizes(horizon_steps, record_every, n_sub, max_latency, dt):
+    """(horizon_steps, record_every, n_sub, max_latency) as ints, each checked, and dt > 0."""
+    horizon_steps = integer("horizon_steps", horizon_steps, lo=1)
+    record_every = integer("record_every", record_every, lo=1)
+    n_sub = integer("n_sub", n_sub, lo=1)
+    max_latency = integer("max_latency", max_latency, lo=0)
+    if not dt > 0:
+        fail("dt", dt, "> 0")
+    if horizon_steps % record_every:
+        fail("record_every", record_every, f"a divisor of horizon_steps = {horizon_steps}")
+    return horizon_steps, record_every, n_sub, max_latency
+
+
+def build_simulate(
+    plant: Any,
+    controller: Controller,
+    *,
+    physics: Physics,
+    horizon_steps: int,
+    dt: float,
+    n_sub: int = 1,
+    record_every: int = 1,
+    checkpoint: bool = False,
+    reference_fn: Callable | None = None,
+    diverge_bound: float = 1e6,
+    max_latency: int = 0,
+) -> Simulator:
     """Build the closed loop, a `Simulator`: `simulate(plant_params, ctrl_params, scenario)
     -> Trace` (static structure fixed here).
 
@@ -177,104 +202,48 @@ def build_simulate(plant: Any, controller: Controller, *, physics: Physics,
     `finish(carry, records) -> Trace` (records of several advances concatenated along
     their time axis), and `n_blocks = horizon_steps // record_every`.
     """
-    horizon_steps = integer("horizon_steps", horizon_steps, lo=1)
-    record_every = integer("record_every", record_every, lo=1)
-    n_sub = integer("n_sub", n_sub, lo=1)
-    max_latency = integer("max_latency", max_latency, lo=0)
-    if not dt > 0:
-        fail("dt", dt, "> 0")
-    if horizon_steps % record_every:
-        fail("record_every", record_every, f"a divisor of horizon_steps = {horizon_steps}")
-    # the plant under events: its params are (params, EventInputs) of the step
-    ev_plant = None if plant.dynamics_ev is None else plant._replace(
-        dynamics=lambda s, a, w, p: plant.dynamics_ev(s, a, w, p[0], p[1]))
-    lp = _Loop(plant, ev_plant, controller, physics, reference_fn or default_reference(),
-               dt, n_sub, record_every, checkpoint, diverge_bound, max_latency,
-               len(plant.channels))
-    return Simulator(lp.start, lp.advance, lp.finish, horizon_steps, dt, lp.n_ch,
-                     record_every, horizon_steps // record_every, max_latency)
-
-
-def _parts(sc: Scenario) -> tuple[Any, Any]:
-    """(plant events, sensing events) of a scenario; (None, None) without events."""
-    ev = sc.events
-    return (None, None) if ev is None else (ev.plant, ev.sensing)
+    horizon_steps, record_every, n_sub, max_latency = _checked_sizes(
+        horizon_steps, record_every, n_sub, max_latency, dt
+    )
+    lp = _Loop(
+        plant,
+        event_plant(plant),
+        controller,
+        physics,
+        reference_fn or default_reference(),
+        dt,
+        n_sub,
+        record_every,
+        checkpoint,
+        diverge_bound,
+        max_latency,
+        len(plant.channels),
+    )
+    return lp.simulator(horizon_steps)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class _Loop:
-    """The static structure of one built loop; its `start`, `advance` and `finish` are
-    the `Simulator`'s."""
+class _Loop(LoopWorld):
+    """The static structure of one built loop with its controller step and scans; its
+    `start`, `advance` and `finish` are the `Simulator`'s."""
 
-    plant: Any
-    ev_plant: Any               # the plant whose params are (params, EventInputs); or None
-    controller: Controller
-    physics: Physics
-    ref_fn: Callable
-    dt: float
-    n_sub: int
-    record_every: int
-    checkpoint: bool
-    diverge_bound: float
-    max_latency: int
-    n_ch: int
-
-    def _event_model(self):
-        if self.physics.events is None:
-            raise ValueError("physics.events = None: a scenario with plant events needs a "
-                             "physics with an event model (plants_jax.physics has one)")
-        return self.physics.events
-
-    def _plant_at(self, pp, t, pev):
-        """(plant, params) of the dynamics at time t (pp: the run's randomised params)."""
-        if pev is None:
-            return self.plant, pp
-        if self.ev_plant is None:
-            raise ValueError(f"plant {self.plant.name!r} has no payload or actuator-fault "
-                             f"model (Plant.dynamics_ev); its scenario events must be "
-                             f"sensing only")
-        return self.ev_plant, (pp, self._event_model().at(t, pev))
-
-    def _run_params(self, pp, sc):
-        """The run's plant params: randomised (once, outside the time loop) with events."""
-        pev = _parts(sc)[0]
-        return pp if pev is None else self._event_model().randomised(pp, pev)
-
-    def _observe(self, c: Carry, pp, sc: Scenario, t, sev):
-        """(sensing state, key, Obs, true output y) of step k: the reference and the
-        measured output."""
-        ref = jax.vmap(self.ref_fn, in_axes=(None, 0))(t, sc.ref)
-        r, rdot = ref[0], ref[1]
-        rddot = ref[2] if len(ref) > 2 else jnp.zeros_like(r)
-        y, ydot = self.plant.outputs(c.plant, pp)
-        key, k_noise = jax.random.split(c.key)
-        y_meas = y + sc.noise_std * jax.random.normal(k_noise, y.shape, c.sum_e2.dtype)
-        ydot_meas, sense = ydot, c.sense
-        if sev is not None:
-            sense, y_meas, ydot_meas = sensing.measure(sense, sev, c.k, t, y_meas, ydot,
-                                                       k_noise, self.max_latency)
-        obs = Obs(e=r - y_meas, edot=rdot - ydot_meas, y=y_meas, r=r, saturated=c.saturated,
-                  rdot=rdot, rddot=rddot)
-        return sense, key, obs, y
-
-    def _integrate(self, c: Carry, pp, sc: Scenario, t, act, pev):
-        """(wind state, next plant state, diverged): a diverged run's plant is frozen so
-        nothing non-finite spreads (also into gradients)."""
-        dyn_plant, dyn_params = self._plant_at(pp, t, pev)
-        wstate, w = self.physics.disturbance.step(c.wind, t, self.dt, sc.wind)
-        new_plant = self.physics.integrator(dyn_plant, c.plant, act, w, dyn_params, self.dt,
-                                            self.n_sub)
-        leaves = jax.tree_util.tree_leaves(new_plant)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-        big = jnp.any(jnp.stack([jnp.any(jnp.abs(x) > self.diverge_bound) for x in leaves]))
-        diverged = c.diverged | ~finite | big
-        new_plant = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), c.plant,
-                                           new_plant)
-        return wstate, new_plant, diverged
+    def simulator(self, horizon_steps: int) -> Simulator:
+        """The `Simulator` of this loop over `horizon_steps` control steps."""
+        return Simulator(
+            self.start,
+            self.advance,
+            self.finish,
+            horizon_steps,
+            self.dt,
+            self.n_ch,
+            self.record_every,
+            horizon_steps // self.record_every,
+            self.max_latency,
+        )
 
     def _one_step(self, c: Carry, pp, cp, sc: Scenario):
         t = c.k.astype(c.sum_e2.dtype) * self.dt
-        pev, sev = _parts(sc)
+        pev, sev = scenario_parts(sc)
         sense, key, obs, y = self._observe(c, pp, sc, t, sev)
         ctrl, u, info = jax.vmap(self.controller.update)(c.ctrl, obs, cp)
         u_act = u
@@ -285,10 +254,19 @@ class _Loop:
             sat = sat | limited
         wstate, new_plant, diverged = self._integrate(c, pp, sc, t, act, pev)
         e = obs.r - y
-        carry = Carry(new_plant, ctrl, wstate, key, sat,
-                      c.sum_e2 + jnp.where(diverged, 0.0, e * e),
-                      jnp.maximum(c.max_abs_u, jnp.abs(u)), diverged, c.k + 1,
-                      c.sum_u2 + jnp.where(diverged, 0.0, u * u), sense)
+        carry = Carry(
+            new_plant,
+            ctrl,
+            wstate,
+            key,
+            sat,
+            c.sum_e2 + jnp.where(diverged, 0.0, e * e),
+            jnp.maximum(c.max_abs_u, jnp.abs(u)),
+            diverged,
+            c.k + 1,
+            c.sum_u2 + jnp.where(diverged, 0.0, u * u),
+            sense,
+        )
         rec = (t, obs.r, y, obs.e, obs.edot, u, info["n_rules"], c.saturated)
         return carry, rec
 
@@ -301,8 +279,10 @@ class _Loop:
         def body(carry, i):
             cc, first = carry
             cc, rec = self._one_step(cc, pp, cp, sc)
-            return (cc, jax.tree_util.tree_map(lambda f, x: jnp.where(i == 0, x, f), first,
-                                               rec)), None
+            return (
+                cc,
+                jax.tree_util.tree_map(lambda f, x: jnp.where(i == 0, x, f), first, rec),
+            ), None
 
         shapes = jax.eval_shape(lambda: self._one_step(c, pp, cp, sc)[1])
         first = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
@@ -312,7 +292,7 @@ class _Loop:
     def start(self, plant_params, ctrl_params, scenario: Scenario) -> Carry:
         """The carry at t = 0 (step k = 0)."""
         check_dt(ctrl_params, self.dt)
-        sev = _parts(scenario)[1]
+        sev = scenario_parts(scenario)[1]
         pp0 = self._run_params(plant_params, scenario)
         pstate = self.plant.init_state(pp0)
         dtype = jnp.asarray(jax.tree_util.tree_leaves(pstate)[0]).dtype
@@ -324,23 +304,45 @@ class _Loop:
         if sev is not None:
             y0, ydot0 = self.plant.outputs(pstate, pp0)
             sense = sensing.init(y0, ydot0, self.max_latency)
-        return Carry(pstate, cstate, wstate, key, jnp.zeros((self.n_ch,), bool), zeros,
-                     zeros, jnp.asarray(False), jnp.asarray(0, jnp.int32), zeros, sense)
+        return Carry(
+            pstate,
+            cstate,
+            wstate,
+            key,
+            jnp.zeros((self.n_ch,), bool),
+            zeros,
+            zeros,
+            jnp.asarray(False),
+            jnp.asarray(0, jnp.int32),
+            zeros,
+            sense,
+        )
 
-    def advance(self, carry: Carry, plant_params, ctrl_params, scenario: Scenario,
-                n_blocks: int) -> tuple[Carry, Records]:
+    def advance(
+        self, carry: Carry, plant_params, ctrl_params, scenario: Scenario, n_blocks: int
+    ) -> tuple[Carry, Records]:
         """Run `n_blocks` (static) recorded blocks of `record_every` steps from `carry`."""
         n_blocks = integer("n_blocks", n_blocks, lo=1)
         plant_params = self._run_params(plant_params, scenario)
         block = jax.checkpoint(self._block) if self.checkpoint else self._block
-        carry, rec = jax.lax.scan(lambda c, _: block(c, plant_params, ctrl_params, scenario),
-                                  carry, None, length=n_blocks)
+        carry, rec = jax.lax.scan(
+            lambda c, _: block(c, plant_params, ctrl_params, scenario), carry, None, length=n_blocks
+        )
         return carry, Records(*rec)
 
     def finish(self, carry: Carry, records: Records) -> Trace:
         """The Trace of a run from its final carry and all its records (time-concatenated)."""
-        return Trace(*records, carry.sum_e2, carry.k, carry.max_abs_u, carry.diverged,
-                     carry.ctrl, carry.plant, carry.sum_u2, carry.sense)
+        return Trace(
+            *records,
+            carry.sum_e2,
+            carry.k,
+            carry.max_abs_u,
+            carry.diverged,
+            carry.ctrl,
+            carry.plant,
+            carry.sum_u2,
+            carry.sense,
+        )
 
 
 def check_dt(ctrl_params: Any, dt: float) -> None:
@@ -357,8 +359,11 @@ def check_dt(ctrl_params: Any, dt: float) -> None:
         return
     bad = ~np.isclose(got, dt, rtol=1e-6, atol=0.0)
     if np.any(bad):
-        fail("ctrl_params.dt", float(f"{got[bad].ravel()[0] if got.ndim else got:.7g}"),
-             f"the loop's dt = {dt:g} s (make the controller's params with dt={dt:g})")
+        fail(
+            "ctrl_params.dt",
+            float(f"{got[bad].ravel()[0] if got.ndim else got:.7g}"),
+            f"the loop's dt = {dt:g} s (make the controller's params with dt={dt:g})",
+        )
 
 
 def stack(trees: Sequence[Any]) -> Any:

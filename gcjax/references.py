@@ -18,6 +18,7 @@ under one `vmap`. Conventions (see docs/experiments.md):
 - pwl:    piecewise-linear through (knots_t, knots_r) (+ offset), held constant
           outside the knots; rdot = the segment's slope (0 outside).
 """
+
 import math
 from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple
@@ -30,39 +31,77 @@ from jax.typing import ArrayLike
 from gcjax.validate import fail, finite, in_range, known_fields, positive, shape
 
 KIND_STEP, KIND_SQUARE, KIND_SAW, KIND_SINE, KIND_PWL = range(5)
-KINDS = {"step": KIND_STEP, "square": KIND_SQUARE, "saw": KIND_SAW,
-         "sine": KIND_SINE, "pwl": KIND_PWL}
-N_KNOTS = 8   # static length of the piecewise-linear knot arrays (shorter ones are padded)
+KINDS = {
+    "step": KIND_STEP,
+    "square": KIND_SQUARE,
+    "saw": KIND_SAW,
+    "sine": KIND_SINE,
+    "pwl": KIND_PWL,
+}
+N_KNOTS = 8  # static length of the piecewise-linear knot arrays (shorter ones are padded)
 DEG = math.pi / 180.0
 
 
 class RefParams(NamedTuple):
     """Parameters of one reference (every field a scalar array except the [N_KNOTS] knots)."""
 
-    kind: jax.Array      # int32 code, see KINDS
-    offset: jax.Array    # added to every kind
-    amp: jax.Array       # square / saw / sine amplitude
-    freq: jax.Array      # Hz, square / saw / sine
-    duty: jax.Array      # square-wave fraction of the period spent high
-    t0: jax.Array        # phase delay of the periodic kinds, s
-    t1: jax.Array        # first step time, s
-    a1: jax.Array        # first step size
-    t2: jax.Array        # second step time, s
-    a2: jax.Array        # second step size
-    knots_t: jax.Array   # [N_KNOTS] strictly increasing times, s
-    knots_r: jax.Array   # [N_KNOTS] values at the knots
+    kind: jax.Array  # int32 code, see KINDS
+    offset: jax.Array  # added to every kind
+    amp: jax.Array  # square / saw / sine amplitude
+    freq: jax.Array  # Hz, square / saw / sine
+    duty: jax.Array  # square-wave fraction of the period spent high
+    t0: jax.Array  # phase delay of the periodic kinds, s
+    t1: jax.Array  # first step time, s
+    a1: jax.Array  # first step size
+    t2: jax.Array  # second step time, s
+    a2: jax.Array  # second step size
+    knots_t: jax.Array  # [N_KNOTS] strictly increasing times, s
+    knots_r: jax.Array  # [N_KNOTS] values at the knots
     chirp_rate: jax.Array = 0.0  # sine: frequency slope, Hz/s
-    amp2: jax.Array = 0.0        # sine: second component
+    amp2: jax.Array = 0.0  # sine: second component
     freq2: jax.Array = 1.0
-    amp3: jax.Array = 0.0        # sine: third component
+    amp3: jax.Array = 0.0  # sine: third component
     freq3: jax.Array = 1.0
 
 
-_DEFAULTS = dict(kind=KIND_STEP, offset=0.0, amp=0.0, freq=1.0, duty=0.5, t0=0.0,
-                 t1=0.0, a1=0.0, t2=0.0, a2=0.0,
-                 knots_t=tuple(float(x) for x in np.linspace(0.0, 100.0, N_KNOTS)),
-                 knots_r=(0.0,) * N_KNOTS, chirp_rate=0.0, amp2=0.0, freq2=1.0,
-                 amp3=0.0, freq3=1.0)
+_DEFAULTS = dict(
+    kind=KIND_STEP,
+    offset=0.0,
+    amp=0.0,
+    freq=1.0,
+    duty=0.5,
+    t0=0.0,
+    t1=0.0,
+    a1=0.0,
+    t2=0.0,
+    a2=0.0,
+    knots_t=tuple(float(x) for x in np.linspace(0.0, 100.0, N_KNOTS)),
+    knots_r=(0.0,) * N_KNOTS,
+    chirp_rate=0.0,
+    amp2=0.0,
+    freq2=1.0,
+    amp3=0.0,
+    freq3=1.0,
+)
+
+
+#: the scalar fields, each checked to be one value
+_SCALARS = (
+    "offset",
+    "amp",
+    "freq",
+    "duty",
+    "t0",
+    "t1",
+    "a1",
+    "t2",
+    "a2",
+    "chirp_rate",
+    "amp2",
+    "freq2",
+    "amp3",
+    "freq3",
+)
 
 
 def _pad_knots(kt, kr):
@@ -82,12 +121,9 @@ def _pad_knots(kt, kr):
     return kt, kr
 
 
-def make_reference(name: str, presets: Mapping[str, Mapping[str, Any]] | None = None,
-                   **overrides: Any) -> RefParams:
-    """A validated `RefParams`: a bare kind name ("step", "square", "saw", "sine", "pwl") or
-    an id of `presets` (id -> fields with `kind` by name: a plant's own, beside it, e.g.
-    `plants_jax.altitude_references.REFERENCES`, `plants_jax.hexacopter.REFERENCES`), with
-    field overrides."""
+def _preset_fields(name, presets):
+    """Every field of the reference `name` (a preset id of `presets` or a bare kind), before
+    overrides."""
     table = dict(presets or {})
     if name in table:
         fields = {**_DEFAULTS, **table[name]}
@@ -95,18 +131,36 @@ def make_reference(name: str, presets: Mapping[str, Mapping[str, Any]] | None = 
         fields = {**_DEFAULTS, "kind": KINDS[name]}
     else:
         kinds = ", ".join(KINDS)
-        fail("name", name, f"a reference id ({', '.join(table)}) or a kind ({kinds})" if table
-             else f"a kind ({kinds}), or a preset id with its table (presets=)")
+        fail(
+            "name",
+            name,
+            f"a reference id ({', '.join(table)}) or a kind ({kinds})"
+            if table
+            else f"a kind ({kinds}), or a preset id with its table (presets=)",
+        )
+    return fields
+
+
+def make_reference(
+    name: str, presets: Mapping[str, Mapping[str, Any]] | None = None, **overrides: Any
+) -> RefParams:
+    """A validated `RefParams`: a bare kind name ("step", "square", "saw", "sine", "pwl") or
+    an id of `presets` (id -> fields with `kind` by name: a plant's own, beside it, e.g.
+    `plants_jax.altitude_references.REFERENCES`, `plants_jax.hexacopter.REFERENCES`), with
+    field overrides."""
+    fields = _preset_fields(name, presets)
     known_fields("RefParams", RefParams._fields, overrides)
     fields.update(overrides)
     kind = fields["kind"]
     kind = KINDS[kind] if isinstance(kind, str) and kind in KINDS else kind
-    if (isinstance(kind, bool) or not isinstance(kind, (int, np.integer))
-            or kind not in KINDS.values()):
+    if (
+        isinstance(kind, bool)
+        or not isinstance(kind, (int, np.integer))
+        or kind not in KINDS.values()
+    ):
         fail("kind", kind, f"one of {', '.join(KINDS)} or its code 0..{len(KINDS) - 1}")
     scalars = {}
-    for key in ("offset", "amp", "freq", "duty", "t0", "t1", "a1", "t2", "a2", "chirp_rate",
-                "amp2", "freq2", "amp3", "freq3"):
+    for key in _SCALARS:
         scalars[key] = shape(key, fields[key], ())
     for key in ("freq", "freq2", "freq3"):
         positive(key, scalars[key])
@@ -114,12 +168,17 @@ def make_reference(name: str, presets: Mapping[str, Mapping[str, Any]] | None = 
     kt, kr = _pad_knots(fields["knots_t"], fields["knots_r"])
     fdt = jnp.asarray(0.0).dtype
     vals = {k: jnp.asarray(v, fdt) for k, v in scalars.items()}
-    return RefParams(kind=jnp.asarray(int(kind), jnp.int32), knots_t=jnp.asarray(kt, fdt),
-                     knots_r=jnp.asarray(kr, fdt), **vals)
+    return RefParams(
+        kind=jnp.asarray(int(kind), jnp.int32),
+        knots_t=jnp.asarray(kt, fdt),
+        knots_r=jnp.asarray(kr, fdt),
+        **vals,
+    )
 
 
-def stack_references(params: Iterable[RefParams | str],
-                     presets: Mapping[str, Mapping[str, Any]] | None = None) -> RefParams:
+def stack_references(
+    params: Iterable[RefParams | str], presets: Mapping[str, Mapping[str, Any]] | None = None
+) -> RefParams:
     """Stack `RefParams` (or preset ids, see `make_reference`) along a new leading axis,
     for `vmap`."""
     params = [make_reference(p, presets) if isinstance(p, str) else p for p in params]
@@ -130,9 +189,15 @@ def stack_references(params: Iterable[RefParams | str],
 
 def scale_reference(p: RefParams, factor: ArrayLike) -> RefParams:
     """Multiply every level (offset, amp, step sizes, knot values) by `factor`; times unchanged."""
-    return p._replace(offset=p.offset * factor, amp=p.amp * factor, a1=p.a1 * factor,
-                      a2=p.a2 * factor, knots_r=p.knots_r * factor, amp2=p.amp2 * factor,
-                      amp3=p.amp3 * factor)
+    return p._replace(
+        offset=p.offset * factor,
+        amp=p.amp * factor,
+        a1=p.a1 * factor,
+        a2=p.a2 * factor,
+        knots_r=p.knots_r * factor,
+        amp2=p.amp2 * factor,
+        amp3=p.amp3 * factor,
+    )
 
 
 def _pwl(t, kt, kr):
@@ -189,13 +254,20 @@ def reference_derivs(t: ArrayLike, p: RefParams) -> tuple[jax.Array, jax.Array, 
     r_pwl = p.offset + r_pwl
 
     k = p.kind
-    r = jnp.where(k == KIND_STEP, r_step,
-        jnp.where(k == KIND_SQUARE, r_square,
-        jnp.where(k == KIND_SAW, r_saw,
-        jnp.where(k == KIND_SINE, r_sine, r_pwl))))
-    rdot = jnp.where((k == KIND_STEP) | (k == KIND_SQUARE), zero,
-           jnp.where(k == KIND_SAW, zero + p.amp * p.freq,
-           jnp.where(k == KIND_SINE, d_sine, d_pwl)))
+    r = jnp.where(
+        k == KIND_STEP,
+        r_step,
+        jnp.where(
+            k == KIND_SQUARE,
+            r_square,
+            jnp.where(k == KIND_SAW, r_saw, jnp.where(k == KIND_SINE, r_sine, r_pwl)),
+        ),
+    )
+    rdot = jnp.where(
+        (k == KIND_STEP) | (k == KIND_SQUARE),
+        zero,
+        jnp.where(k == KIND_SAW, zero + p.amp * p.freq, jnp.where(k == KIND_SINE, d_sine, d_pwl)),
+    )
     rddot = jnp.where(k == KIND_SINE, dd_sine, zero)
     return r.astype(dtype), rdot.astype(dtype), rddot.astype(dtype)
 

@@ -16,6 +16,7 @@ saturated), like the PID.
 A non-finite `e` or `edot` makes the step a hold, as in the PID: the state is kept bit
 for bit except `n_bad_obs`, the output is the last output (`u_last`).
 """
+
 import math
 from functools import partial
 from typing import NamedTuple
@@ -27,24 +28,32 @@ from jax.typing import ArrayLike
 
 from gcjax._types import Controller, Obs
 from gcjax.pid import bad_obs, baseline_info, check_limit, hold
-from gcjax.validate import (checked_fields, choice, fail, finite, integer, nonnegative,
-                                 positive, shape)
+from gcjax.validate import (
+    checked_fields,
+    choice,
+    fail,
+    finite,
+    integer,
+    nonnegative,
+    positive,
+    shape,
+)
 
 FEATURES = ("e", "edot", "int_e")
 
 
 class TSParams(NamedTuple):
-    centers: jax.Array   # [R, k] premise centres (normalised units)
-    sigmas: jax.Array    # [R, k] premise widths (normalised units)
-    conseq: jax.Array    # [R, k+1] consequents: u_i = conseq[i, 0] + conseq[i, 1:] · z
-    z_scale: jax.Array   # [k] physical scale of each input
-    dt: jax.Array        # control step, s (the ∫e input)
-    u_max: jax.Array     # output clip; inf = none
+    centers: jax.Array  # [R, k] premise centres (normalised units)
+    sigmas: jax.Array  # [R, k] premise widths (normalised units)
+    conseq: jax.Array  # [R, k+1] consequents: u_i = conseq[i, 0] + conseq[i, 1:] · z
+    z_scale: jax.Array  # [k] physical scale of each input
+    dt: jax.Array  # control step, s (the ∫e input)
+    u_max: jax.Array  # output clip; inf = none
 
 
 class TSState(NamedTuple):
-    integral: jax.Array   # ∫e (conditional), kept even when not an input
-    u_last: jax.Array     # the last output (the safe output of a held step)
+    integral: jax.Array  # ∫e (conditional), kept even when not an input
+    u_last: jax.Array  # the last output (the safe output of a held step)
     n_bad_obs: jax.Array  # int32: observations held for a non-finite field
 
 
@@ -57,10 +66,16 @@ def _check_inputs(n_rules, n_inputs):
 
 
 @checked_fields("TSParams")
-def make_ts_params(n_rules: int = 5, n_inputs: int = 2, centers: ArrayLike | None = None,
-                   sigmas: ArrayLike | None = None, conseq: ArrayLike | None = None,
-                   z_scale: ArrayLike | None = None, dt: ArrayLike = 1e-3,
-                   u_max: ArrayLike = math.inf) -> TSParams:
+def make_ts_params(
+    n_rules: int = 5,
+    n_inputs: int = 2,
+    centers: ArrayLike | None = None,
+    sigmas: ArrayLike | None = None,
+    conseq: ArrayLike | None = None,
+    z_scale: ArrayLike | None = None,
+    dt: ArrayLike = 1e-3,
+    u_max: ArrayLike = math.inf,
+) -> TSParams:
     """Validated TS params. Defaults (untrained): centres evenly on the diagonal of
     [-1, 1]^k, widths of half the spacing, zero consequents (u = 0), z_scale = 1."""
     R, k = _check_inputs(n_rules, n_inputs)
@@ -84,8 +99,12 @@ def make_ts_params(n_rules: int = 5, n_inputs: int = 2, centers: ArrayLike | Non
         fail("dt", dt, "a scalar")
     u_max = check_limit("u_max", u_max)
     fdt = jnp.asarray(0.0).dtype
-    return TSParams(*(jnp.asarray(np.asarray(v, float), fdt)
-                      for v in (centers, sigmas, conseq, z_scale, float(dt), u_max)))
+    return TSParams(
+        *(
+            jnp.asarray(np.asarray(v, float), fdt)
+            for v in (centers, sigmas, conseq, z_scale, float(dt), u_max)
+        )
+    )
 
 
 def normalise(z_raw: jax.Array, z_scale: ArrayLike, clip: bool = True) -> jax.Array:
@@ -125,19 +144,21 @@ def ts_controller(n_rules: int = 5, n_inputs: int = 2, clip: bool = True) -> Con
 
     def _check(params):
         if params.centers.shape != (R, k) or params.conseq.shape != (R, k + 1):
-            fail("TSParams.centers", params.centers.shape,
-                 f"of shape {(R, k)} with conseq {(R, k + 1)} for this controller")
+            fail(
+                "TSParams.centers",
+                params.centers.shape,
+                f"of shape {(R, k)} with conseq {(R, k + 1)} for this controller",
+            )
 
     def init(params: TSParams) -> TSState:
         _check(params)
         zero = jnp.zeros_like(params.dt)
-        return TSState(integral=zero, u_last=zero,
-                       n_bad_obs=jnp.zeros(jnp.shape(zero), jnp.int32))
+        return TSState(integral=zero, u_last=zero, n_bad_obs=jnp.zeros(jnp.shape(zero), jnp.int32))
 
     def update(state: TSState, obs: Obs, params: TSParams):
         _check(params)
         bad = bad_obs(obs.e, obs.edot)
-        e = jnp.where(bad, 0.0, obs.e)          # a held step computes on zeros
+        e = jnp.where(bad, 0.0, obs.e)  # a held step computes on zeros
         edot = jnp.where(bad, 0.0, obs.edot)
         integral = jnp.where(obs.saturated, state.integral, state.integral + params.dt * e)
         z_raw = jnp.stack([e, edot, integral][:k]).astype(params.z_scale.dtype)
@@ -152,15 +173,14 @@ def ts_controller(n_rules: int = 5, n_inputs: int = 2, clip: bool = True) -> Con
 
 
 @partial(jax.jit, static_argnames=("n_rules", "n_iter", "clip", "local"))
-def _fit_core(z_raw, u, z_scale, ridge, width_factor, min_width, *, n_rules, n_iter, clip,
-              local):
+def _fit_core(z_raw, u, z_scale, ridge, width_factor, min_width, *, n_rules, n_iter, clip, local):
     zn = jax.vmap(normalise, in_axes=(0, None, None))(z_raw, z_scale, clip)
     n, k = zn.shape
     q = (jnp.arange(n_rules, dtype=zn.dtype) + 0.5) / n_rules
-    c0 = jnp.quantile(zn, q, axis=0)                      # deterministic init
+    c0 = jnp.quantile(zn, q, axis=0)  # deterministic init
 
     def assign(c):
-        d2 = jnp.sum(jnp.square(zn[:, None, :] - c[None, :, :]), axis=-1)   # [N, R]
+        d2 = jnp.sum(jnp.square(zn[:, None, :] - c[None, :, :]), axis=-1)  # [N, R]
         return jax.nn.one_hot(jnp.argmin(d2, axis=1), n_rules, dtype=zn.dtype)
 
     def kmeans_step(c, _):
@@ -181,8 +201,8 @@ def _fit_core(z_raw, u, z_scale, ridge, width_factor, min_width, *, n_rules, n_i
     if local:
         # Each rule's consequent by its own firing-weighted least squares: the rules are
         # local linear models of the data (better behaved in closed loop than a global fit).
-        lam = jax.vmap(firing, in_axes=(0, None, None))(zn, centers, sigmas)   # [N, R]
-        xe = jnp.concatenate([jnp.ones((n, 1), zn.dtype), zn], axis=1)        # [N, k+1]
+        lam = jax.vmap(firing, in_axes=(0, None, None))(zn, centers, sigmas)  # [N, R]
+        xe = jnp.concatenate([jnp.ones((n, 1), zn.dtype), zn], axis=1)  # [N, k+1]
 
         def one_rule(w):
             sw = jnp.sqrt(w)[:, None]
@@ -201,11 +221,42 @@ def _fit_core(z_raw, u, z_scale, ridge, width_factor, min_width, *, n_rules, n_i
     return centers, sigmas, theta.reshape(n_rules, k + 1), err
 
 
-def fit_ts(z_data: ArrayLike, u_data: ArrayLike, n_rules: int = 5, *,
-           z_scale: ArrayLike | None = None, n_iter: int = 50, ridge: float = 1e-6,
-           width_factor: float = 1.0, min_width: float = 0.05, clip: bool = True,
-           consequents: str = "local", dt: ArrayLike = 1e-3,
-           u_max: ArrayLike = math.inf) -> tuple[TSParams, float]:
+def _samples(z_data, u_data, n_rules):
+    """(z [N, k], u [N], n_rules) of the training data, checked: at least one sample a rule."""
+    z = finite("z_data", z_data)
+    if z.ndim != 2 or z.shape[1] not in (2, 3):
+        fail("z_data", f"array of shape {z.shape}", "of shape [N, 2] or [N, 3]")
+    n = z.shape[0]
+    R = integer("n_rules", n_rules, lo=1)
+    if n < R:
+        fail("z_data", f"array of shape {z.shape}", f"at least n_rules = {R} samples")
+    u = shape("u_data", u_data, (n,))
+    return z, u, R
+
+
+def _input_scale(z, z_scale):
+    """The checked z_scale [k]; by default each column's max |z| (1 for an all-zero one)."""
+    if z_scale is None:
+        z_scale = np.max(np.abs(z), axis=0)
+        z_scale = np.where(z_scale > 0, z_scale, 1.0)
+    return positive("z_scale", shape("z_scale", z_scale, (z.shape[1],)))
+
+
+def fit_ts(
+    z_data: ArrayLike,
+    u_data: ArrayLike,
+    n_rules: int = 5,
+    *,
+    z_scale: ArrayLike | None = None,
+    n_iter: int = 50,
+    ridge: float = 1e-6,
+    width_factor: float = 1.0,
+    min_width: float = 0.05,
+    clip: bool = True,
+    consequents: str = "local",
+    dt: ArrayLike = 1e-3,
+    u_max: ArrayLike = math.inf,
+) -> tuple[TSParams, float]:
     """Train a TS controller offline on (z_data [N, k], u_data [N]) -> (TSParams, fit RMSE).
 
     z_data columns are the controller's raw inputs [e, ė(, ∫e)] in physical units;
@@ -218,28 +269,34 @@ def fit_ts(z_data: ArrayLike, u_data: ArrayLike, n_rules: int = 5, *,
       imitates, the local fit as well as the PID).
     Host-side: validates, then runs a jitted core.
     """
-    z = finite("z_data", z_data)
-    if z.ndim != 2 or z.shape[1] not in (2, 3):
-        fail("z_data", f"array of shape {z.shape}", "of shape [N, 2] or [N, 3]")
+    z, u, R = _samples(z_data, u_data, n_rules)
     n, k = z.shape
-    R = integer("n_rules", n_rules, lo=1)
-    if n < R:
-        fail("z_data", f"array of shape {z.shape}", f"at least n_rules = {R} samples")
-    u = shape("u_data", u_data, (n,))
     n_iter = integer("n_iter", n_iter, lo=0)
     ridge = nonnegative("ridge", ridge)
     width_factor = positive("width_factor", width_factor)
     min_width = positive("min_width", min_width)
-    if z_scale is None:
-        z_scale = np.max(np.abs(z), axis=0)
-        z_scale = np.where(z_scale > 0, z_scale, 1.0)
-    z_scale = positive("z_scale", shape("z_scale", z_scale, (k,)))
+    z_scale = _input_scale(z, z_scale)
     fdt = jnp.asarray(0.0).dtype
     centers, sigmas, conseq, err = _fit_core(
-        jnp.asarray(z, fdt), jnp.asarray(u, fdt), jnp.asarray(z_scale, fdt),
-        jnp.asarray(float(ridge), fdt), jnp.asarray(float(width_factor), fdt),
-        jnp.asarray(float(min_width), fdt), n_rules=R, n_iter=n_iter, clip=bool(clip),
-        local=choice("consequents", consequents, ("global", "local")) == "local")
-    params = make_ts_params(R, k, centers=np.asarray(centers), sigmas=np.asarray(sigmas),
-                            conseq=np.asarray(conseq), z_scale=z_scale, dt=dt, u_max=u_max)
+        jnp.asarray(z, fdt),
+        jnp.asarray(u, fdt),
+        jnp.asarray(z_scale, fdt),
+        jnp.asarray(float(ridge), fdt),
+        jnp.asarray(float(width_factor), fdt),
+        jnp.asarray(float(min_width), fdt),
+        n_rules=R,
+        n_iter=n_iter,
+        clip=bool(clip),
+        local=choice("consequents", consequents, ("global", "local")) == "local",
+    )
+    params = make_ts_params(
+        R,
+        k,
+        centers=np.asarray(centers),
+        sigmas=np.asarray(sigmas),
+        conseq=np.asarray(conseq),
+        z_scale=z_scale,
+        dt=dt,
+        u_max=u_max,
+    )
     return params, float(err)

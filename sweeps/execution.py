@@ -19,27 +19,59 @@ The rows of a chunk are placed on a `jax.sharding.Mesh` of every visible device
 builds the same inputs from the same config, the global arrays are assembled from
 them, and process 0 writes the files (docs/scaling.md).
 """
+
 import math
-import os
-import sys
 import time
 from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
-from sweeps import ledger
+from sweeps.chunk_loop import chunk_loop
 from sweeps.config import ConfigError
+
 # the pieces a study's execution is made of, importable from here as one namespace
-from sweeps.devices import (abstract, add_distributed_arguments, batch_mesh, compile_once,
-                            initialize_distributed, is_writer, memory_bytes, n_rows_of,
-                            pad_rows, rows, to_global, to_host, TraceCounter)
-from sweeps.files import (atomic_savez, atomic_write, atomic_write_json, atomic_write_text,
-                          fingerprint, load_npz, note, read_json, read_json_checked,
-                          remove_temp_files, run_info, sha256_file, summary)
-from sweeps.folders import (CHUNK_DIR, INDEX, acquire_lock, check_out_dir, check_unlocked,
-                            claim_out_dir, progress, release_locks, stop_on_exists)
+from sweeps.devices import (
+    abstract,
+    add_distributed_arguments,
+    batch_mesh,
+    compile_once,
+    initialize_distributed,
+    is_writer,
+    memory_bytes,
+    n_rows_of,
+    pad_rows,
+    rows,
+    to_global,
+    to_host,
+    TraceCounter,
+)
+from sweeps.files import (
+    atomic_savez,
+    atomic_write,
+    atomic_write_json,
+    atomic_write_text,
+    fingerprint,
+    load_npz,
+    note,
+    read_json,
+    read_json_checked,
+    remove_temp_files,
+    run_info,
+    sha256_file,
+    summary,
+)
+from sweeps.folders import (
+    CHUNK_DIR,
+    INDEX,
+    acquire_lock,
+    check_out_dir,
+    check_unlocked,
+    claim_out_dir,
+    progress,
+    release_locks,
+    stop_on_exists,
+)
 
 
 # --------------------------------------------------------------------------- chunks
@@ -66,6 +98,7 @@ def whole_run(fn: Callable[[Any, Any], dict[str, Any]]) -> TimeSplit:
     """A chunk function `fn(batch, shared) -> dict` as a `TimeSplit` of one block that
     carries and records nothing and computes `fn` at the finish: the one chunk loop runs
     it like any split (its only time segment is the whole horizon)."""
+
     def start(batch, shared):
         return ()
 
@@ -79,10 +112,16 @@ def whole_run(fn: Callable[[Any, Any], dict[str, Any]]) -> TimeSplit:
 
 
 def check_segments(split: TimeSplit, time_segments: int) -> int:
-    if (isinstance(time_segments, bool) or not isinstance(time_segments, int)
-            or time_segments < 1 or split.n_blocks % time_segments):
-        raise ConfigError(f"time segments = {time_segments!r}: must be a whole divisor of the "
-                          f"{split.n_blocks} recorded blocks of the horizon")
+    if (
+        isinstance(time_segments, bool)
+        or not isinstance(time_segments, int)
+        or time_segments < 1
+        or split.n_blocks % time_segments
+    ):
+        raise ConfigError(
+            f"time segments = {time_segments!r}: must be a whole divisor of the "
+            f"{split.n_blocks} recorded blocks of the horizon"
+        )
     return time_segments
 
 
@@ -98,11 +137,20 @@ def _layout(batch, chunk_size):
     return n, n_dev, per_device, chunk_rows, int(math.ceil(n / chunk_rows))
 
 
-def run_chunks(fn: TimeSplit | Callable[[Any, Any], dict[str, Any]], batch: Any, *,
-               out_dir: str, chunk_size: int, study_id: str, shared: Any = None,
-               quiet: bool = False, desc: str = "chunks", chunk_delay: float = 0.0,
-               time_segments: int = 1,
-               segment_delay: float = 0.0) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def run_chunks(
+    fn: TimeSplit | Callable[[Any, Any], dict[str, Any]],
+    batch: Any,
+    *,
+    out_dir: str,
+    chunk_size: int,
+    study_id: str,
+    shared: Any = None,
+    quiet: bool = False,
+    desc: str = "chunks",
+    chunk_delay: float = 0.0,
+    time_segments: int = 1,
+    segment_delay: float = 0.0,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run `fn(batch_rows, shared) -> dict[str, array]` over `batch` in fixed-size chunks.
 
     fn: a `TimeSplit` (compiled as its three stages), or a chunk function (run as
@@ -127,184 +175,103 @@ def run_chunks(fn: TimeSplit | Callable[[Any, Any], dict[str, Any]], batch: Any,
     """
     t_start = time.perf_counter()
     split = fn if isinstance(fn, TimeSplit) else whole_run(fn)
-    return _chunk_loop(split, batch, out_dir=out_dir, chunk_size=chunk_size,
-                       study_id=study_id, shared=shared, quiet=quiet, desc=desc,
-                       segments=check_segments(split, time_segments),
-                       segment_delay=segment_delay, chunk_delay=chunk_delay, t_start=t_start)
+    segments = check_segments(split, time_segments)
+    return chunk_loop(
+        split,
+        batch,
+        _layout(batch, chunk_size),
+        out_dir=out_dir,
+        study_id=study_id,
+        shared=shared,
+        quiet=quiet,
+        desc=desc,
+        segments=segments,
+        segment_delay=segment_delay,
+        chunk_delay=chunk_delay,
+        t_start=t_start,
+    )
 
 
-def run_whole_batch(fn: Callable[[Any, Any], Any], batch: Any, *, out_dir: str, study_id: str,
-                    shared: Any = None, desc: str = "batch") -> tuple[Any, dict[str, Any]]:
+def run_whole_batch(
+    fn: Callable[[Any, Any], Any],
+    batch: Any,
+    *,
+    out_dir: str,
+    study_id: str,
+    shared: Any = None,
+    desc: str = "batch",
+) -> tuple[Any, dict[str, Any]]:
     """`fn(batch, shared) -> pytree` over the whole batch as ONE chunk of `run_chunks`, for
     a job that needs every row's whole result at once (traces for plots and fits): the
     result is kept in `out_dir` like any chunk's, so a resumed study reuses it. Returns
     (the result as host arrays, `run_chunks`' info)."""
+
     def chunk(rows, sh):
         return _by_path(fn(rows, sh))
 
-    res, info = run_chunks(chunk, batch, out_dir=out_dir, chunk_size=n_rows_of(batch),
-                           study_id=study_id, shared=shared, quiet=True, desc=desc)
+    res, info = run_chunks(
+        chunk,
+        batch,
+        out_dir=out_dir,
+        chunk_size=n_rows_of(batch),
+        study_id=study_id,
+        shared=shared,
+        quiet=True,
+        desc=desc,
+    )
     shape = jax.eval_shape(fn, batch, shared)
-    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shape),
-                                        [res[k] for k in _by_path(shape)]), info
+    return jax.tree_util.tree_unflatten(
+        jax.tree_util.tree_structure(shape), [res[k] for k in _by_path(shape)]
+    ), info
 
 
 def _by_path(tree):
     """{path: leaf} of a pytree in its flattening order (the names in a chunk's file)."""
-    return {jax.tree_util.keystr(path): leaf
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    return {
+        jax.tree_util.keystr(path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]
+    }
 
 
-def _gather(out_dir, n_chunks, info, t_start):
-    """Every chunk's results from its file, concatenated (after every process is done)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-        multihost_utils.sync_global_devices("sweeps chunks written")
-    parts = [load_npz(ledger.chunk_path(out_dir, i)) for i in range(n_chunks)]
-    results = {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
-    info["wall_s"] = time.perf_counter() - t_start
-    return results, info
-
-
-def _concat_time(parts):
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *parts)
-
-
-class _Stages:
-    """The three stages of a split compiled once for a chunk's shape (start, advance
-    one segment, finish), with their trace counters and the carry and records layout."""
-
-    def __init__(self, split, batch, shared, chunk_rows, segments, desc, info):
-        mesh = batch_mesh()
-        self.row_sh = row_sh = NamedSharding(mesh, PartitionSpec("batch"))
-        rep_sh = NamedSharding(mesh, PartitionSpec())
-        seg_blocks = split.n_blocks // segments
-        example = abstract(pad_rows(rows(batch, 0, chunk_rows), chunk_rows), row_sh)
-        shared_abs = abstract(shared, rep_sh)
-
-        def advance(carry, b, sh):
-            return split.advance(carry, b, sh, seg_blocks)
-
-        carry_shape = jax.eval_shape(split.start, example, shared_abs)
-        rec_shape = jax.eval_shape(advance, carry_shape, example, shared_abs)[1]
-        carry_abs = jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=row_sh), carry_shape)
-        full_abs = jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct((a.shape[0], a.shape[1] * segments) + a.shape[2:],
-                                           a.dtype, sharding=row_sh), rec_shape)
-        self.compiled, self.counters = {}, {}
-        for name, f, args, in_sh in (
-                ("start", split.start, (example, shared_abs), (row_sh, rep_sh)),
-                ("advance", advance, (carry_abs, example, shared_abs), (row_sh, row_sh, rep_sh)),
-                ("finish", split.finish, (carry_abs, full_abs, example, shared_abs),
-                 (row_sh, row_sh, row_sh, rep_sh))):
-            self.compiled[name], self.counters[name], secs = compile_once(
-                f, args, in_sh, row_sh, name=f"{desc}.{name}")
-            info["compile_s"] += secs
-        info["memory_bytes"] = {name: memory_bytes(c) for name, c in self.compiled.items()}
-        self.carry_def = jax.tree_util.tree_structure(carry_shape)
-        self.rec_def = jax.tree_util.tree_structure(rec_shape)
-        self.shared = jax.tree_util.tree_map(lambda x: to_global(x, rep_sh), shared)
-
-    def put(self, tree):
-        return jax.tree_util.tree_map(lambda x: to_global(x, self.row_sh), tree)
-
-    def check(self, desc, info):
-        for name, c in self.counters.items():
-            c.check(f"{desc}.{name}")
-            info["traces_by_fn"][name] = c.count
-        info["traces"] = max(c.count for c in self.counters.values())
-
-
-def _run_chunk(st, book, i, part, segments, tick, segment_delay):
-    """Chunk i from its last saved segment (or its start) to its results (host arrays).
-    With several segments each one's carry and records are saved before the next; one
-    segment keeps its records on the devices."""
-    carry, records = book.saved_segments(i, st.carry_def, st.rec_def)
-    carry = st.compiled["start"](part, st.shared) if carry is None else st.put(carry)
-    for j in range(len(records), segments):
-        carry, rec = st.compiled["advance"](carry, part, st.shared)
-        if segments > 1:
-            host_carry, rec = to_host((carry, rec))
-            if is_writer():
-                book.add_segment(i, j, host_carry, rec)
-        records.append(rec)
-        tick()
-        if segment_delay:
-            time.sleep(segment_delay)
-    whole = records[0] if segments == 1 else st.put(_concat_time(records))
-    return to_host(st.compiled["finish"](carry, whole, part, st.shared))
-
-
-def runs_per_second(segments_run: int, chunk_rows: int, segments: int, elapsed: float) -> float:
-    """The progress bar's rate: whole runs (a chunk's rows through every segment) per
-    second of running."""
-    return segments_run * chunk_rows / segments / max(elapsed, 1e-9)
-
-
-def _chunk_loop(split: TimeSplit, batch, *, out_dir, chunk_size, study_id, shared, quiet,
-                desc, segments, segment_delay, chunk_delay, t_start):
-    """The chunk loop of `run_chunks`: every chunk's horizon in `segments` saved segments
-    (one: nothing saved but the chunk).
-
-    Three compiled functions, each traced once: start, advance (one segment's blocks),
-    finish (the whole records). The carry stays on the devices from segment to segment;
-    each segment's carry and records are fetched, written (atomically) and indexed
-    before the next starts, so a resumed chunk continues where it stopped.
-    """
-    n, n_dev, per_device, chunk_rows, n_chunks = _layout(batch, chunk_size)
-    expect = {"study_id": study_id, "n_rows": n, "chunk_rows": chunk_rows, "n_chunks": n_chunks,
-              "n_segments": segments}
-    book = ledger.Ledger.open(out_dir, expect, n_chunks)
-    todo = [i for i in range(n_chunks) if i not in book.done]
-    progress.note(out_dir, len(book.done), n_chunks, "chunks")
-    seg_before = len(book.done) * segments + sum(book.seg_done.values())
-    info = {"n_rows": n, "rows_per_device": per_device, "chunk_rows": chunk_rows,
-            "n_chunks": n_chunks, "n_segments": segments,
-            "blocks_per_segment": split.n_blocks // segments,
-            "chunks_done_before": len(book.done), "chunks_run": 0,
-            "segments_done_before": seg_before, "segments_run": 0, "n_devices": n_dev,
-            "traces": 0, "traces_by_fn": {"start": 0, "advance": 0, "finish": 0},
-            "compile_s": 0.0, "run_s": 0.0}
-    if not todo:
-        return _gather(out_dir, n_chunks, info, t_start)
-    st = _Stages(split, batch, shared, chunk_rows, segments, desc, info)
-    os.makedirs(os.path.join(out_dir, CHUNK_DIR), exist_ok=True)
-    from tqdm import tqdm
-    bar = tqdm(total=n_chunks * segments, initial=seg_before, desc=desc,
-               unit="chunk" if segments == 1 else "seg",
-               disable=quiet or not is_writer(), file=sys.stderr, dynamic_ncols=True)
-    t_run = time.perf_counter()
-
-    def tick():
-        info["segments_run"] += 1
-        rate = runs_per_second(info["segments_run"], chunk_rows, segments,
-                               time.perf_counter() - t_run)
-        bar.set_postfix(runs_per_s=f"{rate:.3g}")
-        bar.update(1)
-
-    for i in todo:
-        lo, hi = i * chunk_rows, min((i + 1) * chunk_rows, n)
-        out = _run_chunk(st, book, i, st.put(pad_rows(rows(batch, lo, hi), chunk_rows)),
-                         segments, tick, segment_delay)
-        if is_writer():
-            book.add_chunk(i, {key: v[: hi - lo] for key, v in out.items()}, segments)
-        info["chunks_run"] += 1
-        progress.note(out_dir, len(book.done), n_chunks, "chunks")
-        if chunk_delay:
-            time.sleep(chunk_delay)
-    bar.close()
-    info["run_s"] = time.perf_counter() - t_run
-    st.check(desc, info)
-    return _gather(out_dir, n_chunks, info, t_start)
-
-
-__all__ = ["atomic_write", "atomic_write_text", "atomic_write_json", "atomic_savez", "read_json",
-           "read_json_checked", "sha256_file", "remove_temp_files", "note", "progress",
-           "check_out_dir", "check_unlocked", "acquire_lock", "claim_out_dir", "release_locks",
-           "load_npz", "fingerprint", "add_distributed_arguments", "initialize_distributed",
-           "is_writer", "batch_mesh", "to_global", "to_host", "run_info", "TraceCounter",
-           "compile_once", "memory_bytes", "abstract", "rows", "pad_rows", "n_rows_of",
-           "TimeSplit", "whole_run", "check_segments", "run_chunks", "run_whole_batch",
-           "stop_on_exists", "summary",
-           "INDEX", "CHUNK_DIR"]
+__all__ = [
+    "atomic_write",
+    "atomic_write_text",
+    "atomic_write_json",
+    "atomic_savez",
+    "read_json",
+    "read_json_checked",
+    "sha256_file",
+    "remove_temp_files",
+    "note",
+    "progress",
+    "check_out_dir",
+    "check_unlocked",
+    "acquire_lock",
+    "claim_out_dir",
+    "release_locks",
+    "load_npz",
+    "fingerprint",
+    "add_distributed_arguments",
+    "initialize_distributed",
+    "is_writer",
+    "batch_mesh",
+    "to_global",
+    "to_host",
+    "run_info",
+    "TraceCounter",
+    "compile_once",
+    "memory_bytes",
+    "abstract",
+    "rows",
+    "pad_rows",
+    "n_rows_of",
+    "TimeSplit",
+    "whole_run",
+    "check_segments",
+    "run_chunks",
+    "run_whole_batch",
+    "stop_on_exists",
+    "summary",
+    "INDEX",
+    "CHUNK_DIR",
+]

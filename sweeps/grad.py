@@ -13,50 +13,50 @@ the gradient; optionally the parameters are tuned with an optax optimiser for K 
 config fragment. Where discrete rule decisions make the cost non-smooth, see
 docs/studies.md ("Gradients where the rule structure changes").
 """
+
 import argparse
 import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
-from gcjax import autodiff, loop
-from plants_jax.wind import WindParams
+from gcjax import autodiff
 from sweeps import controller_kinds, execution, grad_check, grad_tune, studies
 from sweeps.config import ConfigError, check_choice
+from sweeps.grad_eval import Evaluator, make_batch_eval
 from sweeps.study import chunked
 
 GRAD_SCHEMA = {
-    "controller": "g",                              # a kind in controller_kinds.BUILT
+    "controller": "g",  # a kind in controller_kinds.BUILT
     "params": ["g.alpha_init", "g.gamma", "g.nu"],  # dotted paths (a vector = every entry)
-    "cost": "ise",                 # ise (∫e² dt) | rmse | weighted (+ effort_weight ∫u² dt)
+    "cost": "ise",  # ise (∫e² dt) | rmse | weighted (+ effort_weight ∫u² dt)
     "effort_weight": 0.0,
     "references": ["sine1"],
-    "seeds": 1,                    # wind keys
-    "mode": "auto",                # forward | reverse | auto (forward up to 4 parameters)
-    "checkpoint": True,            # rematerialise blocks under reverse mode
-    "block": 0,                    # steps per block (= record stride); 0: ≈ sqrt(horizon)
-    "fd": True,                    # central finite-difference check
-    "fd_rel_step": 0.0,            # h_j = fd_rel_step · max(|θ_j|, fd_floor); 0: eps^(1/3)
+    "seeds": 1,  # wind keys
+    "mode": "auto",  # forward | reverse | auto (forward up to 4 parameters)
+    "checkpoint": True,  # rematerialise blocks under reverse mode
+    "block": 0,  # steps per block (= record stride); 0: ≈ sqrt(horizon)
+    "fd": True,  # central finite-difference check
+    "fd_rel_step": 0.0,  # h_j = fd_rel_step · max(|θ_j|, fd_floor); 0: eps^(1/3)
     "fd_floor": 1e-2,
-    "fd_tol": 1e-4,                # relative error accepted by the check
-    "timing": True,                # time one forward and one gradient evaluation
-    "tune_steps": 0,               # K optimiser steps (0: gradient and check only)
-    "optimizer": "adam",           # adam | sgd | adamw | rmsprop
-    "learning_rate": 1e-2,         # in units of each parameter's scale (see docs/studies.md)
+    "fd_tol": 1e-4,  # relative error accepted by the check
+    "timing": True,  # time one forward and one gradient evaluation
+    "tune_steps": 0,  # K optimiser steps (0: gradient and check only)
+    "optimizer": "adam",  # adam | sgd | adamw | rmsprop
+    "learning_rate": 1e-2,  # in units of each parameter's scale (see docs/studies.md)
     "line_search": "backtracking",  # backtracking: accept a step only if the cost drops | none
-    "max_backtracks": 4,           # halvings of the optimiser's step tried per tuning step
+    "max_backtracks": 4,  # halvings of the optimiser's step tried per tuning step
 }
 SCHEMA = studies.base_schema(("grad", GRAD_SCHEMA))
 SCHEMA["execution"] = {**studies.EXECUTION_SCHEMA, "x64": True}
 COSTS = ("ise", "rmse", "weighted")
 OPTIMIZERS = ("adam", "sgd", "adamw", "rmsprop")
 LINE_SEARCHES = ("backtracking", "none")
+
 
 def block_size(steps: int, block: int) -> tuple[int, int]:
     """(steps, block): `block` steps per checkpointed block, a divisor of `steps`.
@@ -67,20 +67,27 @@ def block_size(steps: int, block: int) -> tuple[int, int]:
     if block:
         m = block
         if isinstance(m, bool) or not isinstance(m, int) or m < 1 or m > steps or steps % m:
-            raise ConfigError(f"config key grad.block = {block!r}: must be 0 (pick one) or a "
-                              f"divisor of the horizon's {steps} steps")
+            raise ConfigError(
+                f"config key grad.block = {block!r}: must be 0 (pick one) or a "
+                f"divisor of the horizon's {steps} steps"
+            )
         return steps, m
     divisors = [d for d in range(1, steps + 1) if steps % d == 0]
     m = min(divisors, key=lambda d: (d + steps // d, d))
     return steps, m
 
 
-def plan(cfg: dict[str, Any]
-         ) -> tuple[studies.Setup, list[studies.ParamPath], np.ndarray, np.ndarray]:
+def plan(
+    cfg: dict[str, Any],
+) -> tuple[studies.Setup, list[studies.ParamPath], np.ndarray, np.ndarray]:
     """(setup, entries [scalar ParamPaths], theta0 [P], scales [P]) of the grad section."""
     gcfg = cfg["grad"]
-    for key, allowed in (("cost", COSTS), ("optimizer", OPTIMIZERS),
-                         ("line_search", LINE_SEARCHES), ("mode", autodiff.MODES)):
+    for key, allowed in (
+        ("cost", COSTS),
+        ("optimizer", OPTIMIZERS),
+        ("line_search", LINE_SEARCHES),
+        ("mode", autodiff.MODES),
+    ):
         check_choice(f"grad.{key}", gcfg[key], allowed)
     for key in ("fd_floor", "fd_tol", "learning_rate"):
         if not gcfg[key] > 0:
@@ -88,8 +95,9 @@ def plan(cfg: dict[str, Any]
     if gcfg["fd_rel_step"] < 0:
         raise ConfigError(f"config key grad.fd_rel_step = {gcfg['fd_rel_step']!r}: must be >= 0")
     if gcfg["effort_weight"] < 0:
-        raise ConfigError(f"config key grad.effort_weight = {gcfg['effort_weight']!r}: "
-                          f"must be >= 0")
+        raise ConfigError(
+            f"config key grad.effort_weight = {gcfg['effort_weight']!r}: must be >= 0"
+        )
     for key in ("seeds", "tune_steps", "block", "max_backtracks"):
         v = gcfg[key]
         lo = 1 if key == "seeds" else 0
@@ -108,52 +116,11 @@ def plan(cfg: dict[str, Any]
         studies.check_path(setup, p, f"grad.params[{i}]")
         for e in studies.entries(setup, p):
             if e in ents:
-                raise ConfigError(f"config key grad.params[{i}] = {text!r}: names "
-                                  f"{e.text} twice")
+                raise ConfigError(f"config key grad.params[{i}] = {text!r}: names {e.text} twice")
             ents.append(e)
     theta0 = np.asarray([studies.base_value(setup, e) for e in ents])
     scales = np.maximum(np.abs(theta0), gcfg["fd_floor"])
     return setup, ents, theta0, scales
-
-
-def cost_of(trace: loop.Trace, dt: float, kind: str, weight: float) -> jax.Array:
-    """One run's cost, summed over channels (rmse: averaged)."""
-    ise = jnp.sum(trace.sum_e2) * dt
-    if kind == "ise":
-        return ise
-    if kind == "rmse":
-        return jnp.mean(jnp.sqrt(trace.sum_e2 / trace.n_steps))
-    return ise + weight * jnp.sum(trace.sum_u2) * dt
-
-
-def make_batch_eval(setup: studies.Setup, ents: list[studies.ParamPath], sim: loop.Simulator,
-                    cost_kind: str, weight: float, wind_params: WindParams
-                    ) -> Callable[..., tuple[jax.Array, dict[str, jax.Array]]]:
-    """`batch_eval(θ, runs, shared) -> (Σ weight · cost, per-run structure)`.
-
-    The structure (recorded rule counts and saturation flags; for the G-controller its
-    counters and final rule slots: active mask and win counts) tells whether the
-    discrete decisions of two runs were the same; the gradient ignores it.
-    """
-    with_rules = controller_kinds.REGISTRY[setup.kind].learns
-
-    def one(theta, ref, key, shared):
-        pp, cp, noise = shared
-        sc = loop.Scenario(ref, wind_params, key, noise)
-        pp, cp, sc = studies.apply_paths(ents, theta, pp, cp, sc)
-        tr = sim(pp, cp, sc)
-        sig = {"n_rules": tr.n_rules, "saturated": tr.saturated}
-        if with_rules:
-            st = tr.ctrl_state
-            sig.update(counters=jnp.stack([getattr(st, c) for c in studies.G_COUNTERS], -1),
-                       active=st.active, count=st.count)
-        return cost_of(tr, setup.dt, cost_kind, weight), sig
-
-    def batch_eval(theta, batch, shared):
-        c, sig = jax.vmap(one, in_axes=(None, 0, 0, None))(theta, batch["ref"], batch["key"],
-                                                           shared)
-        return jnp.sum(batch["weight"] * c), sig
-    return batch_eval
 
 
 def _runs(cfg, setup, gcfg):
@@ -162,59 +129,7 @@ def _runs(cfg, setup, gcfg):
     ref_params = [studies.reference_params(setup, r, f"grad.references ({r})") for r in refs]
     keys = studies.keys(cfg["experiment"]["seed"], S)
     i_ref, i_seed = np.unravel_index(np.arange(len(refs) * S), (len(refs), S))
-    return refs, {"ref": studies.stack_host([ref_params[i] for i in i_ref]),
-                  "key": keys[i_seed]}
-
-
-class Evaluator:
-    """The study's runs in fixed-size chunks (padded, weight 0) through two functions
-    compiled once: value-and-gradient of the summed cost, and the forward (summed cost
-    and per-run structure). Sums over chunks are divided by the number of runs."""
-
-    def __init__(self, batch_eval, runs, shared, chunk_size, dtype, n_params, forward=True,
-                 mode="reverse"):
-        n = execution.n_rows_of(runs)
-        n_dev = jax.device_count()
-        c = min(int(chunk_size), n) * n_dev          # rows per device x devices
-        self.n, self.n_chunks = n, int(math.ceil(n / c))
-        padded = execution.pad_rows(runs, self.n_chunks * c)
-        padded["weight"] = (np.arange(self.n_chunks * c) < n).astype(dtype)
-        mesh = execution.batch_mesh()
-        row = NamedSharding(mesh, PartitionSpec("batch"))
-        self.rep = NamedSharding(mesh, PartitionSpec())
-        self.dtype, self.mode = dtype, mode
-        first = execution.rows(padded, 0, c)
-        ex = (jax.ShapeDtypeStruct((n_params,), dtype, sharding=self.rep),
-              execution.abstract(first, row), execution.abstract(shared, self.rep))
-        self.vg, self.vg_count, self.t_compile_grad = execution.compile_once(
-            autodiff.value_and_grad(lambda *a: batch_eval(*a)[0], mode), ex,
-            (self.rep, row, self.rep),
-            self.rep, name="grad")
-        self.fwd, self.fwd_count, self.t_compile_fwd = None, execution.TraceCounter(), 0.0
-        if forward:
-            self.fwd, self.fwd_count, self.t_compile_fwd = execution.compile_once(
-                batch_eval, ex, (self.rep, row, self.rep), (self.rep, row), name="forward")
-        self.chunks = [jax.tree_util.tree_map(lambda x: execution.to_global(x, row),
-                                              execution.rows(padded, i * c, (i + 1) * c))
-                       for i in range(self.n_chunks)]
-        self.shared = jax.tree_util.tree_map(lambda x: execution.to_global(x, self.rep), shared)
-
-    def _theta(self, theta):
-        return execution.to_global(np.asarray(theta, self.dtype), self.rep)
-
-    def value_and_grad(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        th = self._theta(theta)
-        outs = [self.vg(th, ch, self.shared) for ch in self.chunks]
-        outs = execution.to_host(outs)
-        value = sum(float(v) for v, _ in outs) / self.n
-        return value, np.sum([g for _, g in outs], axis=0) / self.n
-
-    def forward(self, theta: np.ndarray) -> tuple[float, dict[str, np.ndarray]]:
-        th = self._theta(theta)
-        outs = execution.to_host([self.fwd(th, ch, self.shared) for ch in self.chunks])
-        value = sum(float(v) for v, _ in outs) / self.n
-        sig = {k: np.concatenate([s[k] for _, s in outs])[: self.n] for k in outs[0][1]}
-        return value, sig
+    return refs, {"ref": studies.stack_host([ref_params[i] for i in i_ref]), "key": keys[i_seed]}
 
 
 def _best_time(fn, repeats=3):
@@ -233,26 +148,48 @@ def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
     setup, ents, theta0, scales = plan(cfg)
     studies.validate_point(setup, grad_tune.as_point(ents, theta0), "grad.params (base values)")
     refs, runs = _runs(cfg, setup, cfg["grad"])
-    return {"setup": setup, "ents": ents, "theta0": theta0, "scales": scales, "refs": refs,
-            "runs": runs, "wind_params": studies.scenario_wind(cfg)}
+    return {
+        "setup": setup,
+        "ents": ents,
+        "theta0": theta0,
+        "scales": scales,
+        "refs": refs,
+        "runs": runs,
+        "wind_params": studies.scenario_wind(cfg),
+    }
 
 
 def _gradient_rows(ev, ents, theta0, scales, g, gcfg, dtype, quiet):
     """One row per entry (path, value, gradient; with `grad.fd` its central differences
     and status), the FD base cost and the FD time (None without the check)."""
     if not gcfg["fd"]:
-        return ([{"path": e.text, "value": float(theta0[j]), "grad": float(g[j])}
-                 for j, e in enumerate(ents)], None, None)
+        return (
+            [
+                {"path": e.text, "value": float(theta0[j]), "grad": float(g[j])}
+                for j, e in enumerate(ents)
+            ],
+            None,
+            None,
+        )
     g_scale = float(np.max(np.abs(g))) if g.size else 0.0
     t_fd = time.perf_counter()
     h = grad_check.fd_steps(theta0, scales, gcfg["fd_rel_step"])
     fds, base_cost = grad_check.fd_check(ev, theta0.astype(dtype), h, quiet)
     rows = []
     for j, e in enumerate(ents):
-        rel, status = grad_check.classify(g[j], fds[j]["fd"], fds[j]["fd_half"],
-                                          fds[j]["structure_same"], gcfg["fd_tol"], g_scale)
-        rows.append({"path": e.text, "value": float(theta0[j]), "grad": float(g[j]),
-                     **fds[j], "rel_err": float(rel), "status": status})
+        rel, status = grad_check.classify(
+            g[j], fds[j]["fd"], fds[j]["fd_half"], fds[j]["structure_same"], gcfg["fd_tol"], g_scale
+        )
+        rows.append(
+            {
+                "path": e.text,
+                "value": float(theta0[j]),
+                "grad": float(g[j]),
+                **fds[j],
+                "rel_err": float(rel),
+                "status": status,
+            }
+        )
     return rows, base_cost, time.perf_counter() - t_fd
 
 
@@ -261,13 +198,18 @@ def _tuned(gcfg, ents, thetas, losses, t_tune):
     rough where rule decisions move; under the backtracking line search, whose losses
     never rise, the last one)."""
     best = int(np.argmin(losses))
-    return {"steps": int(gcfg["tune_steps"]), "optimizer": gcfg["optimizer"],
-            "learning_rate": gcfg["learning_rate"], "line_search": gcfg["line_search"],
-            "losses": losses.tolist(),
-            "best_step": best, "best_loss": float(losses[best]),
-            "theta": {e.text: float(v) for e, v in zip(ents, thetas[best])},
-            "theta_last": {e.text: float(v) for e, v in zip(ents, thetas[-1])},
-            "tune_s": t_tune}
+    return {
+        "steps": int(gcfg["tune_steps"]),
+        "optimizer": gcfg["optimizer"],
+        "learning_rate": gcfg["learning_rate"],
+        "line_search": gcfg["line_search"],
+        "losses": losses.tolist(),
+        "best_step": best,
+        "best_loss": float(losses[best]),
+        "theta": {e.text: float(v) for e, v in zip(ents, thetas[best])},
+        "theta_last": {e.text: float(v) for e, v in zip(ents, thetas[-1])},
+        "tune_s": t_tune,
+    }
 
 
 def _write_tables(study, setup, ents, rows, tuned, thetas):
@@ -277,19 +219,26 @@ def _write_tables(study, setup, ents, rows, tuned, thetas):
     studies.write_csv(os.path.join(out, "gradient.csv"), cols)
     if tuned is None:
         return
-    studies.write_csv(os.path.join(out, "loss.csv"),
-                      {"step": np.arange(len(tuned["losses"])),
-                       "loss": np.asarray(tuned["losses"]),
-                       **{e.text: thetas[:, j] for j, e in enumerate(ents)}})
+    studies.write_csv(
+        os.path.join(out, "loss.csv"),
+        {
+            "step": np.arange(len(tuned["losses"])),
+            "loss": np.asarray(tuned["losses"]),
+            **{e.text: thetas[:, j] for j, e in enumerate(ents)},
+        },
+    )
     best = tuned["best_step"]
-    header = [f"tuned by `python -m sweeps grad` ({tuned['steps']} {tuned['optimizer']} "
-              f"steps, learning rate {tuned['learning_rate']}, line search "
-              f"{tuned['line_search']}, cost {gcfg['cost']})",
-              f"the best iterate (step {best}): loss {tuned['losses'][0]:.6g} -> "
-              f"{tuned['best_loss']:.6g} (last step {tuned['losses'][-1]:.6g})",
-              "paste into a config (values apply to every channel)"]
-    execution.atomic_write_text(os.path.join(out, "tuned.toml"),
-                                grad_tune.fragment(setup, ents, thetas[best], header))
+    header = [
+        f"tuned by `python -m sweeps grad` ({tuned['steps']} {tuned['optimizer']} "
+        f"steps, learning rate {tuned['learning_rate']}, line search "
+        f"{tuned['line_search']}, cost {gcfg['cost']})",
+        f"the best iterate (step {best}): loss {tuned['losses'][0]:.6g} -> "
+        f"{tuned['best_loss']:.6g} (last step {tuned['losses'][-1]:.6g})",
+        "paste into a config (values apply to every channel)",
+    ]
+    execution.atomic_write_text(
+        os.path.join(out, "tuned.toml"), grad_tune.fragment(setup, ents, thetas[best], header)
+    )
     if studies.plots_enabled(study):
         plot_loss(out, tuned["losses"], gcfg["cost"])
 
@@ -301,15 +250,39 @@ def _evaluator(study, pl):
     shared = (setup.plant_params, setup.ctrl_params, np.zeros((len(setup.channels),), dtype))
     mode = autodiff.pick(gcfg["mode"], len(pl["ents"]))
     sim = studies.simulator(setup, checkpoint=gcfg["checkpoint"] and mode == "reverse")
-    batch_eval = make_batch_eval(setup, pl["ents"], sim, gcfg["cost"], gcfg["effort_weight"],
-                                 pl["wind_params"])
+    batch_eval = make_batch_eval(
+        setup, pl["ents"], sim, gcfg["cost"], gcfg["effort_weight"], pl["wind_params"]
+    )
     need_fwd = gcfg["fd"] or gcfg["timing"] or gcfg["tune_steps"] > 0
-    return Evaluator(batch_eval, pl["runs"], shared, cfg["execution"]["chunk_size"], dtype,
-                     len(pl["ents"]), forward=need_fwd, mode=mode), dtype
+    return Evaluator(
+        batch_eval,
+        pl["runs"],
+        shared,
+        cfg["execution"]["chunk_size"],
+        dtype,
+        len(pl["ents"]),
+        forward=need_fwd,
+        mode=mode,
+    ), dtype
 
 
-def run_study(study: studies.Opened, quiet: bool = False,
-              chunk_delay: float = 0.0) -> dict[str, Any] | None:
+def _timed_gradient(ev, theta0, timing):
+    """(cost, gradient, forward cost, forward time, gradient time) at θ0; without `timing`
+    one gradient call, timed, and no forward."""
+    value_f = t_forward = None
+    if timing:  # best of 3 after a warm-up: other jobs share the machine
+        value_f, t_forward = _best_time(lambda: ev.forward(theta0)[0])
+        (value, g), t_grad = _best_time(lambda: ev.value_and_grad(theta0))
+    else:
+        tg = time.perf_counter()
+        value, g = ev.value_and_grad(theta0)
+        t_grad = time.perf_counter() - tg
+    return value, g, value_f, t_forward, t_grad
+
+
+def run_study(
+    study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0
+) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     gcfg = study.cfg["grad"]
     pl = study.plan if study.plan is not None else prepare(study.cfg)
@@ -317,40 +290,49 @@ def run_study(study: studies.Opened, quiet: bool = False,
     ev, dtype = _evaluator(study, pl)
     mem = ev.vg.memory_analysis()
     mem_fwd = ev.fwd.memory_analysis() if ev.fwd is not None else None
-    value_f = t_forward = None
-    if gcfg["timing"]:        # best of 3 after a warm-up: other jobs share the machine
-        value_f, t_forward = _best_time(lambda: ev.forward(theta0)[0])
-        (value, g), t_grad = _best_time(lambda: ev.value_and_grad(theta0))
-    else:
-        tg = time.perf_counter()
-        value, g = ev.value_and_grad(theta0)
-        t_grad = time.perf_counter() - tg
+    value, g, value_f, t_forward, t_grad = _timed_gradient(ev, theta0, gcfg["timing"])
     rows, base_cost, t_fd = _gradient_rows(ev, ents, theta0, scales, g, gcfg, dtype, quiet)
     tuned = thetas = None
     if gcfg["tune_steps"] > 0:
-        thetas, losses, t_tune = grad_tune.tune(study, setup, ents, theta0, scales, ev, quiet,
-                                                step_delay=chunk_delay)
+        thetas, losses, t_tune = grad_tune.tune(
+            study, setup, ents, theta0, scales, ev, quiet, step_delay=chunk_delay
+        )
         tuned = _tuned(gcfg, ents, thetas, losses, t_tune)
     if not execution.is_writer():
         return None
     _write_tables(study, setup, ents, rows, tuned, thetas)
     results = {
-        "cost": gcfg["cost"], "value": value, "value_forward": value_f,
-        "value_fd_base": base_cost, "gradient": rows, "horizon_steps": setup.horizon_steps,
-        "block": setup.record_every, "checkpoint": gcfg["checkpoint"],
-        "mode": ev.mode, "references": pl["refs"],
+        "cost": gcfg["cost"],
+        "value": value,
+        "value_forward": value_f,
+        "value_fd_base": base_cost,
+        "gradient": rows,
+        "horizon_steps": setup.horizon_steps,
+        "block": setup.record_every,
+        "checkpoint": gcfg["checkpoint"],
+        "mode": ev.mode,
+        "references": pl["refs"],
         "seeds": gcfg["seeds"],
-        "memory_bytes": {"grad_temp": int(mem.temp_size_in_bytes),
-                         "grad_argument": int(mem.argument_size_in_bytes),
-                         "forward_temp": int(mem_fwd.temp_size_in_bytes) if mem_fwd else None},
+        "memory_bytes": {
+            "grad_temp": int(mem.temp_size_in_bytes),
+            "grad_argument": int(mem.argument_size_in_bytes),
+            "forward_temp": int(mem_fwd.temp_size_in_bytes) if mem_fwd else None,
+        },
         "grad_over_forward": t_grad / t_forward if t_forward else None,
         "tuned": tuned,
         "fd_all_ok": (all(r["status"] == "ok" for r in rows) if gcfg["fd"] else None),
     }
-    timings = {"compile_grad": ev.t_compile_grad, "compile_forward": ev.t_compile_fwd,
-               "forward": t_forward, "grad": t_grad, "fd": t_fd, "wall": time.perf_counter() - t0}
-    studies.write_summary(study, "grad", results, timings,
-                          {"grad": ev.vg_count.count, "forward": ev.fwd_count.count})
+    timings = {
+        "compile_grad": ev.t_compile_grad,
+        "compile_forward": ev.t_compile_fwd,
+        "forward": t_forward,
+        "grad": t_grad,
+        "fd": t_fd,
+        "wall": time.perf_counter() - t0,
+    }
+    studies.write_summary(
+        study, "grad", results, timings, {"grad": ev.vg_count.count, "forward": ev.fwd_count.count}
+    )
     results["timings"] = timings
     return results
 
@@ -370,30 +352,40 @@ def plot_loss(out_dir: Path | str, losses: list[float], cost: str) -> None:
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     """The gradient beside its finite difference, one line per entry."""
-    lines = [f"{'parameter':18s} {'value':>12s} {'gradient':>14s} {'central FD':>14s} "
-             f"{'rel. err':>9s}  status"]
+    lines = [
+        f"{'parameter':18s} {'value':>12s} {'gradient':>14s} {'central FD':>14s} "
+        f"{'rel. err':>9s}  status"
+    ]
     for r in rows:
         fd, rel = r.get("fd"), r.get("rel_err")
         fd_s = f"{fd:14.7g}" if fd is not None else " " * 14
         rel_s = f"{rel:9.2e}" if rel is not None else " " * 9
-        lines.append(f"{r['path']:18s} {r['value']:12.6g} {r['grad']:14.7g} {fd_s} {rel_s}  "
-                     f"{r.get('status', '')}")
+        lines.append(
+            f"{r['path']:18s} {r['value']:12.6g} {r['grad']:14.7g} {fd_s} {rel_s}  "
+            f"{r.get('status', '')}"
+        )
     return "\n".join(lines)
 
 
 def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
-    print(f"grad: cost {results['cost']} = {results['value']:.8g} over "
-          f"{results['horizon_steps']} steps (blocks of {results['block']}, "
-          f"{results['mode']} mode) -> {study.out_dir}")
+    print(
+        f"grad: cost {results['cost']} = {results['value']:.8g} over "
+        f"{results['horizon_steps']} steps (blocks of {results['block']}, "
+        f"{results['mode']} mode) -> {study.out_dir}"
+    )
     print(format_table(results["gradient"]))
     ratio = results["grad_over_forward"]
-    print(f"gradient / forward time: {'-' if ratio is None else f'{ratio:.2f}'}; "
-          f"gradient temp memory {results['memory_bytes']['grad_temp'] / 2**20:.3f} MiB")
+    print(
+        f"gradient / forward time: {'-' if ratio is None else f'{ratio:.2f}'}; "
+        f"gradient temp memory {results['memory_bytes']['grad_temp'] / 2**20:.3f} MiB"
+    )
     if results["tuned"]:
         t = results["tuned"]
-        print(f"tuned {t['steps']} steps: loss {t['losses'][0]:.6g} -> best "
-              f"{t['best_loss']:.6g} at step {t['best_step']}, last {t['losses'][-1]:.6g} "
-              f"(tuned.toml: the best)")
+        print(
+            f"tuned {t['steps']} steps: loss {t['losses'][0]:.6g} -> best "
+            f"{t['best_loss']:.6g} at step {t['best_step']}, last {t['losses'][-1]:.6g} "
+            f"(tuned.toml: the best)"
+        )
 
 
 STUDY = chunked("grad", SCHEMA, prepare, run_study, _report, segments=False)

@@ -13,7 +13,7 @@ import numpy as np
 from sweeps import execution
 
 if TYPE_CHECKING:  # sweeps.grad imports this module
-    from sweeps.grad import Evaluator
+    from sweeps.grad_eval import Evaluator
 
 
 def fd_steps(theta0: np.ndarray, scales: np.ndarray, rel: float) -> np.ndarray:

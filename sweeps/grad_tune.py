@@ -2,6 +2,7 @@
 into each field's bounds, with an optional backtracking line search, resumable step by
 step; the tuned values as a config fragment.
 """
+
 import math
 import os
 import time
@@ -13,14 +14,15 @@ import numpy as np
 
 from sweeps import controller_kinds, execution, studies
 
-if TYPE_CHECKING:                 # sweeps.grad imports this module
-    from sweeps.grad import Evaluator
+if TYPE_CHECKING:  # sweeps.grad imports this module
+    from sweeps.grad_eval import Evaluator
 
-ARMIJO_C = 1e-4      # sufficient decrease: c(θ') <= c(θ) + ARMIJO_C · ∇c·(θ' - θ)
+ARMIJO_C = 1e-4  # sufficient decrease: c(θ') <= c(θ) + ARMIJO_C · ∇c·(θ' - θ)
 
 
-def project(setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarray,
-            where: str) -> np.ndarray:
+def project(
+    setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarray, where: str
+) -> np.ndarray:
     """Clip θ into each field's box (open ends nudged inside), α_init into
     [alpha_min, alpha_max]; then check the point with the components' validators."""
     out = theta.copy()
@@ -44,8 +46,7 @@ def project(setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarr
     return out
 
 
-def as_point(ents: list[studies.ParamPath],
-             theta: np.ndarray) -> dict[studies.ParamPath, float]:
+def as_point(ents: list[studies.ParamPath], theta: np.ndarray) -> dict[studies.ParamPath, float]:
     """{ParamPath: value} for validation; entries of one vector field stay separate paths."""
     return {e: float(v) for e, v in zip(ents, theta)}
 
@@ -83,7 +84,8 @@ def _restore(path, opt, theta0, K):
         step = int(z["step"])
         phi = jnp.asarray(z["phi"])
         state = jax.tree_util.tree_unflatten(
-            treedef, [jnp.asarray(z[f"leaf{i}"]) for i in range(len(leaves))])
+            treedef, [jnp.asarray(z[f"leaf{i}"]) for i in range(len(leaves))]
+        )
         losses, thetas = list(z["losses"]), [t for t in z["thetas"]]
         if phi.shape != np.shape(theta0) or not 0 <= step <= K or len(thetas) != step + 1:
             raise ValueError("tuning state of another shape")
@@ -97,16 +99,60 @@ def _save(path, step, phi, state, losses, thetas):
     """Write the tuning state after a step (atomic; the writer process only)."""
     if execution.is_writer():
         leaves = jax.tree_util.tree_leaves(state)
-        execution.atomic_savez(path, {"step": np.asarray(step), "phi": np.asarray(phi),
-                                      "losses": np.asarray(losses),
-                                      "thetas": np.asarray(thetas),
-                                      **{f"leaf{i}": np.asarray(x)
-                                         for i, x in enumerate(leaves)}})
+        execution.atomic_savez(
+            path,
+            {
+                "step": np.asarray(step),
+                "phi": np.asarray(phi),
+                "losses": np.asarray(losses),
+                "thetas": np.asarray(thetas),
+                **{f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)},
+            },
+        )
 
 
-def tune(study: studies.Opened, setup: studies.Setup, ents: list[studies.ParamPath],
-         theta0: np.ndarray, scales: np.ndarray, ev: "Evaluator", quiet: bool,
-         step_delay: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
+def _step(setup, ents, theta0, scales, sc, ev, opt, phi, state, step, n_max):
+    """Tuning step `step` + 1 from φ: (θ', c(θ') or None, c(θ), optimiser state). With
+    `n_max` (not None) the optimiser's update is a direction `_backtrack` searches along,
+    which also gives c(θ'); without, θ' is φ + update, projected (c(θ') not computed)."""
+    import optax
+
+    theta = theta0 + np.asarray(phi) * scales
+    loss, g = ev.value_and_grad(theta)
+    g_phi = jnp.asarray(g) * sc
+    updates, state = opt.update(g_phi, state, phi)
+    where = f"grad tuning step {step + 1}"
+    if n_max is not None:
+        theta_new, c_new = _backtrack(
+            setup,
+            ents,
+            theta0,
+            scales,
+            ev,
+            theta,
+            loss,
+            np.asarray(g_phi),
+            np.asarray(updates),
+            n_max,
+            where,
+        )
+    else:
+        phi_new = optax.apply_updates(phi, updates)
+        theta_new = project(setup, ents, theta0 + np.asarray(phi_new) * scales, where)
+        c_new = None
+    return theta_new, c_new, loss, state
+
+
+def tune(
+    study: studies.Opened,
+    setup: studies.Setup,
+    ents: list[studies.ParamPath],
+    theta0: np.ndarray,
+    scales: np.ndarray,
+    ev: "Evaluator",
+    quiet: bool,
+    step_delay: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """K optimiser steps on φ = (θ - θ0) / scale, projected after each step, the state
     saved after every step (atomic), so an interrupted tuning resumes where it stopped.
 
@@ -118,6 +164,7 @@ def tune(study: studies.Opened, setup: studies.Setup, ents: list[studies.ParamPa
     """
     import optax
     from tqdm import tqdm
+
     gcfg = study.cfg["grad"]
     K = gcfg["tune_steps"]
     search = gcfg.get("line_search", "none") == "backtracking"
@@ -127,23 +174,15 @@ def tune(study: studies.Opened, setup: studies.Setup, ents: list[studies.ParamPa
     step, phi, state, losses, thetas = _restore(path, opt, theta0, K)
     pending = None
     execution.progress.note(study.out_dir, step, K, "tuning steps")
-    bar = tqdm(total=K, initial=step, desc="tune", unit="step", disable=quiet or not
-               execution.is_writer())
+    bar = tqdm(
+        total=K, initial=step, desc="tune", unit="step", disable=quiet or not execution.is_writer()
+    )
     sc = jnp.asarray(scales)
     t0 = time.perf_counter()
     while step < K:
-        theta = theta0 + np.asarray(phi) * scales
-        loss, g = ev.value_and_grad(theta)
-        g_phi = jnp.asarray(g) * sc
-        updates, state = opt.update(g_phi, state, phi)
-        where = f"grad tuning step {step + 1}"
-        if search:
-            theta_new, pending = _backtrack(setup, ents, theta0, scales, ev, theta, loss,
-                                            np.asarray(g_phi), np.asarray(updates), n_max,
-                                            where)
-        else:
-            phi_new = optax.apply_updates(phi, updates)
-            theta_new = project(setup, ents, theta0 + np.asarray(phi_new) * scales, where)
+        theta_new, pending, loss, state = _step(
+            setup, ents, theta0, scales, sc, ev, opt, phi, state, step, n_max if search else None
+        )
         phi = jnp.asarray((theta_new - theta0) / scales)
         losses.append(loss)
         thetas.append(theta_new)
@@ -160,8 +199,9 @@ def tune(study: studies.Opened, setup: studies.Setup, ents: list[studies.ParamPa
     return np.asarray(thetas), np.asarray(losses_all), time.perf_counter() - t0
 
 
-def fragment(setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarray,
-             header: list[str]) -> str:
+def fragment(
+    setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndarray, header: list[str]
+) -> str:
     """A TOML fragment with the tuned values (full vectors for vector fields)."""
     sections = {**{n: f"{n}.params" for n in controller_kinds.BUILT}, "plant": "plant"}
     fields = {}
@@ -184,8 +224,7 @@ def fragment(setup: studies.Setup, ents: list[studies.ParamPath], theta: np.ndar
         for (s, f), arr in fields.items():
             if s != sec:
                 continue
-            val = (f"[{', '.join(repr(float(x)) for x in arr)}]" if arr.ndim
-                   else repr(float(arr)))
+            val = f"[{', '.join(repr(float(x)) for x in arr)}]" if arr.ndim else repr(float(arr))
             lines.append(f"{f} = {val}")
         lines.append("")
     return "\n".join(lines)

@@ -23,6 +23,7 @@ several channels the end of lowest mean cost is the start of a last pass in whic
 each channel tries every end's values for itself and keeps its own best, kept if it
 lowers the mean cost.
 """
+
 import itertools
 import math
 from collections.abc import Sequence
@@ -63,12 +64,14 @@ def set_values(params: Any, axes: Sequence[Axis], values: jax.Array) -> Any:
     return params
 
 
-def make_cost(plant: plants_jax.Plant, controller: Controller, pp: Any, steps: int, dt: float,
-              n_sub: int = 1) -> Callable[[Sequence[Axis]], Callable[..., jax.Array]]:
+def make_cost(
+    plant: plants_jax.Plant, controller: Controller, pp: Any, steps: int, dt: float, n_sub: int = 1
+) -> Callable[[Sequence[Axis]], Callable[..., jax.Array]]:
     """jit(cost(base_params, values[G, n_ch, d], scenarios) -> [G, n_ch]) for `axes` set
     later through `set_values` (the axes are static: one compile per law)."""
-    sim = setups.flight(plant, controller, horizon_steps=steps, dt=dt, n_sub=n_sub,
-                        record_every=steps)
+    sim = setups.flight(
+        plant, controller, horizon_steps=steps, dt=dt, n_sub=n_sub, record_every=steps
+    )
 
     def build(axes):
         def one(base, values, sc):
@@ -77,7 +80,9 @@ def make_cost(plant: plants_jax.Plant, controller: Controller, pp: Any, steps: i
             r = loop.rmse(tr)
             r = jnp.where(tr.diverged[:, None] | ~jnp.isfinite(r), jnp.inf, r)
             return jnp.mean(r, axis=0)
+
         return jax.jit(jax.vmap(one, in_axes=(None, 0, None)))
+
     return build
 
 
@@ -103,32 +108,54 @@ def _round(fly, best, best_cost, mult, n, keep=1):
     grids, the first one the new best (see `tune`)."""
     n_ch, d = best.shape
     if n_ch == 1:
-        grid = best[None] * mult[:, None, :]                              # [G, 1, d]
+        grid = best[None] * mult[:, None, :]  # [G, 1, d]
         costs = fly(grid)[:, 0]
         rows = _separated(costs, n, d, keep)
         if not costs[rows[0]] < best_cost[0]:
             return best, best_cost, [(best, best_cost)]
-        starts = [(grid[i].copy(), costs[i:i + 1].copy()) for i in rows]
+        starts = [(grid[i].copy(), costs[i : i + 1].copy()) for i in rows]
         return starts[0][0], starts[0][1], starts
     best, picks = best.copy(), []
     for c in range(n_ch):
-        grid = np.repeat(best[None], len(mult) + 1, axis=0)              # [G + 1, n_ch, d]
-        grid[:-1, c] = best[c][None] * mult                              # the last: incumbent
+        grid = np.repeat(best[None], len(mult) + 1, axis=0)  # [G + 1, n_ch, d]
+        grid[:-1, c] = best[c][None] * mult  # the last: incumbent
         costs = fly(grid)
         i = int(np.argmin(costs[:, c]))
         picks.append([grid[j, c] for j in _separated(costs[:-1, c], n, d, keep)])
         best[c] = grid[i, c]
-        best_cost = costs[i]           # every channel's cost at the new combination
+        best_cost = costs[i]  # every channel's cost at the new combination
     more = max(len(v) for v in picks)
     starts = [(best, best_cost)] + [
         (np.stack([v[min(k, len(v) - 1)] for v in picks]), np.full((n_ch,), np.inf))
-        for k in range(1, more)]
+        for k in range(1, more)
+    ]
     return best, best_cost, starts
 
 
-def tune(cost_fn: Callable[..., jax.Array], base: Any, axes: Sequence[Axis], scenarios: Any,
-         points: int, rounds: int, shrink: float, say: Callable[..., Any] | None = None,
-         name: str = "", starts: int = 1) -> tuple[np.ndarray, np.ndarray, int]:
+def _multipliers(axes, n, rounds, shrink):
+    """Each round's grid [G, d] of multipliers of the centre: n log-spaced points an axis
+    over ± its span in decades, the span divided by `shrink` after each round."""
+    span = np.array([a.span for a in axes], float)
+    mults = []
+    for _ in range(rounds):
+        steps = np.stack([np.logspace(-s, s, n) for s in span])  # [d, n]
+        mults.append(np.array(list(itertools.product(*steps))))  # [G, d]
+        span = span / shrink
+    return mults
+
+
+def tune(
+    cost_fn: Callable[..., jax.Array],
+    base: Any,
+    axes: Sequence[Axis],
+    scenarios: Any,
+    points: int,
+    rounds: int,
+    shrink: float,
+    say: Callable[..., Any] | None = None,
+    name: str = "",
+    starts: int = 1,
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Best values [n_ch, d], their cost [n_ch] and the number of grid rows flown (see
     the module docstring). With `starts` > 1 the first round's grid gives up to that many
     starting points in distinct basins (the best point, then each next best at least two
@@ -139,29 +166,28 @@ def tune(cost_fn: Callable[..., jax.Array], base: Any, axes: Sequence[Axis], sce
     n_ch = np.asarray(getattr(base, axes[0].field)).shape[0]
     d = len(axes)
     n = axis_points(points, d)
-    span = np.array([a.span for a in axes], float)
-    centre = np.stack([np.broadcast_to(np.asarray(a.center, float), (n_ch,)) for a in axes],
-                      axis=1)                                             # grid centres
+    centre = np.stack(
+        [np.broadcast_to(np.asarray(a.center, float), (n_ch,)) for a in axes], axis=1
+    )  # grid centres
     evaluated = 0
 
     def fly(grid):
         nonlocal evaluated
         evaluated += len(grid)
-        return np.asarray(cost_fn(base, jnp.asarray(grid), scenarios))   # [G, n_ch]
+        return np.asarray(cost_fn(base, jnp.asarray(grid), scenarios))  # [G, n_ch]
 
-    mults = []
-    for _ in range(rounds):
-        steps = np.stack([np.logspace(-s, s, n) for s in span])          # [d, n]
-        mults.append(np.array(list(itertools.product(*steps))))           # [G, d]
-        span = span / shrink
+    mults = _multipliers(axes, n, rounds, shrink)
 
     def report(what, cost):
         if say:
-            say(f"  tune {name}: {what}, {evaluated} points so far, best mean RMSE "
-                f"{np.round(np.asarray(cost, float), 4).tolist()}")
+            say(
+                f"  tune {name}: {what}, {evaluated} points so far, best mean RMSE "
+                f"{np.round(np.asarray(cost, float), 4).tolist()}"
+            )
 
-    _, first_cost, found = _round(fly, centre, np.full((n_ch,), np.inf), mults[0], n,
-                                  keep=starts if rounds > 1 else 1)
+    _, first_cost, found = _round(
+        fly, centre, np.full((n_ch,), np.inf), mults[0], n, keep=starts if rounds > 1 else 1
+    )
     report("round 1", first_cost)
     ends = []
     for k, (best, best_cost) in enumerate(found):
@@ -186,7 +212,7 @@ def _merge(fly, best, best_cost, ends):
     channel's own gain can cost its neighbours more."""
     merged, cost = best.copy(), best_cost
     for c in range(best.shape[0]):
-        grid = np.repeat(merged[None], len(ends), axis=0)                # [K, n_ch, d]
+        grid = np.repeat(merged[None], len(ends), axis=0)  # [K, n_ch, d]
         grid[:, c] = np.stack([e[c] for e in ends])
         costs = fly(grid)
         i = int(np.argmin(costs[:, c]))

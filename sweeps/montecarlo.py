@@ -10,6 +10,7 @@ Output: results.csv (one row per controller x reference x key), stats.csv (mean,
 std, 5/50/95 % quantiles, worst case, failed-run count), summary.json, plots
 (RMSE histograms; the 5-95 % band of the error over time). docs/studies.md.
 """
+
 import argparse
 import math
 import os
@@ -21,49 +22,66 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gcjax import Controller, loop
+from gcjax import loop
 from plants_jax import wind as wind_model
-from sweeps import build, controller_kinds, execution, studies
+from sweeps import build, controller_kinds, execution, montecarlo_report, studies
 from sweeps.config import FREE, ConfigError, check_choice
+from sweeps.fitted_kinds import train_fitted
 from sweeps.study import chunked
 
 MC_SCHEMA = {
-    "seeds": 1000,                     # N wind keys
+    "seeds": 1000,  # N wind keys
     "controllers": list(controller_kinds.REGISTRY),
     "references": ["sq01_a4"],
-    "turbulence": "light",             # none | light | moderate | severe (Dryden, MIL-F-8785C)
-    "altitude": 10.0,                  # m, Dryden scales
-    "airspeed": 0.0,                   # m/s the turbulence sweeps past; 0 = W20
-    "gust_amplitude": [0.0, 40.0],     # m/s, uniform in [lo, hi]
-    "gust_azimuth": [0.0, 360.0],      # deg, direction in the horizontal plane from world x
-    "gust_elevation": [-30.0, 30.0],   # deg above the horizontal
-    "gust_onset": [5.0, 90.0],         # s
-    "gust_ramp_up": [0.5, 2.0],        # s (ramp_down = ramp_up)
-    "gust_hold": [0.0, 3.0],           # s
-    "band_every": 1,                   # keep every m-th recorded sample for the error band
+    "turbulence": "light",  # none | light | moderate | severe (Dryden, MIL-F-8785C)
+    "altitude": 10.0,  # m, Dryden scales
+    "airspeed": 0.0,  # m/s the turbulence sweeps past; 0 = W20
+    "gust_amplitude": [0.0, 40.0],  # m/s, uniform in [lo, hi]
+    "gust_azimuth": [0.0, 360.0],  # deg, direction in the horizontal plane from world x
+    "gust_elevation": [-30.0, 30.0],  # deg above the horizontal
+    "gust_onset": [5.0, 90.0],  # s
+    "gust_ramp_up": [0.5, 2.0],  # s (ramp_down = ramp_up)
+    "gust_hold": [0.0, 3.0],  # s
+    "band_every": 1,  # keep every m-th recorded sample for the error band
 }
-SCHEMA = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE,
-          **{n: k.schema for n, k in controller_kinds.REGISTRY.items()},
-          "montecarlo": MC_SCHEMA, "execution": studies.TIMED_EXECUTION_SCHEMA,
-          "output": studies.OUTPUT_SCHEMA}
+SCHEMA = {
+    "experiment": build.EXPERIMENT_SCHEMA,
+    "plant": FREE,
+    **{n: k.schema for n, k in controller_kinds.REGISTRY.items()},
+    "montecarlo": MC_SCHEMA,
+    "execution": studies.TIMED_EXECUTION_SCHEMA,
+    "output": studies.OUTPUT_SCHEMA,
+}
 CONTROLLERS = tuple(controller_kinds.REGISTRY)
-RANGES = ("gust_amplitude", "gust_azimuth", "gust_elevation", "gust_onset", "gust_ramp_up",
-          "gust_hold")
+RANGES = (
+    "gust_amplitude",
+    "gust_azimuth",
+    "gust_elevation",
+    "gust_onset",
+    "gust_ramp_up",
+    "gust_hold",
+)
 STAT_METRICS = ("rmse", "ise", "max_abs_u", "settling_time", "final_rules")
 
 
 def _range(mc, key):
     v = mc[key]
-    if (not isinstance(v, list) or len(v) != 2
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-            or not all(math.isfinite(x) for x in v) or v[0] > v[1]):
-        raise ConfigError(f"config key montecarlo.{key} = {v!r}: must be [lo, hi] with "
-                          f"finite lo <= hi")
+    if (
+        not isinstance(v, list)
+        or len(v) != 2
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        or not all(math.isfinite(x) for x in v)
+        or v[0] > v[1]
+    ):
+        raise ConfigError(
+            f"config key montecarlo.{key} = {v!r}: must be [lo, hi] with finite lo <= hi"
+        )
     return float(v[0]), float(v[1])
 
 
-def draw_winds(mc: dict[str, Any], n: int,
-               seed: int) -> tuple[wind_model.WindParams, dict[str, np.ndarray]]:
+def draw_winds(
+    mc: dict[str, Any], n: int, seed: int
+) -> tuple[wind_model.WindParams, dict[str, np.ndarray]]:
     """(WindParams batched [n], draws dict of [n] host arrays): turbulence + one random gust."""
     ranges = {k: _range(mc, k) for k in RANGES}
     rng = np.random.default_rng(int(seed))
@@ -74,65 +92,29 @@ def draw_winds(mc: dict[str, Any], n: int,
     turb = {}
     if kind != "none":
         w20 = wind_model.W20_KNOTS[kind] * wind_model.KNOT
-        turb = dict(w20=w20, altitude=mc["altitude"],
-                    airspeed=mc["airspeed"] if mc["airspeed"] > 0 else w20)
+        turb = dict(
+            w20=w20, altitude=mc["altitude"], airspeed=mc["airspeed"] if mc["airspeed"] > 0 else w20
+        )
     try:
-        wp = wind_model.make_params(gust_amplitude=d["gust_amplitude"], gust_direction=direction,
-                                    gust_start=d["gust_onset"], gust_ramp_up=d["gust_ramp_up"],
-                                    gust_ramp_down=d["gust_ramp_up"], gust_hold=d["gust_hold"],
-                                    **turb)
+        wp = wind_model.make_params(
+            gust_amplitude=d["gust_amplitude"],
+            gust_direction=direction,
+            gust_start=d["gust_onset"],
+            gust_ramp_up=d["gust_ramp_up"],
+            gust_ramp_down=d["gust_ramp_up"],
+            gust_hold=d["gust_hold"],
+            **turb,
+        )
     except ValueError as exc:
         raise ConfigError(f"config montecarlo: {str(exc).splitlines()[0]}") from None
     return jax.tree_util.tree_map(np.asarray, wp), d
 
 
-def _fitted_params_path(out_dir, name):
-    return os.path.join(out_dir, f"{name}_params.npz")
-
-
-def train_fitted(cfg: dict[str, Any], name: str, base_setup: studies.Setup,
-                 out_dir: Path | str) -> tuple[Controller, Any, dict[str, Any]]:
-    """(controller, params stacked over channels, fit info) of a fitted kind (the TS
-    baseline): loaded from the output folder when a previous (interrupted) run fitted them,
-    else fitted on a batch of the kind it is fitted on (`base_setup`) flying the kind's
-    `train_references` without wind."""
-    kind = controller_kinds.REGISTRY[name]
-    tcfg = cfg[name]
-    ctrl, params_type = kind.restore(cfg)
-    path = _fitted_params_path(out_dir, name)
-    if os.path.exists(path):
-        try:
-            z = execution.load_npz(path)
-            params = params_type(**{f: jnp.asarray(z[f]) for f in params_type._fields})
-            ctrl.init(jax.tree_util.tree_map(lambda x: x[0], params))   # shapes fit
-            return ctrl, params, {"loaded": path, "fit_rmse": z["fit_rmse"].tolist()}
-        except Exception:  # noqa: BLE001 - BadZipFile, a missing field, a wrong shape
-            execution.note(f"{path}: damaged (unreadable); fitting the {kind.label} "
-                           f"baseline again")
-    t0 = time.perf_counter()
-    refs = studies.check_references(tcfg["train_references"], f"{name}.train_references")
-    sim = studies.simulator(base_setup, record_every=1)
-    ref = studies.stack_host([studies.reference_params(base_setup, r,
-                                                       f"{name}.train_references ({r})")
-                              for r in refs])
-    n = len(refs)
-    dtype = jnp.asarray(0.0).dtype
-    sc = loop.Scenario(ref, wind_model.stack([wind_model.none()] * n),
-                       jnp.asarray(studies.keys(cfg["experiment"]["seed"], n)),
-                       jnp.zeros((n, len(base_setup.channels)), dtype))
-    traces = jax.jit(jax.vmap(sim, in_axes=(None, None, 0)))(base_setup.plant_params,
-                                                            base_setup.ctrl_params, sc)
-    _, params, fit = kind.fit(cfg, traces, base_setup.dt, len(base_setup.channels))
-    if execution.is_writer():
-        execution.atomic_savez(path, {**{f: np.asarray(getattr(params, f))
-                                         for f in params._fields}, "fit_rmse": np.asarray(fit)})
-    return ctrl, params, {"train_references": refs, "fit_rmse": fit,
-                          "train_s": time.perf_counter() - t0}
-
-
-def make_chunk_fn(sims: dict[str, loop.Simulator], dt: float,
-                  band_every: int) -> execution.TimeSplit:
+def make_chunk_fn(
+    sims: dict[str, loop.Simulator], dt: float, band_every: int
+) -> execution.TimeSplit:
     """Every controller on each row's (reference, wind, key): metrics and the error band."""
+
     def inputs(row, shared):
         pp, cps, noise = shared
         return pp, cps, loop.Scenario(row["ref"], row["wind"], row["key"], noise)
@@ -153,13 +135,23 @@ def statistics(values: np.ndarray, failed: np.ndarray) -> dict[str, int | float]
     """mean, std, q05, q50, q95, worst (max) over the finite, non-failed runs; n_failed."""
     ok = ~failed & np.isfinite(values)
     v = values[ok]
-    out = {"n": int(values.size), "n_failed": int(failed.sum()),
-           "n_undefined": int((~failed & ~np.isfinite(values)).sum())}
+    out = {
+        "n": int(values.size),
+        "n_failed": int(failed.sum()),
+        "n_undefined": int((~failed & ~np.isfinite(values)).sum()),
+    }
     if v.size == 0:
         return {**out, **{k: float("nan") for k in ("mean", "std", "q05", "q50", "q95", "worst")}}
     q05, q50, q95 = np.quantile(v, [0.05, 0.5, 0.95])
-    return {**out, "mean": float(v.mean()), "std": float(v.std()), "q05": float(q05),
-            "q50": float(q50), "q95": float(q95), "worst": float(v.max())}
+    return {
+        **out,
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "q05": float(q05),
+        "q50": float(q50),
+        "q95": float(q95),
+        "worst": float(v.max()),
+    }
 
 
 def check_controllers(names: Any, section: str) -> list[str]:
@@ -171,8 +163,10 @@ def check_turbulence_scales(table: dict[str, Any], section: str) -> None:
     """The Dryden scales' altitude (> 0) and airspeed (>= 0) of a study's table."""
     if table["altitude"] <= 0 or table["airspeed"] < 0:
         bad = "altitude" if table["altitude"] <= 0 else "airspeed"
-        raise ConfigError(f"config key {section}.{bad} = {table[bad]!r}: must be "
-                          f"{'> 0' if bad == 'altitude' else '>= 0 (0 = W20)'}")
+        raise ConfigError(
+            f"config key {section}.{bad} = {table[bad]!r}: must be "
+            f"{'> 0' if bad == 'altitude' else '>= 0 (0 = W20)'}"
+        )
 
 
 def controller_setups(cfg: dict[str, Any], names: list[str]) -> dict[str, studies.Setup]:
@@ -186,9 +180,13 @@ def controller_setups(cfg: dict[str, Any], names: list[str]) -> dict[str, studie
     return setups
 
 
-def simulators(cfg: dict[str, Any], names: list[str], setups: dict[str, studies.Setup],
-               out_dir: Path | str,
-               **sim_kw: Any) -> tuple[dict[str, loop.Simulator], dict[str, Any], dict[str, Any]]:
+def simulators(
+    cfg: dict[str, Any],
+    names: list[str],
+    setups: dict[str, studies.Setup],
+    out_dir: Path | str,
+    **sim_kw: Any,
+) -> tuple[dict[str, loop.Simulator], dict[str, Any], dict[str, Any]]:
     """({name: simulate}, {name: params stacked over channels}, {fitted kind: fit info}) of
     the named controllers; a fitted kind is fitted (or loaded) first and flies on the setup
     of the kind it is fitted on. `sim_kw`: `studies.simulator`'s options."""
@@ -215,8 +213,9 @@ def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
         raise ConfigError(f"config key montecarlo.seeds = {n_keys!r}: must be an integer >= 1")
     band_every = mc["band_every"]
     if not isinstance(band_every, int) or band_every < 1:
-        raise ConfigError(f"config key montecarlo.band_every = {band_every!r}: must be an "
-                          f"integer >= 1")
+        raise ConfigError(
+            f"config key montecarlo.band_every = {band_every!r}: must be an integer >= 1"
+        )
     check_turbulence_scales(mc, "montecarlo")
     refs = studies.check_references(mc["references"], "montecarlo.references")
     setups = controller_setups(cfg, names)
@@ -224,49 +223,89 @@ def prepare(cfg: dict[str, Any]) -> dict[str, Any]:
     segments = studies.time_segments(cfg, base)
     winds, draws = draw_winds(mc, n_keys, cfg["experiment"]["seed"])
     ref_params = [studies.reference_params(base, r, f"montecarlo.references ({r})") for r in refs]
-    return {"names": names, "n_keys": n_keys, "band_every": band_every, "refs": refs,
-            "setups": setups, "base": base, "segments": segments, "winds": winds,
-            "draws": draws, "ref_params": ref_params}
+    return {
+        "names": names,
+        "n_keys": n_keys,
+        "band_every": band_every,
+        "refs": refs,
+        "setups": setups,
+        "base": base,
+        "segments": segments,
+        "winds": winds,
+        "draws": draws,
+        "ref_params": ref_params,
+    }
 
 
-def run_study(study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0,
-              segment_delay: float = 0.0) -> dict[str, Any] | None:
+def _batch(pl, seed):
+    """(reference index, key index, rows) of every (reference, key) pair, references
+    outer: each row's reference, wind and PRNG key."""
+    R, N = len(pl["refs"]), pl["n_keys"]
+    i_ref, i_key = np.unravel_index(np.arange(R * N), (R, N))
+    keys = studies.keys(seed, N)
+    batch = {
+        "ref": studies.stack_host([pl["ref_params"][i] for i in i_ref]),
+        "wind": jax.tree_util.tree_map(lambda x: x[i_key], pl["winds"]),
+        "key": keys[i_key],
+    }
+    return i_ref, i_key, batch
+
+
+def run_study(
+    study: studies.Opened, quiet: bool = False, chunk_delay: float = 0.0, segment_delay: float = 0.0
+) -> dict[str, Any] | None:
     t0 = time.perf_counter()
     cfg = study.cfg
     pl = study.plan if study.plan is not None else prepare(cfg)
     names, n_keys, band_every, refs = pl["names"], pl["n_keys"], pl["band_every"], pl["refs"]
     setups, base, segments = pl["setups"], pl["base"], pl["segments"]
-    winds, draws, ref_params = pl["winds"], pl["draws"], pl["ref_params"]
+    draws = pl["draws"]
 
     sims, params, fitted = simulators(cfg, names, setups, study.out_dir)
     t_setup = time.perf_counter() - t0
 
-    R, N = len(refs), n_keys
-    i_ref, i_key = np.unravel_index(np.arange(R * N), (R, N))
-    keys = studies.keys(cfg["experiment"]["seed"], N)
-    batch = {"ref": studies.stack_host([ref_params[i] for i in i_ref]),
-             "wind": jax.tree_util.tree_map(lambda x: x[i_key], winds), "key": keys[i_key]}
+    i_ref, i_key, batch = _batch(pl, cfg["experiment"]["seed"])
     dtype = np.asarray(jnp.asarray(0.0)).dtype
     shared = (base.plant_params, params, np.zeros((len(base.channels),), dtype))
-    res, info = studies.run_chunks(study, make_chunk_fn(sims, base.dt, band_every), batch,
-                                   shared, segments, "montecarlo", quiet=quiet,
-                                   chunk_delay=chunk_delay, segment_delay=segment_delay)
+    res, info = studies.run_chunks(
+        study,
+        make_chunk_fn(sims, base.dt, band_every),
+        batch,
+        shared,
+        segments,
+        "montecarlo",
+        quiet=quiet,
+        chunk_delay=chunk_delay,
+        segment_delay=segment_delay,
+    )
     t1 = time.perf_counter()
     if not execution.is_writer():
         return None
     t_rec = np.arange(base.horizon_steps // base.record_every) * base.record_every * base.dt
     t_band = t_rec[::band_every]
-    write_results(study.out_dir, names, refs, draws, i_ref, i_key, res, base.channels)
+    montecarlo_report.write_results(
+        study.out_dir, names, refs, draws, i_ref, i_key, res, base.channels
+    )
     stats = write_stats(study.out_dir, names, refs, i_ref, res, base.channels)
     if studies.plots_enabled(study):
-        plot(study.out_dir, names, refs, i_ref, res, t_band)
-    results = {"n_keys": N, "references": refs, "controllers": names, "stats": stats,
-               **controller_kinds.fit_info(fitted), "horizon_steps": base.horizon_steps,
-               "dt": base.dt}
-    timings = {"setup": t_setup, "compile": info["compile_s"], "chunks": info["run_s"],
-               "write": time.perf_counter() - t1, "wall": time.perf_counter() - t0}
-    studies.write_summary(study, "montecarlo", results, timings, info["traces_by_fn"],
-                          chunks=info)
+        montecarlo_report.plot(study.out_dir, names, refs, i_ref, res, t_band)
+    results = {
+        "n_keys": n_keys,
+        "references": refs,
+        "controllers": names,
+        "stats": stats,
+        **controller_kinds.fit_info(fitted),
+        "horizon_steps": base.horizon_steps,
+        "dt": base.dt,
+    }
+    timings = {
+        "setup": t_setup,
+        "compile": info["compile_s"],
+        "chunks": info["run_s"],
+        "write": time.perf_counter() - t1,
+        "wall": time.perf_counter() - t0,
+    }
+    studies.write_summary(study, "montecarlo", results, timings, info["traces_by_fn"], chunks=info)
     results["execution"] = info
     return results
 
@@ -276,32 +315,14 @@ def _failed(res, name):
     return studies.failed_runs(res, f"{name}.")
 
 
-def write_results(out_dir: Path | str, names: list[str], refs: list[str],
-                  draws: dict[str, np.ndarray], i_ref: np.ndarray, i_key: np.ndarray,
-                  res: dict[str, np.ndarray], channels: tuple[str, ...]) -> None:
-    per_ctrl = []
-    metric_names = sorted({k.split(".", 1)[1] for k in res if not k.endswith(".e")})
-    n = len(i_ref)
-    for name in names:
-        cols = {"controller": np.full(n, name, object),
-                "reference": np.asarray(refs, object)[i_ref], "seed": i_key}
-        for k in RANGES:
-            cols[k] = draws[k][i_key]
-        for m in metric_names:
-            key = f"{name}.{m}"
-            if key in res:
-                cols.update(studies.channel_columns(m, res[key], channels))
-            else:  # counters of the G-controller: blank for the baselines
-                width = 1 if len(channels) == 1 else len(channels)
-                blank = np.full((n, width), "", object)
-                cols.update(studies.channel_columns(m, blank, channels))
-        per_ctrl.append(cols)
-    merged = {k: np.concatenate([c[k] for c in per_ctrl]) for k in per_ctrl[0]}
-    studies.write_csv(os.path.join(out_dir, "results.csv"), merged)
-
-
-def write_stats(out_dir: Path | str, names: list[str], refs: list[str], i_ref: np.ndarray,
-                res: dict[str, np.ndarray], channels: tuple[str, ...]) -> dict[str, Any]:
+def write_stats(
+    out_dir: Path | str,
+    names: list[str],
+    refs: list[str],
+    i_ref: np.ndarray,
+    res: dict[str, np.ndarray],
+    channels: tuple[str, ...],
+) -> dict[str, Any]:
     rows, out = [], {}
     for name in names:
         failed = _failed(res, name)
@@ -324,54 +345,6 @@ def write_stats(out_dir: Path | str, names: list[str], refs: list[str], i_ref: n
     return out
 
 
-def plot(out_dir: Path | str, names: list[str], refs: list[str], i_ref: np.ndarray,
-         res: dict[str, np.ndarray], t_band: np.ndarray) -> None:
-    plt = studies.pyplot()
-    os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
-    R = len(refs)
-    fig, axs = plt.subplots(1, R, figsize=(5 * R, 3.8), squeeze=False)
-    for r_i, ref in enumerate(refs):
-        ax = axs[0, r_i]
-        sel = i_ref == r_i
-        vals = {}
-        for name in names:
-            v = np.asarray(res[f"{name}.rmse"], float).reshape(len(i_ref), -1).mean(1)[sel]
-            vals[name] = v[~_failed(res, name)[sel] & np.isfinite(v)]
-        every = np.concatenate(list(vals.values()))
-        if every.size:
-            bins = np.histogram_bin_edges(every, bins=50)    # shared bins: comparable bars
-            for name, v in vals.items():
-                ax.hist(v, bins=bins, alpha=0.5, label=f"{name} (n={v.size})")
-            ax.set_yscale("log")                             # the gust tail stays visible
-        ax.set_title(f"RMSE, {ref}")
-        ax.set_xlabel("RMSE")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "plots", "rmse_hist.png"), dpi=120)
-    plt.close(fig)
-
-    fig, axs = plt.subplots(R, 1, figsize=(10, 3.5 * R), squeeze=False)
-    for r_i, ref in enumerate(refs):
-        ax = axs[r_i, 0]
-        sel = i_ref == r_i
-        for name in names:
-            e = np.asarray(res[f"{name}.e"], float)[sel][..., 0]
-            e = e[~_failed(res, name)[sel]]
-            if e.shape[0] == 0:
-                continue
-            lo, mid, hi = np.quantile(e, [0.05, 0.5, 0.95], axis=0)
-            line, = ax.plot(t_band, mid, lw=1, label=f"{name} median")
-            ax.fill_between(t_band, lo, hi, alpha=0.25, color=line.get_color(),
-                            label=f"{name} 5-95 %")
-        ax.set_title(f"error r - y over time, {ref}")
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel("r - y")
-        ax.legend(fontsize=8, ncol=3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "plots", "error_band.png"), dpi=120)
-    plt.close(fig)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     studies.add_common_arguments(parser)
     parser.add_argument("--seeds", type=int, default=None, help="N wind keys (montecarlo.seeds)")
@@ -383,14 +356,18 @@ def _flags(args: argparse.Namespace) -> None:
 
 
 def _report(study: studies.Opened, results: dict[str, Any], args: argparse.Namespace) -> None:
-    print(f"montecarlo: {results['n_keys']} keys x {len(results['references'])} references "
-          f"x {len(results['controllers'])} controllers -> {study.out_dir}")
+    print(
+        f"montecarlo: {results['n_keys']} keys x {len(results['references'])} references "
+        f"x {len(results['controllers'])} controllers -> {study.out_dir}"
+    )
     for name, per_ref in results["stats"].items():
         for ref, m in per_ref.items():
             s = m["rmse"]
-            print(f"  {name:4s} {ref:10s} RMSE mean {s['mean']:.4g} std {s['std']:.3g} "
-                  f"q05/50/95 {s['q05']:.4g}/{s['q50']:.4g}/{s['q95']:.4g} worst "
-                  f"{s['worst']:.4g} failed {s['n_failed']}")
+            print(
+                f"  {name:4s} {ref:10s} RMSE mean {s['mean']:.4g} std {s['std']:.3g} "
+                f"q05/50/95 {s['q05']:.4g}/{s['q50']:.4g}/{s['q95']:.4g} worst "
+                f"{s['worst']:.4g} failed {s['n_failed']}"
+            )
 
 
 STUDY = chunked("montecarlo", SCHEMA, prepare, run_study, _report, add_arguments, _flags)

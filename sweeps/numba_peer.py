@@ -15,8 +15,8 @@ missing from `PORTED` is accepted only at its reference default. To port a new o
 it to `_SCALARS` (or `_VECTORS`) in sweeps/numba_layout.py with an index constant beside
 the others, read `p[THAT_INDEX]` in `step` (sweeps/numba_step.py), and give the agreement
 test (tests/test_numba_peer.py) a scenario using it. A new option: a flag in `self.opts`
-(passed by `_call_opts`), added to the argument lists of `step`, `run_one`, `serial` and
-`parallel`.
+(passed by `_call_opts`), added to the argument lists of `step`, `serial` and `parallel`
+and to the `opts` tuple that `serial` and `parallel` give `run_one`.
 
 Modules: this one (the interface; numba needed only by `kernels()`, which imports the
 kernels), sweeps/numba_layout.py (the array layout's index constants, the one home),

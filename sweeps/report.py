@@ -1,4 +1,5 @@
 """Outputs of the paper job: tables beside the paper's, plots."""
+
 import csv
 import io
 import math
@@ -49,10 +50,40 @@ def _mark_unreachable(line, floors):
     return line.replace(f"| {run} |", f"| {run} (physically unreachable) |", 1)
 
 
-def write_tables(out: Path | str, rows: dict[tuple[str, str, bool], dict[str, dict[str, float]]],
-                 paper: dict[tuple[str, str], dict[str, float]], controllers: Sequence[str],
-                 metrics: Sequence[str], paper_metric: Mapping[str, str],
-                 floors: dict[str, dict[str, Any]] | None = None) -> tuple[int, int]:
+def _table_head(paper, n_ok, n_rows, floors):
+    """table.md's text above the tables: how often the ordering holds (against the paper's
+    table, when there is one) and the floors of the physically unreachable runs."""
+    if paper:
+        head = (
+            f"# Paper comparison\n\nOrdering (lowest RMSE and lowest settling time) holds "
+            f"on {n_ok} of {n_rows} rows where the paper has a winner.\n"
+        )
+    else:
+        head = "# Comparison\n\nThe paper gives no table for this plant: our numbers only.\n"
+    if floors:
+        head += (
+            "\nRuns marked *physically unreachable*: the vehicle's acceleration range "
+            "cannot follow them; the floor is the lowest RMSE any controller can reach "
+            "(gcjax.tracking_floor, thrust range at rest).\n\n| run | RMSE floor | "
+            "acceleration range (m/s²) | peak acceleration needed (m/s²) |\n"
+            "|---|---|---|---|\n"
+            + "".join(
+                f"| {r} | {f['rmse_floor']:.3f} | {f['acc_range']} | {f['peak_acc_needed']} |\n"
+                for r, f in floors.items()
+            )
+        )
+    return head
+
+
+def write_tables(
+    out: Path | str,
+    rows: dict[tuple[str, str, bool], dict[str, dict[str, float]]],
+    paper: dict[tuple[str, str], dict[str, float]],
+    controllers: Sequence[str],
+    metrics: Sequence[str],
+    paper_metric: Mapping[str, str],
+    floors: dict[str, dict[str, Any]] | None = None,
+) -> tuple[int, int]:
     """table.csv (long form, ours beside the paper's) and table.md (with ordering checks)."""
     out = Path(out)
     header = ["run", "channel", "gust", "metric"]
@@ -73,34 +104,28 @@ def write_tables(out: Path | str, rows: dict[tuple[str, str, bool], dict[str, di
             run, ch, _ = key
             for m in metrics:
                 ours = {c: rows[key][c][m] for c in controllers}
-                ref = paper.get((run, paper_metric.get(m, m)), {}) if ch == channels[0] \
-                    else {}
+                ref = paper.get((run, paper_metric.get(m, m)), {}) if ch == channels[0] else {}
                 theirs = {c: ref.get(c + COND[gust], math.nan) for c in controllers}
                 lo_o, lo_p = _lowest(ours), _lowest(theirs)
                 holds = "" if not lo_p or m == "rise_time" else str(lo_o == lo_p)
-                lines.append([run, ch, gust, m] + [ours[c] for c in controllers]
-                             + [theirs[c] for c in controllers] + [lo_o, lo_p, holds])
+                lines.append(
+                    [run, ch, gust, m]
+                    + [ours[c] for c in controllers]
+                    + [theirs[c] for c in controllers]
+                    + [lo_o, lo_p, holds]
+                )
                 cells = " | ".join(f"{_fmt(ours[c])} / {_fmt(theirs[c])}" for c in controllers)
-                md.append(f"| {run} | {ch} | {m} | {cells} | {LABEL.get(lo_o, '-')} / "
-                          f"{LABEL.get(lo_p, '-')} | {holds or '-'} |")
+                md.append(
+                    f"| {run} | {ch} | {m} | {cells} | {LABEL.get(lo_o, '-')} / "
+                    f"{LABEL.get(lo_p, '-')} | {holds or '-'} |"
+                )
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerows(lines)
     execution.atomic_write_text(out / "table.csv", buf.getvalue())
     agree = [ln for ln in lines[1:] if ln[-1] != ""]
     n_ok = sum(ln[-1] == "True" for ln in agree)
-    if paper:
-        head = (f"# Paper comparison\n\nOrdering (lowest RMSE and lowest settling time) holds "
-                f"on {n_ok} of {len(agree)} rows where the paper has a winner.\n")
-    else:
-        head = "# Comparison\n\nThe paper gives no table for this plant: our numbers only.\n"
+    head = _table_head(paper, n_ok, len(agree), floors)
     if floors:
-        head += ("\nRuns marked *physically unreachable*: the vehicle's acceleration range "
-                 "cannot follow them; the floor is the lowest RMSE any controller can reach "
-                 "(gcjax.tracking_floor, thrust range at rest).\n\n| run | RMSE floor | "
-                 "acceleration range (m/s²) | peak acceleration needed (m/s²) |\n"
-                 "|---|---|---|---|\n"
-                 + "".join(f"| {r} | {f['rmse_floor']:.3f} | {f['acc_range']} | "
-                           f"{f['peak_acc_needed']} |\n" for r, f in floors.items()))
         md = [_mark_unreachable(ln, floors) for ln in md]
     execution.atomic_write_text(out / "table.md", head + "\n".join(md) + "\n")
     return n_ok, len(agree)
@@ -141,11 +166,18 @@ def _rules_plot(plt, fname, tr, i, plant, title):
     plt.close(fig)
 
 
-def paper_plots(out: Path | str, results: dict[str, tuple], run_names: list[str],
-                conditions: list[bool], pcfg: dict[str, Any], plant: Plant) -> list[str]:
+def paper_plots(
+    out: Path | str,
+    results: dict[str, tuple],
+    run_names: list[str],
+    conditions: list[bool],
+    pcfg: dict[str, Any],
+    plant: Plant,
+) -> list[str]:
     """Tracking and rule-count figures; returns the list of files written."""
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
@@ -164,16 +196,23 @@ def paper_plots(out: Path | str, results: dict[str, tuple], run_names: list[str]
         i = index(name, gust)
         if i is not None:
             fname = out / f"tracking_{_safe(name)}{COND[gust]}.png"
-            _tracking_plot(plt, fname, results, i, plant,
-                           f"{plant.name}: {name}{' with gust' if gust else ''}")
+            _tracking_plot(
+                plt, fname, results, i, plant, f"{plant.name}: {name}{' with gust' if gust else ''}"
+            )
             files.append(fname.name)
     learning = [k for k in controller_kinds.REGISTRY.values() if k.learns and k.column in results]
     for name in pcfg["rule_plots"] if learning else ():
         i = index(name, False)
         if i is not None:
             fname = out / f"rules_{_safe(name)}.png"
-            _rules_plot(plt, fname, results[learning[0].column][0], i, plant,
-                        f"{learning[0].label} rules: {name}")
+            _rules_plot(
+                plt,
+                fname,
+                results[learning[0].column][0],
+                i,
+                plant,
+                f"{learning[0].label} rules: {name}",
+            )
             files.append(fname.name)
     return files
 

@@ -1,7 +1,7 @@
 """Shared pieces of the batch studies: config sections, time segments, batched inputs,
-per-run metrics, tables and the command-line plumbing of `grid`, `montecarlo`, `grad`;
-with the parameter paths (`sweeps/paths.py`) and the setups (`sweeps/setups.py`), which
-it re-exports.
+per-run metrics and tables of `grid`, `montecarlo`, `grad`; with the parameter paths
+(`sweeps/paths.py`), the setups (`sweeps/setups.py`) and the command-line plumbing
+(`sweeps/study_command.py`), which it re-exports.
 
 A parameter path names a float parameter of one run by a dotted path:
 
@@ -19,13 +19,12 @@ Paths are applied INSIDE the traced function (`apply_paths`), so swept values ar
 traced batch inputs and a sweep compiles once. Values are checked on the host first,
 by the component's own `make_params`, so a bad value fails before anything runs.
 """
-import argparse
+
 import csv
 import io
-import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -34,34 +33,61 @@ import numpy as np
 from gcjax import loop, metrics
 from gcjax.references import RefParams
 from plants_jax import wind as wind_model
-from sweeps import build, config, controller_kinds, execution, files, plotting
+from sweeps import build, controller_kinds, execution
 from sweeps.config import FREE, ConfigError, check_choice
+
 # a study's pieces, importable from here as one namespace
-from sweeps.paths import (EVENT_SECTIONS, SCENARIO_RANGES, ParamPath,
-                          apply_paths, base_value, check_path, entries, max_latency,
-                          neutral_events, params_of, parse_path, validate_point)
+from sweeps.paths import (
+    EVENT_SECTIONS,
+    SCENARIO_RANGES,
+    ParamPath,
+    apply_paths,
+    base_value,
+    check_path,
+    entries,
+    max_latency,
+    neutral_events,
+    params_of,
+    parse_path,
+    validate_point,
+)
 from sweeps.setups import Setup, build_setup, simulator
+from sweeps.study_command import (
+    Opened,
+    add_common_arguments,
+    load_config,
+    open_study,
+    plots_enabled,
+    pyplot,
+    write_summary,
+)
 
 EXECUTION_SCHEMA = {"chunk_size": 64, "x64": False}
 #: grid and montecarlo also split each run's horizon in time (`time_segments`); 0 = off
 TIMED_EXECUTION_SCHEMA = {**EXECUTION_SCHEMA, "time_chunk": 0.0}
 OUTPUT_SCHEMA = {"dir": "", "plots": True}
 #: the wind every run of a grid / grad study faces (Monte Carlo draws its own)
-WIND_SCHEMA = {"gust": False,          # the [gust] table's discrete 1-cosine gust
-               "turbulence": "none",   # none | light | moderate | severe (Dryden)
-               "altitude": 10.0,       # m, for the Dryden scales
-               "airspeed": 0.0}        # m/s the turbulence sweeps past; 0 = W20
+WIND_SCHEMA = {
+    "gust": False,  # the [gust] table's discrete 1-cosine gust
+    "turbulence": "none",  # none | light | moderate | severe (Dryden)
+    "altitude": 10.0,  # m, for the Dryden scales
+    "airspeed": 0.0,
+}  # m/s the turbulence sweeps past; 0 = W20
 TURBULENCE = ("none", "light", "moderate", "severe")
-
 
 
 def base_schema(*extra_sections: tuple[str, Any]) -> dict[str, Any]:
     """experiment, plant, the built controllers' sections, wind, gust, execution, output +
     the given sections."""
-    schema = {"experiment": build.EXPERIMENT_SCHEMA, "plant": FREE,
-              **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
-              "wind": WIND_SCHEMA, "gust": build.GUST_SCHEMA,
-              "execution": EXECUTION_SCHEMA, "output": OUTPUT_SCHEMA}
+    schema = {
+        "experiment": build.EXPERIMENT_SCHEMA,
+        "plant": FREE,
+        **{n: controller_kinds.REGISTRY[n].schema for n in controller_kinds.BUILT},
+        "wind": WIND_SCHEMA,
+        "gust": build.GUST_SCHEMA,
+        "execution": EXECUTION_SCHEMA,
+        "output": OUTPUT_SCHEMA,
+    }
     for name, sec in extra_sections:
         schema[name] = sec
     return schema
@@ -79,27 +105,45 @@ def time_segments(cfg: dict[str, Any], setup: Setup) -> int:
     block_s = setup.record_every * setup.dt
     n_blocks = setup.horizon_steps // setup.record_every
     blocks = round(tc / block_s) if tc > 0 else 0
-    if (blocks < 1 or abs(blocks * block_s - tc) > 1e-9 * max(1.0, tc)
-            or n_blocks % blocks):
-        raise ConfigError(f"config key execution.time_chunk = {tc!r}: must be 0 (off) or a "
-                          f"whole number of recorded blocks of {block_s:g} s (record_every x "
-                          f"dt) dividing the horizon of {n_blocks} blocks "
-                          f"({n_blocks * block_s:g} s)")
+    if blocks < 1 or abs(blocks * block_s - tc) > 1e-9 * max(1.0, tc) or n_blocks % blocks:
+        raise ConfigError(
+            f"config key execution.time_chunk = {tc!r}: must be 0 (off) or a "
+            f"whole number of recorded blocks of {block_s:g} s (record_every x "
+            f"dt) dividing the horizon of {n_blocks} blocks "
+            f"({n_blocks * block_s:g} s)"
+        )
     return n_blocks // blocks
 
 
-def run_chunks(study: "Opened", split: execution.TimeSplit, batch: Any, shared: Any, segments: int,
-               desc: str, **kw: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def run_chunks(
+    study: "Opened",
+    split: execution.TimeSplit,
+    batch: Any,
+    shared: Any,
+    segments: int,
+    desc: str,
+    **kw: Any,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """`execution.run_chunks` of a study's batch: its folder, identity and chunk size
     from `study`, `segments` from `time_segments`; `kw`: quiet and the test delays."""
-    return execution.run_chunks(split, batch, out_dir=study.out_dir,
-                                chunk_size=study.cfg["execution"]["chunk_size"],
-                                study_id=study.study_id, shared=shared, desc=desc,
-                                time_segments=segments, **kw)
+    return execution.run_chunks(
+        split,
+        batch,
+        out_dir=study.out_dir,
+        chunk_size=study.cfg["execution"]["chunk_size"],
+        study_id=study.study_id,
+        shared=shared,
+        desc=desc,
+        time_segments=segments,
+        **kw,
+    )
 
 
-def time_split(sims: dict[str, loop.Simulator], inputs: Callable[[Any, Any], tuple],
-               finish: Callable[..., dict[str, Any]]) -> execution.TimeSplit:
+def time_split(
+    sims: dict[str, loop.Simulator],
+    inputs: Callable[[Any, Any], tuple],
+    finish: Callable[..., dict[str, Any]],
+) -> execution.TimeSplit:
     """A study's chunk function, cut at the loop's carry (`execution.TimeSplit`).
 
     sims: name -> simulate (one horizon and stride); inputs(row, shared) -> (plant_params,
@@ -125,11 +169,16 @@ def time_split(sims: dict[str, loop.Simulator], inputs: Callable[[Any, Any], tup
         return finish(row, shared, {k: s.finish(carry[k], records[k]) for k, s in sims.items()})
 
     def advance(carry, batch, shared, n_blocks):
-        return jax.vmap(lambda c, b, sh: advance_row(c, b, sh, n_blocks),
-                        in_axes=(0, 0, None))(carry, batch, shared)
+        return jax.vmap(lambda c, b, sh: advance_row(c, b, sh, n_blocks), in_axes=(0, 0, None))(
+            carry, batch, shared
+        )
 
-    return execution.TimeSplit(jax.vmap(start_row, in_axes=(0, None)), advance,
-                               jax.vmap(finish_row, in_axes=(0, 0, 0, None)), n_blocks.pop())
+    return execution.TimeSplit(
+        jax.vmap(start_row, in_axes=(0, None)),
+        advance,
+        jax.vmap(finish_row, in_axes=(0, 0, 0, None)),
+        n_blocks.pop(),
+    )
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -157,8 +206,9 @@ def scenario_wind(cfg: dict[str, Any]) -> wind_model.WindParams:
 def check_references(refs: Any, where: str) -> list[str]:
     """A non-empty list of known reference ids."""
     if not isinstance(refs, list) or not refs or not all(isinstance(r, str) for r in refs):
-        raise ConfigError(f"config key {where} = {refs!r}: must be a non-empty list of "
-                          f"reference ids")
+        raise ConfigError(
+            f"config key {where} = {refs!r}: must be a non-empty list of reference ids"
+        )
     for i, r in enumerate(refs):
         build.check_reference_id(r, f"{where}[{i}]")
     return refs
@@ -186,12 +236,26 @@ def stack_host(trees: Sequence[Any]) -> Any:
 
 
 G_COUNTERS = ("n_grown", "n_pruned", "n_merged", "n_overflow", "n_repairs")
-METRICS = ("rmse", "ise", "effort", "rise_time", "settling_time", "t90", "max_abs_u",
-           "final_rules", "max_rules", "mean_rules", "nonfinite", "blown_up", "diverged_at")
+METRICS = (
+    "rmse",
+    "ise",
+    "effort",
+    "rise_time",
+    "settling_time",
+    "t90",
+    "max_abs_u",
+    "final_rules",
+    "max_rules",
+    "mean_rules",
+    "nonfinite",
+    "blown_up",
+    "diverged_at",
+)
 
 
-def run_metrics(trace: loop.Trace, ref_params: RefParams, dt: float,
-                with_counters: bool) -> dict[str, jax.Array]:
+def run_metrics(
+    trace: loop.Trace, ref_params: RefParams, dt: float, with_counters: bool
+) -> dict[str, jax.Array]:
     """Per-run scalars: dict of [n_ch] arrays (metrics, and the G counters) and `diverged`.
 
     A diverged run's error metrics (RMSE, ∫e², ∫u², times, max |u|) are NaN, its
@@ -211,14 +275,15 @@ def run_metrics(trace: loop.Trace, ref_params: RefParams, dt: float,
 
 def failed_runs(res: Mapping[str, np.ndarray], prefix: str = "") -> np.ndarray:
     """[N] bool: the run diverged, went non-finite or blew up on any channel."""
+
     def any_ch(key):
         v = np.asarray(res[f"{prefix}{key}"])
         return v.reshape(v.shape[0], -1).any(-1)
+
     return np.asarray(res[f"{prefix}diverged"]) | any_ch("nonfinite") | any_ch("blown_up")
 
 
-def channel_columns(name: str, arr: np.ndarray,
-                    channels: Sequence[str]) -> dict[str, np.ndarray]:
+def channel_columns(name: str, arr: np.ndarray, channels: Sequence[str]) -> dict[str, np.ndarray]:
     """{column: [N]} of a per-run [N] or [N, n_ch] array: `name` for one channel,
     `name.<channel>` for several."""
     arr = np.asarray(arr)
@@ -252,122 +317,46 @@ def write_csv(path: Path | str, columns: dict) -> None:
     execution.atomic_write_text(path, buf.getvalue())
 
 
-# --------------------------------------------------------------------------- command plumbing
-
-
-def add_common_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default=None, help="TOML config file")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key (TOML value), repeatable")
-    parser.add_argument("--out", default=None, help="output folder (default: output.dir)")
-    parser.add_argument("--resume", default=None, metavar="DIR",
-                        help="continue the study in DIR, skipping finished chunks")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--no-plots", action="store_true", help="skip the plots")
-    parser.add_argument("--chunk-size", type=int, default=None,
-                        help="rows per chunk (overrides execution.chunk_size)")
-    # seconds to sleep after each chunk: lets the tests kill a study between chunks
-    parser.add_argument("--chunk-delay", type=float, default=0.0, help=argparse.SUPPRESS)
-    # the same after each time segment (execution.time_chunk)
-    parser.add_argument("--segment-delay", type=float, default=0.0, help=argparse.SUPPRESS)
-    execution.add_distributed_arguments(parser)
-
-
-def load_config(schema: dict[str, Any] | str, user: dict[str, Any],
-                sets: Iterable[str] = ()) -> dict[str, Any]:
-    """`user` tables <- `--set` overrides, then checked against `schema` once."""
-    return config.merge(schema, config.apply_sets(user, sets))
-
-
-class Opened(NamedTuple):
-    """An opened study: its checked config, folder, whether it resumes, its id and plan."""
-    cfg: dict
-    out_dir: str
-    resume: bool
-    study_id: str
-    plan: Any = None          # what the command's `prepare(cfg)` built from the config
-
-
-def open_study(args: argparse.Namespace, command: str, schema: dict[str, Any],
-               prepare: Callable[[dict[str, Any]], Any] | None = None) -> Opened:
-    """Load and check the config, check the output folder, set x64, join the cluster, run
-    `prepare(cfg)` (the command's whole validation and host-side setup), and only then
-    lock the folder and write config.json and study.json.
-
-    So bad input of any kind exits with one line before a file is written or anything is
-    compiled. x64 and the distributed init precede `prepare`: JAX must not have run yet.
-    """
-    resume = args.resume is not None
-    if args.config is None and not resume:
-        raise ConfigError(f"{command}: --config FILE is required (or --resume DIR)")
-    if resume:
-        execution.stop_on_exists(args.resume, True)
-    saved = os.path.join(args.resume, "config.json") if resume else None
-    if args.config is not None:
-        user = config.read_toml(args.config)          # the file's tables, unchecked
-    elif saved and os.path.exists(saved):
-        user = execution.read_json_checked(saved, f"--resume {args.resume}:")
-    else:
-        raise ConfigError(f"--resume {args.resume}: no config.json there (pass --config)")
-    cfg = load_config(schema, user, args.set)
-    if args.chunk_size is not None:
-        cfg["execution"]["chunk_size"] = args.chunk_size
-    if args.no_plots:
-        cfg["output"]["plots"] = False
-    if cfg["execution"]["chunk_size"] < 1:
-        raise ConfigError(f"config key execution.chunk_size = {cfg['execution']['chunk_size']}: "
-                          f"must be an integer >= 1")
-    stem = os.path.splitext(os.path.basename(args.config))[0] if args.config else command
-    out_dir = (args.resume or args.out or cfg["output"]["dir"]
-               or os.path.join("runs", f"{command}_{stem}"))
-    flag = "--resume" if resume else "--out"
-    execution.check_out_dir(out_dir, flag)
-    if not getattr(args, "distributed", False):     # a cluster checks on process 0, below
-        execution.check_unlocked(out_dir, flag)
-    study_id = files.study_id(command, cfg)
-    if resume:
-        old = os.path.join(args.resume, "study.json")
-        if (os.path.exists(old) and execution.read_json_checked(
-                old, f"--resume {args.resume}:").get("study_id") != study_id):
-            raise ConfigError(f"--resume {args.resume}: the study there was run with a "
-                              f"different config (use a new --out)")
-    execution.stop_on_exists(out_dir, resume)
-    if cfg["execution"]["x64"]:
-        jax.config.update("jax_enable_x64", True)
-    execution.initialize_distributed(args)
-    if execution.is_writer():          # the other processes of a cluster never lock
-        execution.check_unlocked(out_dir, flag)
-    plan = prepare(cfg) if prepare is not None else None
-    if execution.is_writer():
-        execution.acquire_lock(out_dir, flag)
-        execution.remove_temp_files(out_dir)
-        files.write_study_record(out_dir, command, cfg)
-    execution.progress.note(out_dir)
-    return Opened(cfg, out_dir, resume, study_id, plan)
-
-
-def write_summary(study: Opened, command: str, results: dict[str, Any], timings: dict[str, Any],
-                  traces: dict[str, int], chunks: dict[str, Any] | None = None) -> None:
-    """summary.json: `results` (what was computed, identical on resume) and `run` (config,
-    versions, git revision, devices, wall and compile times, trace counts, chunk counts)."""
-    execution.atomic_write_json(os.path.join(study.out_dir, "summary.json"), execution.summary(
-        command, study.cfg, results, timings, traces, study_id=study.study_id,
-        resumed=study.resume, chunks=chunks))
-
-
-def plots_enabled(study: Opened) -> bool:
-    """The config asks for plots, this process writes, and matplotlib is installed."""
-    return bool(study.cfg["output"]["plots"]) and execution.is_writer() and plotting.available()
-
-
-pyplot = plotting.pyplot
-
-
-__all__ = ["EXECUTION_SCHEMA", "TIMED_EXECUTION_SCHEMA", "time_segments", "time_split",
-           "run_chunks", "OUTPUT_SCHEMA", "WIND_SCHEMA", "base_schema", "ParamPath",
-           "parse_path", "Setup", "build_setup", "simulator", "check_path", "entries",
-           "base_value", "apply_paths", "validate_point", "scenario_wind", "check_references",
-           "reference_params", "keys", "stack_host", "run_metrics", "failed_runs", "params_of",
-           "channel_columns", "write_csv", "add_common_arguments", "Opened", "load_config",
-           "open_study", "write_summary", "plots_enabled", "pyplot", "G_COUNTERS", "METRICS",
-           "EVENT_SECTIONS", "neutral_events", "max_latency", "SCENARIO_RANGES"]
+__all__ = [
+    "EXECUTION_SCHEMA",
+    "TIMED_EXECUTION_SCHEMA",
+    "time_segments",
+    "time_split",
+    "run_chunks",
+    "OUTPUT_SCHEMA",
+    "WIND_SCHEMA",
+    "base_schema",
+    "ParamPath",
+    "parse_path",
+    "Setup",
+    "build_setup",
+    "simulator",
+    "check_path",
+    "entries",
+    "base_value",
+    "apply_paths",
+    "validate_point",
+    "scenario_wind",
+    "check_references",
+    "reference_params",
+    "keys",
+    "stack_host",
+    "run_metrics",
+    "failed_runs",
+    "params_of",
+    "channel_columns",
+    "write_csv",
+    "add_common_arguments",
+    "Opened",
+    "load_config",
+    "open_study",
+    "write_summary",
+    "plots_enabled",
+    "pyplot",
+    "G_COUNTERS",
+    "METRICS",
+    "EVENT_SECTIONS",
+    "neutral_events",
+    "max_latency",
+    "SCENARIO_RANGES",
+]

@@ -255,18 +255,25 @@ EQUIVALENT = {
     ],
     "sweeps/execution.py": [
         (
-            'quiet: bool = False, desc: str = "chunks", chunk_delay: float = 0.0,',
+            "chunk_delay: float = 0.0,",
             "0.0 -> 1.0",
             0,
             "a test hook's default: a sleep between chunks changes no result",
         ),
         (
-            "segment_delay: float = 0.0) -> tuple[dict[str, np.ndarray], dict[str, Any]]:",
+            "segment_delay: float = 0.0,",
             "0.0 -> 1.0",
             0,
             "a test hook's default: a sleep between segments changes no result",
         ),
+    ],
+    "sweeps/chunk_loop.py": [
         ("if jax.process_count() > 1:", "Gt -> GtE", 0, "the barrier with one process is a no-op"),
-        ("time.perf_counter() - t_run)", "Sub -> Add", 0, _BAR),
+        (
+            'info["segments_run"], chunk_rows, segments, time.perf_counter() - t_run',
+            "Sub -> Add",
+            0,
+            _BAR,
+        ),
     ],
 }

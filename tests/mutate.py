@@ -63,8 +63,13 @@ TARGETS = {
     "gcjax/metrics.py": ("tests/test_metrics.py", "tests/test_failed_runs.py"),
     "plants_jax/integrate.py": ("tests/test_integrate.py", "tests/test_loop.py"),
     "plants_jax/wind.py": ("tests/test_wind.py",),
-    # the time-segmented chunk loop is held by test_time_chunks.py
     "sweeps/execution.py": (
+        "tests/test_folder_faults.py",
+        "tests/test_execution.py",
+        "tests/test_time_chunks.py",
+    ),
+    # the time-segmented chunk loop is held by test_time_chunks.py
+    "sweeps/chunk_loop.py": (
         "tests/test_folder_faults.py",
         "tests/test_execution.py",
         "tests/test_time_chunks.py",

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sweeps import ablation, ablation_report, cli, lawtune
+from sweeps import ablation, ablation_report, ablation_tuning, cli, lawtune
 from sweeps.config import load, packaged
 
 
@@ -515,11 +515,13 @@ def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(tmp
     p = ablation.prepare(_cfg(), quick=True)
     base = p["variants_g"]["g_seeded"][1]
     high = jnp.asarray([[1.0, 50.0, 0.5]])
-    sd = ablation.seeded(base, high)
+    sd = ablation_tuning.seeded(base, high)
     np.testing.assert_array_equal(sd.alpha_init, high)
     np.testing.assert_array_equal(sd.alpha_min, high)
     np.testing.assert_array_equal(sd.alpha_max, np.maximum(np.asarray(base.alpha_max), high))
-    np.testing.assert_allclose(ablation.seeded(base, high, 0.1).alpha_min, 0.1 * high, rtol=1e-6)
+    np.testing.assert_allclose(
+        ablation_tuning.seeded(base, high, 0.1).alpha_min, 0.1 * high, rtol=1e-6
+    )
 
 
 def test_the_seeded_gradient_learner_can_lower_its_gains_to_its_floor(tmp_path):

@@ -261,7 +261,8 @@ def _grad_study(tmp_path, name, horizon, mode="reverse"):
 
 def _plain_grad(horizon_steps):
     """The same gradient without checkpointing (every step stored): (grad, temp bytes)."""
-    from sweeps import config, grad, studies
+    from gcjax import loop
+    from sweeps import config, grad, grad_eval, studies
 
     cfg = studies.load_config(
         grad.SCHEMA,
@@ -271,13 +272,13 @@ def _plain_grad(horizon_steps):
     setup, ents, theta0, _ = grad.plan(cfg)
     sim = studies.simulator(setup, checkpoint=False, record_every=1)
     ref = studies.reference_params(setup, "sine1", "test")
-    sc = grad.loop.Scenario(
+    sc = loop.Scenario(
         ref, studies.scenario_wind(cfg), jnp.asarray(studies.keys(0, 1)[0]), jnp.zeros((1,))
     )
 
     def cost(theta):
         pp, cp, s2 = studies.apply_paths(ents, theta, setup.plant_params, setup.ctrl_params, sc)
-        return grad.cost_of(sim(pp, cp, s2), setup.dt, "ise", 0.0)
+        return grad_eval.cost_of(sim(pp, cp, s2), setup.dt, "ise", 0.0)
 
     compiled = jax.jit(jax.grad(cost)).lower(jnp.asarray(theta0)).compile()
     return np.asarray(compiled(jnp.asarray(theta0))), compiled.memory_analysis().temp_size_in_bytes

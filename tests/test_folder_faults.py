@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from study_files import same_chunks, same_tables, summary
-from sweeps import cli, execution, folders
+from sweeps import chunk_loop, cli, execution, folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PID_GRID = os.path.join(ROOT, "tests", "data", "grid_pid_small.toml")  # 24 rows, 5 chunks
@@ -133,7 +133,7 @@ def _interrupt_after(monkeypatch, n):
             raise KeyboardInterrupt
         return real(tree)
 
-    monkeypatch.setattr(execution, "to_host", to_host)
+    monkeypatch.setattr(chunk_loop, "to_host", to_host)
 
 
 def test_interrupt_line_counts_the_kept_chunks(tmp_path, monkeypatch):

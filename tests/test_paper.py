@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sweeps import build, config, paper, plant_kinds, report
+from sweeps import build, config, paper, plant_kinds, report, unreachable
 
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).resolve().parents[1]
@@ -189,7 +189,9 @@ def test_unreachable_rows_are_the_fast_periodic_references():
     """The flapping MAV cannot follow 1 Hz sines, squares or saws; it can follow the rest."""
     cfg = config.load(paper.SCHEMA, config.packaged("paper_fwmav.toml"))
     p = paper.prepare(cfg, quick=True)
-    floors = paper.unreachable_rows(p["plant"], p["pp"], p["dt"], p["run_names"], p["run_refs"])
+    floors = unreachable.unreachable_rows(
+        p["plant"], p["pp"], p["dt"], p["run_names"], p["run_refs"]
+    )
     assert set(floors) == {"sq1_a1", "sq1_a4", "saw1", "sine1"}
     assert floors["sine1"]["peak_acc_needed"] == pytest.approx(39.5, abs=0.1)
     assert 0.3 < floors["sine1"]["rmse_floor"] < 1 / np.sqrt(2)  # below never moving

@@ -329,7 +329,7 @@ def test_parameter_paths():
 
 
 class _Quadratic:
-    """A stand-in for grad.Evaluator: cost |θ - target|², no compile; can 'crash'."""
+    """A stand-in for grad_eval.Evaluator: cost |θ - target|², no compile; can 'crash'."""
 
     def __init__(self, target, crash_after=None):
         self.target, self.calls, self.crash_after = np.asarray(target), 0, crash_after

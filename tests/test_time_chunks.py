@@ -19,7 +19,7 @@ import plants_jax
 from plants_jax import fwmav, small, wind
 from plants_jax.altitude_references import REFERENCES as ALT_REFS
 from study_files import same_chunks, same_tables, summary
-from sweeps import cli, execution, ledger
+from sweeps import chunk_loop, cli, execution, ledger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -439,5 +439,5 @@ def test_the_progress_bar_counts_segments_and_rates_whole_runs(tmp_path, capsys)
     )
     err = capsys.readouterr().err
     assert "12/12" in err and "runs_per_s=" in err
-    assert execution.runs_per_second(8, 3, 4, 2.0) == 3.0  # 2 chunks of 3 rows in 2 s
-    assert execution.runs_per_second(1, 3, 1, 0.0) == 3e9  # no time yet: bounded
+    assert chunk_loop.runs_per_second(8, 3, 4, 2.0) == 3.0  # 2 chunks of 3 rows in 2 s
+    assert chunk_loop.runs_per_second(1, 3, 1, 0.0) == 3e9  # no time yet: bounded
