@@ -9,6 +9,7 @@ wheel.
 
 Step numbers in the comments refer to "One step, in order" in docs/controller.md.
 """
+
 import math
 from collections.abc import Sequence
 
@@ -19,12 +20,31 @@ CONSEQUENT_INPUTS = FEATURES + ("rdot", "rddot")
 
 #: Defaults of this reference only (the tests pass every value explicitly).
 DEFAULTS = dict(
-    rho_a=0.9, rho_b=0.01, g=0.5, k_fs=10.0, volume_power=0.5,
-    prune_min_count=50.0, prune_utility=1.0, k_win=1.1, eps=0.5, sigma_min=1e-2, k_e=1e-3,
-    merge_threshold=0.8, g0=10.0, alpha_init=(1e-2, 1e-3, 0.0),
-    gamma=(1.0, 0.1, 0.0), nu=(0.0, 0.0, 0.0), alpha_min=(1e-3, 0.0, 0.0),
-    alpha_max=(10.0, 1.0, 1.0), u_arc_max=10.0, z_scale=1.0, dt=1e-3,
-    x_scale=1.0, g_leak=0.0, omega_sat_leak=0.0, omega_leak=0.0,
+    rho_a=0.9,
+    rho_b=0.01,
+    g=0.5,
+    k_fs=10.0,
+    volume_power=0.5,
+    prune_min_count=50.0,
+    prune_utility=1.0,
+    k_win=1.1,
+    eps=0.5,
+    sigma_min=1e-2,
+    k_e=1e-3,
+    merge_threshold=0.8,
+    g0=10.0,
+    alpha_init=(1e-2, 1e-3, 0.0),
+    gamma=(1.0, 0.1, 0.0),
+    nu=(0.0, 0.0, 0.0),
+    alpha_min=(1e-3, 0.0, 0.0),
+    alpha_max=(10.0, 1.0, 1.0),
+    u_arc_max=10.0,
+    z_scale=1.0,
+    dt=1e-3,
+    x_scale=1.0,
+    g_leak=0.0,
+    omega_sat_leak=0.0,
+    omega_leak=0.0,
 )
 _VECTOR3 = ("alpha_init", "gamma", "nu", "alpha_min", "alpha_max")
 
@@ -47,8 +67,10 @@ class Rule:
         self.G = None if G is None else np.array(G, dtype=float)
 
     def __repr__(self):
-        return (f"Rule(center={self.center}, count={self.count}, "
-                f"prec={self.prec.tolist()}, omega={self.omega})")
+        return (
+            f"Rule(center={self.center}, count={self.count}, "
+            f"prec={self.prec.tolist()}, omega={self.omega})"
+        )
 
 
 def _sym(a):
@@ -73,18 +95,27 @@ def _logsumexp(a):
     return float(top + np.log(np.sum(np.exp(a - top))))
 
 
-def check_options(capacity: int, features: Sequence[str], g_mode: str, width_init: str,
-                  consequent_inputs: Sequence[str] | None, g_law: str, alpha_law: str,
-                  alpha_leak: str = "sigma",
-                  learn: Sequence[str] = ("consequents", "alpha", "structure")
-                  ) -> tuple[tuple[str, ...], tuple[str, ...] | None, tuple[str, ...]]:
+def check_options(
+    capacity: int,
+    features: Sequence[str],
+    g_mode: str,
+    width_init: str,
+    consequent_inputs: Sequence[str] | None,
+    g_law: str,
+    alpha_law: str,
+    alpha_leak: str = "sigma",
+    learn: Sequence[str] = ("consequents", "alpha", "structure"),
+) -> tuple[tuple[str, ...], tuple[str, ...] | None, tuple[str, ...]]:
     """One line per bad option (the Numba peer checks its options here too); returns
     (features, consequent_inputs, learn) as tuples."""
     if int(capacity) < 1:
         raise ValueError(f"capacity={capacity!r}: must be an int >= 1")
     features = tuple(features)
-    if not features or any(f not in FEATURES for f in features) \
-            or len(set(features)) != len(features):
+    if (
+        not features
+        or any(f not in FEATURES for f in features)
+        or len(set(features)) != len(features)
+    ):
         raise ValueError(f"features={features!r}: distinct names from {FEATURES}")
     if g_mode not in ("global", "local"):
         raise ValueError(f"g_mode={g_mode!r}: must be 'global' or 'local'")
@@ -93,8 +124,9 @@ def check_options(capacity: int, features: Sequence[str], g_mode: str, width_ini
     if consequent_inputs is not None:
         consequent_inputs = tuple(consequent_inputs)
         if any(c not in CONSEQUENT_INPUTS for c in consequent_inputs):
-            raise ValueError(f"consequent_inputs={consequent_inputs!r}: names from "
-                             f"{CONSEQUENT_INPUTS}")
+            raise ValueError(
+                f"consequent_inputs={consequent_inputs!r}: names from {CONSEQUENT_INPUTS}"
+            )
     if g_law not in ("paper", "leak"):
         raise ValueError(f"g_law={g_law!r}: must be 'paper' or 'leak'")
     if alpha_law not in ("paper", "gradient"):
@@ -117,13 +149,32 @@ class RefController:
     `n_merge_into_partner` (merges whose partner outnumbered the winner).
     """
 
-    def __init__(self, capacity, features=("e", "edot"), g_mode="global",
-                 prune=False, merge=False, width_init="kfs", consequent_inputs=None,
-                 g_law="paper", alpha_law="paper", alpha_leak="sigma",
-                 learn=("consequents", "alpha", "structure"), **params):
+    def __init__(
+        self,
+        capacity,
+        features=("e", "edot"),
+        g_mode="global",
+        prune=False,
+        merge=False,
+        width_init="kfs",
+        consequent_inputs=None,
+        g_law="paper",
+        alpha_law="paper",
+        alpha_leak="sigma",
+        learn=("consequents", "alpha", "structure"),
+        **params,
+    ):
         features, consequent_inputs, learn = check_options(
-            capacity, features, g_mode, width_init, consequent_inputs, g_law, alpha_law,
-            alpha_leak, learn)
+            capacity,
+            features,
+            g_mode,
+            width_init,
+            consequent_inputs,
+            g_law,
+            alpha_law,
+            alpha_leak,
+            learn,
+        )
         unknown = set(params) - set(DEFAULTS)
         if unknown:
             raise ValueError(f"params {sorted(unknown)!r}: unknown, allowed {sorted(DEFAULTS)}")
@@ -140,39 +191,51 @@ class RefController:
         self.learn = set(learn)
         self.k = len(features)
         self.n = 1 + (self.k if consequent_inputs is None else len(consequent_inputs))
+        self.p = p = self._params(params)
+        self._feature_index = [FEATURES.index(f) for f in features]
+        self._reset_state(p)
+
+    def _params(self, params):
+        """DEFAULTS updated by `params`: the 3-vectors and the two scales as arrays,
+        every other entry a float."""
         p = {**DEFAULTS, **params}
         for name in _VECTOR3:
             p[name] = np.broadcast_to(np.asarray(p[name], dtype=float), (3,)).copy()
-        p["z_scale"] = np.broadcast_to(np.asarray(p["z_scale"], dtype=float),
-                                       (self.k,)).copy()
-        p["x_scale"] = np.broadcast_to(np.asarray(p["x_scale"], dtype=float),
-                                       (self.n - 1,)).copy()
+        p["z_scale"] = np.broadcast_to(np.asarray(p["z_scale"], dtype=float), (self.k,)).copy()
+        p["x_scale"] = np.broadcast_to(np.asarray(p["x_scale"], dtype=float), (self.n - 1,)).copy()
         for name, v in p.items():
             if name not in _VECTOR3 and name not in ("z_scale", "x_scale"):
                 p[name] = float(np.asarray(v))
-        self.p = p
-        self._feature_index = [FEATURES.index(f) for f in features]
+        return p
+
+    def _reset_state(self, p):
+        """The empty controller: no rule, α at α_init, zero integral, counters and
+        error statistics."""
         self.rules = []
-        self.G = np.zeros((0, 0)) if g_mode == "global" else None
+        self.G = np.zeros((0, 0)) if self.g_mode == "global" else None
         self.alpha = p["alpha_init"].copy()
         self.int_e = 0.0
         self.n_err = 0
         self.mu = 0.0
         self.m2 = 0.0
-        self.level = 0.0                # μ_n + σ²_n of the last step
+        self.level = 0.0  # μ_n + σ²_n of the last step
         self.n_grown = self.n_pruned = self.n_merged = 0
         self.n_overflow = self.n_repairs = 0
         self.n_bad_obs = 0
-        self.n_steps = 0                # steps taken (held steps do not count)
+        self.n_steps = 0  # steps taken (held steps do not count)
         self.u_last = 0.0
-        self.n_prune_kept = 0           # diagnostic: prunes that had to keep the best rule
-        self.n_merge_into_partner = 0   # diagnostic: merges kept in the partner's slot
+        self.n_prune_kept = 0  # diagnostic: prunes that had to keep the best rule
+        self.n_merge_into_partner = 0  # diagnostic: merges kept in the partner's slot
 
     # ----------------------------------------------------------------- helpers
     def counters(self) -> dict[str, int]:
-        return dict(n_grown=self.n_grown, n_pruned=self.n_pruned,
-                    n_merged=self.n_merged, n_overflow=self.n_overflow,
-                    n_repairs=self.n_repairs)
+        return dict(
+            n_grown=self.n_grown,
+            n_pruned=self.n_pruned,
+            n_merged=self.n_merged,
+            n_overflow=self.n_overflow,
+            n_repairs=self.n_repairs,
+        )
 
     def _new_rule(self, center, prec, omega):
         """Append a rule; its G rows/columns are zero with diagonal block g0·I."""
@@ -264,7 +327,7 @@ class RefController:
             step = dt * (G @ psi) * u_arc
             self.G = self._leak(_sym(G))
             for i, rule in enumerate(self.rules):
-                rule.omega = rule.omega - step[i * self.n:(i + 1) * self.n]
+                rule.omega = rule.omega - step[i * self.n : (i + 1) * self.n]
         else:
             for li, rule in zip(lam, self.rules):
                 psi = li * xe
@@ -290,7 +353,7 @@ class RefController:
             return p["k_fs"] * np.eye(k)
         sigma = np.abs(z - center_win) / math.sqrt(math.log(1.0 / p["eps"]))
         sigma = np.maximum(sigma, p["sigma_min"])
-        return np.diag(1.0 / sigma ** 2)
+        return np.diag(1.0 / sigma**2)
 
     def _structure(self, z, m, logv, rising):
         """Step 8: first rule, or winner + vigilance. Returns (case, grew, win)."""
@@ -334,8 +397,9 @@ class RefController:
         center = rule.center + a * (z - rule.center)
         d = z - center
         Pd = rule.prec @ d
-        rule.prec = _sym(rule.prec / (1.0 - a) - (a / (1.0 - a)) * np.outer(Pd, Pd)
-                         / ((1.0 - a) + a * (d @ Pd)))
+        rule.prec = _sym(
+            rule.prec / (1.0 - a) - (a / (1.0 - a)) * np.outer(Pd, Pd) / ((1.0 - a) + a * (d @ Pd))
+        )
         rule.center = center
         rule.count += 1.0
 
@@ -349,8 +413,7 @@ class RefController:
         counts = np.array([r.count for r in self.rules])
         # utility: the share of the steps since its creation that the rule won
         utility = np.array([r.count / (self.n_steps - r.born + 1) for r in self.rules])
-        cand = (E <= p["k_e"]) & (counts >= p["prune_min_count"]) & (
-            utility <= p["prune_utility"])
+        cand = (E <= p["k_e"]) & (counts >= p["prune_min_count"]) & (utility <= p["prune_utility"])
         if cand.all():
             cand[int(np.argmax(E))] = False
             self.n_prune_kept += 1
@@ -381,8 +444,9 @@ class RefController:
         na, nb = ra.count, rb.count
         tot = na + nb
         diff = ra.center - rb.center
-        cov = (na * np.linalg.inv(ra.prec) + nb * np.linalg.inv(rb.prec)) / tot \
-            + (na * nb / tot ** 2) * np.outer(diff, diff)
+        cov = (na * np.linalg.inv(ra.prec) + nb * np.linalg.inv(rb.prec)) / tot + (
+            na * nb / tot**2
+        ) * np.outer(diff, diff)
         merged = self.rules[keep]
         merged.center = (na * ra.center + nb * rb.center) / tot
         merged.omega = (na * ra.omega + nb * rb.omega) / tot
@@ -412,17 +476,25 @@ class RefController:
         p = self.p
         if self.alpha_law == "paper":
             drive = abs(u_arc)
-        else:   # sliding variable s = u_ARC / α1 times each gain's own signal
+        else:  # sliding variable s = u_ARC / α1 times each gain's own signal
             drive = (u_arc / self.alpha[0]) * np.array([e, edot, self.int_e])
-        leak = p["nu"] * self.alpha       # sigma-modification
-        if self.alpha_leak == "emod":     # e-modification: scaled by |u_ARC|
+        leak = p["nu"] * self.alpha  # sigma-modification
+        if self.alpha_leak == "emod":  # e-modification: scaled by |u_ARC|
             leak = leak * abs(u_arc)
-        self.alpha = np.clip(self.alpha + p["dt"] * p["gamma"] * (drive - leak),
-                             p["alpha_min"], p["alpha_max"])
+        self.alpha = np.clip(
+            self.alpha + p["dt"] * p["gamma"] * (drive - leak), p["alpha_min"], p["alpha_max"]
+        )
 
-    def step(self, e: float, edot: float, y: float = 0.0, r: float = 0.0,
-             saturated: bool = False, rdot: float = 0.0,
-             rddot: float = 0.0) -> tuple[float, dict[str, float | int | bool]]:
+    def step(
+        self,
+        e: float,
+        edot: float,
+        y: float = 0.0,
+        r: float = 0.0,
+        saturated: bool = False,
+        rdot: float = 0.0,
+        rddot: float = 0.0,
+    ) -> tuple[float, dict[str, float | int | bool]]:
         """One controller step (docs/controller.md order). Returns (u, info).
 
         A sample with a non-finite field is held: nothing changes but n_bad_obs,
@@ -433,54 +505,84 @@ class RefController:
         rdot, rddot = float(rdot), float(rddot)
         if not all(math.isfinite(v) for v in (e, edot, y, r, rdot, rddot)):
             self.n_bad_obs += 1
-            return self.u_last, dict(u_arc=0.0, u_g=-self.u_last, n_rules=len(self.rules),
-                                     case=-1, grew=False, pruned=False, merged=False,
-                                     rising=False)
+            return self.u_last, dict(
+                u_arc=0.0,
+                u_g=-self.u_last,
+                n_rules=len(self.rules),
+                case=-1,
+                grew=False,
+                pruned=False,
+                merged=False,
+                rising=False,
+            )
         sat = bool(saturated)
-        logv = self._repair()                                           # 0
-        if not sat:                                                     # 1
+        logv = self._repair()  # 0
+        if not sat:  # 1
             self.int_e += p["dt"] * e
-        z = self._features(e, edot, y, r)                               # 2
+        z = self._features(e, edot, y, r)  # 2
         xe = np.concatenate(([1.0], self._consequent_input(z, e, edot, y, r, rdot, rddot)))
-        u_g, m, lam = self._infer(z, xe)                                # 3
-        a1, a2, a3 = self.alpha                                         # 4
-        u_arc = float(np.clip(a1 * e + a2 * edot + a3 * self.int_e,
-                              -p["u_arc_max"], p["u_arc_max"]))
+        u_g, m, lam = self._infer(z, xe)  # 3
+        a1, a2, a3 = self.alpha  # 4
+        u_arc = float(
+            np.clip(a1 * e + a2 * edot + a3 * self.int_e, -p["u_arc_max"], p["u_arc_max"])
+        )
         u = u_arc - u_g
-        if not sat:
-            if self.rules and "consequents" in self.learn:              # 5
-                self._adapt_consequents(lam, xe, u_arc)
-                for li, rule in zip(lam, self.rules):   # 5c: a rule that does not fire forgets
-                    rule.omega = rule.omega * (1.0 - p["omega_leak"] * p["dt"] * (1.0 - li))
-        elif self.rules and "consequents" in self.learn:   # saturated: ω decays (0: frozen)
-            for rule in self.rules:
-                rule.omega = rule.omega * (1.0 - p["omega_sat_leak"] * p["dt"])
-        if not sat:
-            if "alpha" in self.learn:                                   # 6
-                self._adapt_alpha(e, edot, u_arc)
-        rising = self._error_trend(u_arc)                               # 7
-        pruned = merged = False
-        if self.rules and "structure" not in self.learn:   # frozen: the rules stay as they are
-            case, grew = -2, False
-        else:
-            case, grew, win = self._structure(z, m, logv, rising)       # 8
-            if self.prune and not grew:                                 # 9
-                pruned = self._prune() > 0
-            if self.merge and not grew:                                 # 10
-                merged = self._merge(win)
-        info = dict(u_arc=u_arc, u_g=u_g, n_rules=len(self.rules), case=case,
-                    grew=grew, pruned=pruned, merged=merged, rising=rising)
+        self._learn(sat, lam, xe, e, edot, u_arc)  # 5, 6
+        rising = self._error_trend(u_arc)  # 7
+        case, grew, pruned, merged = self._evolve(z, m, logv, rising)  # 8-10
+        info = dict(
+            u_arc=u_arc,
+            u_g=u_g,
+            n_rules=len(self.rules),
+            case=case,
+            grew=grew,
+            pruned=pruned,
+            merged=merged,
+            rising=rising,
+        )
         self.u_last = u
         self.n_steps += 1
         return u, info
 
-    def run(self, e: Sequence[float] | np.ndarray, edot: Sequence[float] | np.ndarray,
-            saturated: Sequence[bool] | np.ndarray | None = None,
-            y: Sequence[float] | np.ndarray | None = None,
-            r: Sequence[float] | np.ndarray | None = None,
-            rdot: Sequence[float] | np.ndarray | None = None,
-            rddot: Sequence[float] | np.ndarray | None = None
-            ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _learn(self, sat, lam, xe, e, edot, u_arc):
+        """Steps 5-6: the consequents and α adapt on an unsaturated step; saturated, ω
+        decays (omega_sat_leak, 0: frozen)."""
+        p = self.p
+        if not sat:
+            if self.rules and "consequents" in self.learn:  # 5
+                self._adapt_consequents(lam, xe, u_arc)
+                for li, rule in zip(lam, self.rules):  # 5c: a rule that does not fire forgets
+                    rule.omega = rule.omega * (1.0 - p["omega_leak"] * p["dt"] * (1.0 - li))
+        elif self.rules and "consequents" in self.learn:
+            for rule in self.rules:
+                rule.omega = rule.omega * (1.0 - p["omega_sat_leak"] * p["dt"])
+        if not sat:
+            if "alpha" in self.learn:  # 6
+                self._adapt_alpha(e, edot, u_arc)
+
+    def _evolve(self, z, m, logv, rising):
+        """Steps 8-10: grow or adapt the winner, prune, merge; (case, grew, pruned,
+        merged). With the structure frozen the rules stay as they are (case -2)."""
+        pruned = merged = False
+        if self.rules and "structure" not in self.learn:
+            return -2, False, pruned, merged
+        case, grew, win = self._structure(z, m, logv, rising)  # 8
+        if self.prune and not grew:  # 9
+            pruned = self._prune() > 0
+        if self.merge and not grew:  # 10
+            merged = self._merge(win)
+        return case, grew, pruned, merged
+
+    def run(
+        self,
+        e: Sequence[float] | np.ndarray,
+        edot: Sequence[float] | np.ndarray,
+        saturated: Sequence[bool] | np.ndarray | None = None,
+        y: Sequence[float] | np.ndarray | None = None,
+        r: Sequence[float] | np.ndarray | None = None,
+        rdot: Sequence[float] | np.ndarray | None = None,
+        rddot: Sequence[float] | np.ndarray | None = None,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Step over whole sequences; returns (u[T], dict of info arrays)."""
         T = len(e)
         zeros = np.zeros(T)
@@ -492,4 +594,3 @@ class RefController:
             infos.append(info)
         keys = infos[0].keys() if infos else ()
         return us, {key: np.array([i[key] for i in infos]) for key in keys}
-

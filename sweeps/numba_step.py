@@ -6,32 +6,105 @@ slower on the bench's signals (the stage calls' array views cost reference count
 and a slower peer would flatter gcjax's ratio against it. Imported only through
 `sweeps.numba_peer.kernels()` (numba is an optional extra).
 """
+
 import math
 
 import numpy as np
 from numba import njit
 
-from sweeps.numba_layout import (ACTIVE, ALPHA_MAX, ALPHA_MIN, BAD_OBS, DT, EPS, G0, G_DS,
-                                 G_LEAK, GAMMA, GROWN, INT_E, INTO_PARTNER, K_E, K_FS, K_WIN,
-                                 M2, MERGE_T, MERGED, MU, N_ERR, NU, OVERFLOW, PRUNE_KEPT,
-                                 PRUNE_MIN, PRUNED, REPAIRS, RHO_A, RHO_B, SIGMA_MIN, U_LAST,
-                                 U_MAX, VOL_P, X_SCALE, Z_SCALE)
-from sweeps.numba_linalg import (chol_logdet, delete, inverse, logsumexp, logvols, new_rule,
-                                 symmetrise)
+from sweeps.numba_layout import (
+    ACTIVE,
+    ALPHA_MAX,
+    ALPHA_MIN,
+    BAD_OBS,
+    DT,
+    EPS,
+    G0,
+    G_DS,
+    G_LEAK,
+    GAMMA,
+    GROWN,
+    INT_E,
+    INTO_PARTNER,
+    K_E,
+    K_FS,
+    K_WIN,
+    M2,
+    MERGE_T,
+    MERGED,
+    MU,
+    N_ERR,
+    NU,
+    OVERFLOW,
+    PRUNE_KEPT,
+    PRUNE_MIN,
+    PRUNED,
+    REPAIRS,
+    RHO_A,
+    RHO_B,
+    SIGMA_MIN,
+    U_LAST,
+    U_MAX,
+    VOL_P,
+    X_SCALE,
+    Z_SCALE,
+)
+from sweeps.numba_linalg import (
+    chol_logdet,
+    delete,
+    inverse,
+    logsumexp,
+    logvols,
+    new_rule,
+    symmetrise,
+)
 
 jit = njit(cache=True, fastmath=False, nogil=True)
 
 
 @jit
-def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, distance,
-         leak, agrad, e, edot, y, r, sat, rdot, rddot, info):
+def step(
+    C,
+    P,
+    N,
+    W,
+    G,
+    GL,
+    A,
+    S,
+    K,
+    X,
+    p,
+    fidx,
+    cidx,
+    local,
+    prune,
+    merge,
+    distance,
+    leak,
+    agrad,
+    e,
+    edot,
+    y,
+    r,
+    sat,
+    rdot,
+    rddot,
+    info,
+):
     """One step of the reference (docs/controller.md order); returns u, fills info."""
     R, k = C.shape[0], C.shape[1]
     n = W.shape[1]
     dt = p[DT]
-    if not (np.isfinite(e) and np.isfinite(edot) and np.isfinite(y) and np.isfinite(r)
-            and np.isfinite(rdot) and np.isfinite(rddot)):
-        K[BAD_OBS] += 1                     # a non-finite sample is held
+    if not (
+        np.isfinite(e)
+        and np.isfinite(edot)
+        and np.isfinite(y)
+        and np.isfinite(r)
+        and np.isfinite(rdot)
+        and np.isfinite(rddot)
+    ):
+        K[BAD_OBS] += 1  # a non-finite sample is held
         info[0] = 0.0
         info[1] = -S[U_LAST]
         info[2] = K[ACTIVE]
@@ -40,23 +113,23 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
         return S[U_LAST]
     # scratch (views of X, no allocation)
     m = X[0:R]
-    lam = X[R:2 * R]
-    logv = X[2 * R:3 * R + 1]
+    lam = X[R : 2 * R]
+    logv = X[2 * R : 3 * R + 1]
     o = 3 * R + 1
-    psi = X[o:o + R * n]
-    gpsi = X[o + R * n:o + 2 * R * n]
+    psi = X[o : o + R * n]
+    gpsi = X[o + R * n : o + 2 * R * n]
     o += 2 * R * n
-    z = X[o:o + k]
-    xe = X[o + k:o + k + n]
-    pd = X[o + k + n:o + 2 * k + n]
+    z = X[o : o + k]
+    xe = X[o + k : o + k + n]
+    pd = X[o + k + n : o + 2 * k + n]
     o += 2 * k + n
-    L = X[o:o + k * k].reshape((k, k))
-    T1 = X[o + k * k:o + 2 * k * k].reshape((k, k))
-    T2 = X[o + 2 * k * k:o + 3 * k * k].reshape((k, k))
-    T3 = X[o + 3 * k * k:o + 4 * k * k].reshape((k, k))
-    sa = X[o + 4 * k * k:o + 4 * k * k + k]
-    sb = X[o + 4 * k * k + k:o + 4 * k * k + 2 * k]
-    drop = X[o + 4 * k * k + 2 * k:o + 4 * k * k + 2 * k + R]
+    L = X[o : o + k * k].reshape((k, k))
+    T1 = X[o + k * k : o + 2 * k * k].reshape((k, k))
+    T2 = X[o + 2 * k * k : o + 3 * k * k].reshape((k, k))
+    T3 = X[o + 3 * k * k : o + 4 * k * k].reshape((k, k))
+    sa = X[o + 4 * k * k : o + 4 * k * k + k]
+    sb = X[o + 4 * k * k + k : o + 4 * k * k + 2 * k]
+    drop = X[o + 4 * k * k + 2 * k : o + 4 * k * k + 2 * k + R]
 
     # 0. repair
     na = K[ACTIVE]
@@ -116,11 +189,24 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
     if cidx.shape[0] == 0:
         for a in range(k):
             xe[a + 1] = z[a]
-    else:                                   # consequent inputs: named signals, scaled
+    else:  # consequent inputs: named signals, scaled
         for a in range(cidx.shape[0]):
             f = cidx[a]
-            raw = (e if f == 0 else edot if f == 1 else S[INT_E] if f == 2 else y if f == 3
-                   else r if f == 4 else rdot if f == 5 else rddot)
+            raw = (
+                e
+                if f == 0
+                else edot
+                if f == 1
+                else S[INT_E]
+                if f == 2
+                else y
+                if f == 3
+                else r
+                if f == 4
+                else rdot
+                if f == 5
+                else rddot
+            )
             v = raw / p[X_SCALE + a]
             xe[a + 1] = -1.0 if v < -1.0 else 1.0 if v > 1.0 else v
     # 3. inference
@@ -168,7 +254,7 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
                     for a in range(n):
                         for b in range(n):
                             v = Gi[a, b] - c * (gpsi[a] * gpsi[b])
-                            if leak:        # g_law "leak": towards g0·I by g_leak·dt
+                            if leak:  # g_law "leak": towards g0·I by g_leak·dt
                                 v = (1.0 - cl) * v + (cl * g0 if a == b else 0.0)
                             Gi[a, b] = v
                         W[i, a] -= dt * (gpsi[a] / denom) * u_arc
@@ -199,7 +285,7 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
         # 6. alpha
         a1 = A[0]
         for a in range(3):
-            if agrad:   # alpha_law "gradient": s = u_ARC / α1 times the gain's signal
+            if agrad:  # alpha_law "gradient": s = u_ARC / α1 times the gain's signal
                 sig = e if a == 0 else edot if a == 1 else S[INT_E]
                 drive = (u_arc / a1) * sig
             else:
@@ -258,7 +344,7 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
                 for a in range(k):
                     sg = max(abs(z[a] - C[win, a]) / den, p[SIGMA_MIN])
                     for b in range(k):
-                        T1[a, b] = 1.0 / sg ** 2 if a == b else 0.0
+                        T1[a, b] = 1.0 / sg**2 if a == b else 0.0
             else:
                 for a in range(k):
                     for b in range(k):
@@ -267,7 +353,7 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
             for i in range(na):
                 logv[i] *= vp
             logv[na] = vp * -chol_logdet(T1, L)
-            ds = math.exp(logv[na] - logsumexp(logv, na + 1))   # logv is not read again
+            ds = math.exp(logv[na] - logsumexp(logv, na + 1))  # logv is not read again
             if ds >= p[G_DS] and rising:
                 if na < R:
                     new_rule(C, P, N, W, G, GL, K, local, p, z, T1, win)
@@ -276,7 +362,7 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
                     adapt = False
                 else:
                     K[OVERFLOW] += 1
-        if adapt:                   # the winner adapts: running mean, exact Σ⁻¹ update
+        if adapt:  # the winner adapts: running mean, exact Σ⁻¹ update
             a_ = 1.0 / (N[win] + 1.0)
             for a in range(k):
                 C[win, a] = C[win, a] + a_ * (z[a] - C[win, a])
@@ -292,8 +378,9 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
             den = (1.0 - a_) + a_ * dpd
             for a in range(k):
                 for b in range(k):
-                    P[win, a, b] = (P[win, a, b] / (1.0 - a_)
-                                    - (a_ / (1.0 - a_)) * (pd[a] * pd[b]) / den)
+                    P[win, a, b] = (
+                        P[win, a, b] / (1.0 - a_) - (a_ / (1.0 - a_)) * (pd[a] * pd[b]) / den
+                    )
             symmetrise(P[win])
             N[win] += 1.0
     # 9. prune
@@ -365,8 +452,9 @@ def step(C, P, N, W, G, GL, A, S, K, X, p, fidx, cidx, local, prune, merge, dist
                 pd[a] = C[ia, a] - C[ib, a]
             for a in range(k):
                 for b in range(k):
-                    T1[a, b] = ((n_a * T1[a, b] + n_b * T2[a, b]) / tot
-                                + (n_a * n_b / tot ** 2) * (pd[a] * pd[b]))
+                    T1[a, b] = (n_a * T1[a, b] + n_b * T2[a, b]) / tot + (n_a * n_b / tot**2) * (
+                        pd[a] * pd[b]
+                    )
             for a in range(k):
                 C[keep, a] = (n_a * C[ia, a] + n_b * C[ib, a]) / tot
             for a in range(n):

@@ -17,7 +17,8 @@ LONG = {
 #: files allowed to be longer, and why
 LONG_FILES = {
     "gcjax/numpy_reference.py": "the list-based reference is one class, read "
-    "against docs/controller.md step by step"
+    "against docs/controller.md step by step",
+    "sweeps/numba_step.py": "the Numba peer's step (in LONG) is the whole module",
 }
 
 
