@@ -162,15 +162,14 @@ def targets(rows_: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     oracle = compare(rows_, "oracle", "fixed_law", "heldout")
     if oracle is not None and "vs_fixed_law" in t:
         gap = oracle["against"] - oracle["mean"]
+        # no gap (None) where the oracle is not below the fixed law
         closed = (
-            (t["vs_fixed_law"]["against"] - t["vs_fixed_law"]["mean"]) / gap
-            if gap > 0
-            else float("nan")
+            (t["vs_fixed_law"]["against"] - t["vs_fixed_law"]["mean"]) / gap if gap > 0 else None
         )
         t["hindsight"] = dict(
             oracle_change_pct=oracle["change_pct"],
-            gap_closed=float(closed),
-            met=bool(closed >= 0.5),
+            gap_closed=None if closed is None else float(closed),
+            met=closed is not None and bool(closed >= 0.5),
         )
     g = [r for r in rows_ if r["variant"] == "g_full"]
     if g:
@@ -204,10 +203,15 @@ def _target_rows(t):
             rows_.append([text, f"{t[key]['change_pct']:+.1f} %", t[key]["met"]])
     if "hindsight" in t:
         h = t["hindsight"]
+        closed = (
+            "not below fixed_law: no gap"
+            if h["gap_closed"] is None
+            else f"closed {100 * h['gap_closed']:.0f} %"
+        )
         rows_.append(
             [
                 "half the hindsight gap closed",
-                f"oracle {h['oracle_change_pct']:+.1f} %, closed {100 * h['gap_closed']:.0f} %",
+                f"oracle {h['oracle_change_pct']:+.1f} %, {closed}",
                 h["met"],
             ]
         )

@@ -319,6 +319,18 @@ def test_targets_count_what_they_say():
     assert not ablation_report.targets(rows)["ers"]["met"]
 
 
+def test_an_oracle_above_the_fixed_law_leaves_no_gap():
+    """The oracle tunes over the tuning's horizon, so on a reference that changes later
+    it can lose to the fixed law: then there is no gap (None in summary.json, which
+    stays strict JSON) and the target row says so."""
+    rows = _rows({"g_full": [0.9] * 4, "fixed_law": [1.0] * 4, "oracle": [1.2] * 4})
+    h = ablation_report.targets(rows)["hindsight"]
+    assert h["gap_closed"] is None and h["met"] is False
+    json.dumps(h, allow_nan=False)
+    text = dict((r[0], r[1]) for r in ablation_report._target_rows({"hindsight": h}))
+    assert text["half the hindsight gap closed"] == "oracle +20.0 %, not below fixed_law: no gap"
+
+
 def test_late_prunes_count_only_after_late_and_over_the_late_span():
     # cumulative prunes at the ends of 10 s windows: 0-10 s: 3, 10-20 s: 2, 20-30 s: 1
     pr = np.array([3, 5, 6, 6], float)[None, :, None]
