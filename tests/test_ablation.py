@@ -500,11 +500,10 @@ def test_the_learner_can_be_tuned_on_its_leak_instead_of_its_rates(tmp_path):
     assert all(nu_lo * 0.999 <= v <= nu_hi * 1.001 for v in laws["g_full"]["best"][0])
 
 
-def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(tmp_path):
-    """g_seeded: the learner whose α starts at fixed_law's tuned gains and never falls
-    below them; its tuning searches γ. `seeded` raises α_max where the fixed law's α
-    lies above it."""
-    out = tmp_path / "ab"
+@pytest.fixture(scope="module")
+def seeded_run(tmp_path_factory):
+    """One tiny run of the fixed law and both learners seeded from it."""
+    out = tmp_path_factory.mktemp("seeded") / "ab"
     assert (
         cli.main(
             [
@@ -513,11 +512,19 @@ def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(tmp
                 str(out),
                 *TINY[:-2],
                 "--set",
-                'ablation.variants=["fixed_law", "g_seeded"]',
+                'ablation.variants=["fixed_law", "g_seeded", "g_seeded_gradient"]',
             ]
         )
         == 0
     )
+    return out
+
+
+def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(seeded_run):
+    """g_seeded: the learner whose α starts at fixed_law's tuned gains and never falls
+    below them; its tuning searches γ. `seeded` raises α_max where the fixed law's α
+    lies above it."""
+    out = seeded_run
     laws = json.loads((out / "tuned.json").read_text())["laws"]
     assert laws["g_seeded"]["axes"] == ["gamma[0]", "gamma[1]", "gamma[2]"]
     fixed = np.asarray(laws["fixed_law"]["best"])  # [n_ch, 3]
@@ -536,23 +543,10 @@ def test_the_seeded_learner_starts_from_and_stays_above_the_fixed_laws_gains(tmp
     )
 
 
-def test_the_seeded_gradient_learner_can_lower_its_gains_to_its_floor(tmp_path):
+def test_the_seeded_gradient_learner_can_lower_its_gains_to_its_floor(seeded_run):
     """g_seeded_gradient: started at fixed_law's tuned gains under the sign-carrying α
     law, floored at a tenth of them, so (unlike g_seeded) it can lower a gain."""
-    out = tmp_path / "ab"
-    assert (
-        cli.main(
-            [
-                "ablation",
-                "--out",
-                str(out),
-                *TINY[:-2],
-                "--set",
-                'ablation.variants=["fixed_law", "g_seeded", "g_seeded_gradient"]',
-            ]
-        )
-        == 0
-    )
+    out = seeded_run
     laws = json.loads((out / "tuned.json").read_text())["laws"]
     assert laws["g_seeded_gradient"]["axes"] == ["gamma[0]", "gamma[1]", "gamma[2]"]
     fixed = np.asarray(laws["fixed_law"]["best"])
